@@ -38,6 +38,7 @@ from hil.plant import HilPlant
 PERIOD_NS = 1_000_000
 CATCH_UP_NS = 100_000_000
 ENVELOPE_RAD = 1.5
+OUTPUT_CHANGES_MAX = 2000  # output changes kept for the summary (bring-up checks); a flight fills it
 
 
 def _timer_slack(ns: int) -> None:
@@ -114,6 +115,10 @@ class Emulator:
         self._wd_seen = 0
         self.max_theta = -math.inf
         self.outputs_zero_ticks = 0
+        # every change of the outputs or of the calibration state: [t_s, mr_us, tr_us, servo_us, cal_state]
+        self.output_changes: list[list] = []
+        self._out_room = True
+        self._out_last = (C.ESC_ZERO_US, C.ESC_ZERO_US, -1, C.CAL_OFF)
 
     # ------------------------------------------------------------------ transport hooks
     def receive(self) -> list[bytes]:
@@ -262,6 +267,12 @@ class Emulator:
                                   if self.last_cmd_ns else None,
                                   "mcu_ticks_since_last_command": mcu.now_ms - mcu.last_cmd_ms})
             self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
+        if self._out_room:
+            out = (mcu.out_mr, mcu.out_tr, mcu.out_servo, mcu.cal_state)
+            if out != self._out_last:
+                self._out_last = out
+                self.output_changes.append([round(self.now_s(now), 4), *out])
+                self._out_room = len(self.output_changes) < OUTPUT_CHANGES_MAX
         if mcu.outputs_zero:
             self.outputs_zero_ticks += 1
             for f in self.faults:
@@ -353,6 +364,8 @@ class Emulator:
             "mcu": {"wd_ms": m.wd_ms, "rx_ok": m.rx_ok, "rx_bad": m.rx_bad, "flags": m.flags,
                     "armed": m.armed, "outputs": {"mr_us": m.out_mr, "tr_us": m.out_tr,
                                                   "servo_us": m.out_servo}},
+            "output_changes": self.output_changes,
+            "output_changes_complete": self._out_room,
             "plant": {"theta": round(p.th, 5), "psi": round(p.ps, 5),
                       "max_theta": round(self.max_theta, 5) if self.ticks else None},
         }

@@ -211,7 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: modules that add subcommands: each has ``register(subparsers)``; heavy imports stay in handlers
 COMMAND_MODULES: list[str] = ["tdfh_rt.daemon", "tdfh_rt.ctl", "tdfh_rt.replay", "tdfh_rt.service",
                               "tdfh_rt.identify",
-                              "tdfh_rt.tune_cli", "tdfh_rt.telemetry", "tdfh_rt.report"]
+                              "tdfh_rt.tune_cli", "tdfh_rt.telemetry", "tdfh_rt.report",
+                              "tdfh_rt.bringup"]
 COMMAND_MODULES.append("hil.cli")   # the HIL emulator: tdfh-rt hil serial|can
 
 

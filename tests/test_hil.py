@@ -6,18 +6,16 @@ watchdog, the handshake refusals, and the run's MCAP log (intact, and ``replay -
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from hil_support import PY, Emu, env
 from tdfh_rt import replay
 
-PY = sys.executable
 CONFIG = """\
 # short arming and fast reconnects keep the fault runs short
 [esc]
@@ -30,44 +28,11 @@ WD_MS = 50
 STALE_MS = 20
 
 
-def env():
-    return {k: v for k, v in os.environ.items()
-            if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-
-
 @pytest.fixture(scope="module")
 def cfgfile(tmp_path_factory):
     p = tmp_path_factory.mktemp("hilcfg") / "hil.toml"
     p.write_text(CONFIG)
     return p
-
-
-class Emu:
-    """``python -m hil serial`` in its own process."""
-
-    def __init__(self, tmp: Path, name: str, *args, config: Path | None = None):
-        self.link = tmp / f"{name}.pty"
-        self.summary_path = tmp / f"{name}.emu.json"
-        cmd = [PY, "-m", "hil", "serial", "--link", str(self.link), "--summary-json",
-               str(self.summary_path), *args]
-        if config:
-            cmd += ["--config", str(config)]
-        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  env=env())
-        t0 = time.monotonic()
-        while not self.link.is_symlink():
-            if self.p.poll() is not None or time.monotonic() - t0 > 30:
-                raise AssertionError(f"emulator did not start: {self.p.communicate()}")
-            time.sleep(0.02)
-
-    def stop(self) -> dict:
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-        out, err = self.p.communicate(timeout=30)
-        assert self.p.returncode == 0, err
-        assert "Traceback" not in err
-        self.stderr = err
-        return json.loads(self.summary_path.read_text())
 
 
 def daemon_cmd(tmp: Path, name: str, link, *args, config: Path | None = None):

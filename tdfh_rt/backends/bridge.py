@@ -89,6 +89,8 @@ class BridgeBackend(Backend):
         self.error = ""
         self.last_error = ""
         self.failures = 0
+        self.calib_ack: dict | None = None
+        self.calib_acks = 0
         self.s = self.sample
         self.s.valid = False
 
@@ -145,7 +147,9 @@ class BridgeBackend(Backend):
         self.hello_ok = not self.hello_error
 
     def _on_calib_ack(self, payload) -> None:
+        """CALIB_ACK (bring-up only): kept as fields, counted."""
         self.calib_ack = C.fields(payload)
+        self.calib_acks += 1
 
     def _fail(self, msg: str) -> None:
         """A device failure: the next ``read`` raises it, once (the failsafe it trips is latched).
@@ -221,6 +225,30 @@ class BridgeBackend(Backend):
                     f"bridge.watchdog_max_ms = {self.watchdog_max_ms}); refusing to arm")
         del e
         return ""
+
+    # ------------------------------------------------------------------ bring-up (lifecycle side)
+    # ``tdfh-rt calibrate`` and ``tdfh-rt check`` (tdfh_rt/bringup.py) talk to the MCU through these,
+    # outside the loop: no real-time constraint, and no other user of the backend at the same time.
+    def pump(self, timeout_s: float) -> None:
+        """Receive and decode what arrives within ``timeout_s`` (samples queue up as in ``wait``)."""
+        raise NotImplementedError
+
+    def send_calib(self, op: int, arg: int = 0) -> None:
+        """One CALIB frame (ESC-calibration mode, PROTOCOL.md section 6); the MCU answers with a
+        CALIB_ACK, which lands in ``calib_ack``."""
+        raise NotImplementedError
+
+    def latest(self):
+        """The newest waiting sample made current (older waiting ones skipped), or None if none
+        arrived since the last call."""
+        got = False
+        while self._take():
+            got = True
+        return self.s if got else None
+
+    def mcu_status(self) -> dict | None:
+        """The MCU's last STATUS frame as fields with ``state_bits``, or None before the first."""
+        return self.health()["mcu_status"]
 
     def drop_queue(self) -> None:
         """Forget the samples received so far (after the handshake). Lifecycle side."""

@@ -107,6 +107,14 @@ class CanBackend(BridgeBackend):
         except can.CanError as e:
             raise BackendError(f"CAN {self.where}: send failed ({e})") from None
 
+    def pump(self, timeout_s: float) -> None:
+        """Bring-up: receive and decode what arrives within ``timeout_s``. Lifecycle side."""
+        self._recv(timeout_s)
+
+    def send_calib(self, op: int, arg: int = 0) -> None:
+        """Bring-up: one CALIB frame (0x150). Lifecycle side."""
+        self._send_raw(*C.can_of_payload(C.calib_payload(op, arg)))
+
     def close(self) -> None:
         """Zero command, then shut the bus down. Safe to call twice."""
         if self.bus is None:

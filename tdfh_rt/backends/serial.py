@@ -146,6 +146,18 @@ class SerialBackend(BridgeBackend):
         if self._poll.poll(max(0.0, timeout_s) * 1000.0):
             self._read_available()
 
+    def pump(self, timeout_s: float) -> None:
+        """Bring-up: receive and decode what arrives within ``timeout_s``. Lifecycle side."""
+        if self.fd < 0:
+            raise BackendError(self.last_error or f"serial device '{self.path}' is closed")
+        self._pump(timeout_s)
+        if self.fd < 0:
+            raise BackendError(self.last_error)
+
+    def send_calib(self, op: int, arg: int = 0) -> None:
+        """Bring-up: one CALIB frame. Lifecycle side."""
+        self._send(C.encode_calib(op, arg))
+
     def close(self) -> None:
         """Zero command, then release the port. Safe to call twice."""
         if self.port is None:

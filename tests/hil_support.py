@@ -1,0 +1,47 @@
+"""What the end-to-end tests against the HIL emulator share: the emulator in its own process on a
+real pty (``python -m hil serial``), and the environment its children get."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PY = sys.executable
+
+
+def env():
+    return {k: v for k, v in os.environ.items()
+            if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+
+
+class Emu:
+    """``python -m hil serial`` in its own process."""
+
+    def __init__(self, tmp: Path, name: str, *args, config: Path | None = None):
+        self.link = tmp / f"{name}.pty"
+        self.summary_path = tmp / f"{name}.emu.json"
+        cmd = [PY, "-m", "hil", "serial", "--link", str(self.link), "--summary-json",
+               str(self.summary_path), *args]
+        if config:
+            cmd += ["--config", str(config)]
+        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=env())
+        t0 = time.monotonic()
+        while not self.link.is_symlink():
+            if self.p.poll() is not None or time.monotonic() - t0 > 30:
+                raise AssertionError(f"emulator did not start: {self.p.communicate()}")
+            time.sleep(0.02)
+
+    def stop(self) -> dict:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+        out, err = self.p.communicate(timeout=30)
+        assert self.p.returncode == 0, err
+        assert "Traceback" not in err
+        self.stderr = err
+        return json.loads(self.summary_path.read_text())
