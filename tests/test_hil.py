@@ -234,7 +234,8 @@ def test_sigkill_of_the_daemon_and_the_mcu_watchdog_zeroes_the_pulses(tmp_path, 
     assert summary["watchdog_trips"] == 1
     w = summary["watchdog"][0]
     assert w["mcu_ticks_since_last_command"] == WD_MS + 1
-    assert w["since_last_command_ms"] <= WD_MS + 10, w
+    # in wall-clock time: the MCU's 51 ticks, plus however late the emulator's own ticks ran
+    assert w["since_last_command_ms"] <= WD_MS + 10 + summary["max_late_ms"], (w, summary["max_late_ms"])
     m = summary["mcu"]
     assert m["outputs"]["mr_us"] == 800 and m["outputs"]["tr_us"] == 800 and m["outputs"]["servo_us"] == 1500
     assert m["flags"] & 0x04 and not m["armed"]
