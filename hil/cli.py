@@ -19,8 +19,6 @@ import signal
 import sys
 import threading
 
-EXIT_USAGE = 2
-
 
 def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
     if transport == "serial":
@@ -224,31 +222,11 @@ def cmd_hil(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tdfh_rt.cli import UsageError, _Parser
-    from tdfh_rt.config import ConfigError
+    from tdfh_rt.cli import _Parser, run_parser
     p = _Parser(prog="python -m hil", description="HIL emulator of the tdfh bench MCU (docs/hil.md)")
     sub = p.add_subparsers(dest="hil_cmd", metavar="serial|can", parser_class=_Parser)
     for name in ("serial", "can"):
         sp = sub.add_parser(name, help=f"impersonate the MCU on {'a pty' if name == 'serial' else 'a CAN bus'}")
         add_arguments(sp, name)
         sp.set_defaults(func=cmd_hil, transport=name)
-    try:
-        args = p.parse_args(argv)
-        if not getattr(args, "func", None):
-            p.print_help(sys.stderr)
-            return EXIT_USAGE
-        return args.func(args)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except ConfigError as e:
-        for line in e.errors:
-            print(f"error: {line}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
-    except Exception as e:
-        if os.environ.get("TDFH_DEBUG"):
-            raise
-        print(f"internal error: {type(e).__name__}: {e} (set TDFH_DEBUG=1 for a traceback)", file=sys.stderr)
-        return 1
+    return run_parser(p, argv)

@@ -216,8 +216,9 @@ COMMAND_MODULES: list[str] = ["tdfh_rt.daemon", "tdfh_rt.ctl", "tdfh_rt.replay",
 COMMAND_MODULES.append("hil.cli")   # the HIL emulator: tdfh-rt hil serial|can
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
+    """Parse, dispatch to ``args.func``, and turn every failure into a message and an exit code:
+    bad input 2, interrupted 130, an internal error 1 (a traceback only with TDFH_DEBUG=1)."""
     try:
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -242,3 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"internal error: {type(e).__name__}: {e} (set TDFH_DEBUG=1 for a traceback)",
               file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_parser(build_parser(), argv)

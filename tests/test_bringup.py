@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge import codec as C
-from hil_support import PY, Emu, env
+from support import PY, Emu, env
 from tdfh_rt import bringup
 from tdfh_rt import config as CF
 from tdfh_rt.cli import UsageError

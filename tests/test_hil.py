@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from hil_support import PY, Emu, env
+from support import PY, Emu, env
 from tdfh_rt import replay
 
 CONFIG = """\

@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from support import ScriptMailbox
 from tdfh_rt import config as C
 from tdfh_rt.actuation import servo_from_config
 from tdfh_rt.backends import BackendURLError, open_backend, parse_url
@@ -16,27 +17,6 @@ from tdfh_rt.record import ARM, DISARM, MODE, STOP, RecordRing, TickRecord
 from tdfh_rt.sim import simulate
 from tdfh_rt.supervisor import supervisor_from_config
 from tdfh_rt.timing import SimClock
-
-
-class ScriptMailbox:
-    """A working stand-in for the sidecar's side of the Mailbox: commands at given ticks."""
-
-    def __init__(self, script):
-        self.script = dict(script)   # tick -> (code, mode, arg1, arg2)
-        self.k = -1
-        self.acks = []
-        self.mode = 0
-        self.arg1 = self.arg2 = 0.0
-
-    def poll(self):
-        self.k += 1
-        if self.k in self.script:
-            code, self.mode, self.arg1, self.arg2 = self.script[self.k]
-            return code
-        return 0
-
-    def ack(self, result, reason):
-        self.acks.append((self.k, result, reason))
 
 
 def make_loop(cfg, scen, *, url="sim://", case=1, ctrl="ffc", seed=0, clock=None, ring=None, **kw):

@@ -16,6 +16,7 @@ import time
 
 import pytest
 
+from support import ScriptMailbox
 from tdfh_rt import config as C
 from tdfh_rt.actuation import servo_from_config
 from tdfh_rt.backends import open_backend
@@ -46,27 +47,6 @@ def clean_env():
 
 
 # ------------------------------------------------------------------------------ the loop side
-
-class ScriptMailbox:
-    """The sidecar's side of the mailbox, scripted: commands at given ticks, acks recorded."""
-
-    def __init__(self, script):
-        self.script = dict(script)
-        self.k = -1
-        self.acks = []
-        self.mode = 0
-        self.arg1 = self.arg2 = 0.0
-
-    def poll(self):
-        self.k += 1
-        if self.k in self.script:
-            code, self.mode, self.arg1, self.arg2 = self.script[self.k]
-            return code
-        return 0
-
-    def ack(self, result, reason):
-        self.acks.append((self.k, result, reason))
-
 
 def _loop(cfg, scen, mailbox, choices, ctrl="ffc"):
     controller = make_controller(ctrl, cfg)

@@ -1,5 +1,6 @@
-"""What the end-to-end tests against the HIL emulator share: the emulator in its own process on a
-real pty (``python -m hil serial``), and the environment its children get."""
+"""What several test files share: the HIL emulator in its own process on a real pty
+(``python -m hil serial``), the environment child processes get, and a scripted mailbox that stands
+in for the sidecar's side of the loop's command channel."""
 
 from __future__ import annotations
 
@@ -45,3 +46,24 @@ class Emu:
         assert "Traceback" not in err
         self.stderr = err
         return json.loads(self.summary_path.read_text())
+
+
+class ScriptMailbox:
+    """The sidecar's side of the Mailbox, scripted: commands at given ticks, acks recorded."""
+
+    def __init__(self, script):
+        self.script = dict(script)   # tick -> (code, mode, arg1, arg2)
+        self.k = -1
+        self.acks = []
+        self.mode = 0
+        self.arg1 = self.arg2 = 0.0
+
+    def poll(self):
+        self.k += 1
+        if self.k in self.script:
+            code, self.mode, self.arg1, self.arg2 = self.script[self.k]
+            return code
+        return 0
+
+    def ack(self, result, reason):
+        self.acks.append((self.k, result, reason))
