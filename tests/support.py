@@ -21,7 +21,18 @@ def env():
 
 
 class Emu:
-    """``python -m hil serial`` in its own process."""
+    """``python -m hil serial`` in its own process. ``Emu.reap()`` (after each test, tests/conftest.py)
+    kills those a failed test left running."""
+
+    running: list["Emu"] = []
+
+    @classmethod
+    def reap(cls) -> None:
+        for e in cls.running:
+            if e.p.poll() is None:
+                e.p.kill()
+                e.p.communicate(timeout=30)
+        cls.running.clear()
 
     def __init__(self, tmp: Path, name: str, *args, config: Path | None = None):
         self.link = tmp / f"{name}.pty"
@@ -32,6 +43,7 @@ class Emu:
             cmd += ["--config", str(config)]
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env=env())
+        Emu.running.append(self)
         t0 = time.monotonic()
         while not self.link.is_symlink():
             if self.p.poll() is not None or time.monotonic() - t0 > 30:
