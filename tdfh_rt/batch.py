@@ -1,9 +1,10 @@
 """Batched closed-loop simulation: the closed loop of ``sim.py`` on N runs at once, with numpy.
 
 The loop body is the one of ``tdfh_rt.sim.simulate``, tick for tick: sense (noise, quantization)
--> references and the phi tilt servo (clamp and slew limit) -> controller (FFC of ``ffc.FFC`` or LQR of ``lqr.LQR``) -> actuate (input delay, 50 Hz
-ESC hold with whole-microsecond rounding, rotor lag) -> RK4 step of eq. (10) with the inputs held ->
-pitch end stops. Each of the N runs has its own true plant, disturbance case and scale, noise seed and
+-> references and the phi tilt servo (clamp and slew limit) -> controller (FFC of ``ffc.FFC`` or LQR
+of ``lqr.LQR``, then the output stage: clamp and the ``output_average`` moving average) -> actuate
+(input delay, 50 Hz ESC hold with whole-microsecond rounding, rotor lag) -> RK4 step of eq. (10)
+with the inputs held -> pitch end stops. Each of the N runs has its own true plant, disturbance case and scale, noise seed and
 controller gains; they share the scenario (references, duration, initial state), the loop period and
 the actuation set of the config.
 
@@ -24,8 +25,9 @@ Two documented differences from the scalar path:
 
 Besides the ``simulate`` keys, each result has ``effort`` (T sum |U - u_ff(theta*)|^2, % PWM^2 s, with
 u_ff the static holding command of the nominal model at the pitch reference), ``chatter``
-(T sum |dU/dt|^2 with dU/dt = (U[k] - U[k-1]) / T, (% PWM/s)^2 s) and tail metrics over the last
-``tail`` seconds (largest true error per axis, saturated fraction) used by the robustness study.
+(T sum |dU/dt|^2 with dU/dt = (U[k] - U[k-1]) / T, (% PWM/s)^2 s), both of the command the
+controller sends (``u_theta``/``u_psi``: clamped, and averaged when ``output_average`` > 1), and
+tail metrics over the last ``tail`` seconds (largest true error per axis, saturated fraction) used by the robustness study.
 """
 
 from __future__ import annotations
@@ -57,8 +59,9 @@ class ControllerSpec:
 
     ``kind = "ffc"``: ``pitch`` and ``yaw`` are the continuous design poles (m = len - 3).
     ``kind = "lqr"``: ``K`` is the 2 x 6 gain and ``deriv_cutoff`` the velocity filter (None: the
-    config's). Everything else (saturation, the controller's model of the plant, ``phi_known``,
-    ``gravity_ff``) comes from the config, as in ``controllers.make_controller``.
+    config's). ``output_average`` is the output stage's moving-average length in ticks (None: the
+    config's ``[ffc]``/``[lqr]`` value). Everything else (saturation, the controller's model of the
+    plant, ``phi_known``, ``gravity_ff``) comes from the config, as in ``controllers.make_controller``.
     """
 
     kind: str
@@ -67,20 +70,25 @@ class ControllerSpec:
     yaw: tuple[complex, ...] = ()
     K: tuple[tuple[float, ...], ...] = ()
     deriv_cutoff: float | None = None
+    output_average: int | None = None
 
     def build(self, cfg: Config) -> Controller:
         T = cfg.loop.period
         plant = cfg.plant.params()
         sat = cfg.saturation
         if self.kind == "ffc":
+            na = cfg.ffc.output_average if self.output_average is None else self.output_average
             ctrl = FFC(plant, AxisDesign.from_poles(self.pitch, T), AxisDesign.from_poles(self.yaw, T),
-                       u_min=sat.u_min, u_max=sat.u_max, phi_known=cfg.ffc.phi_known)
+                       u_min=sat.u_min, u_max=sat.u_max, phi_known=cfg.ffc.phi_known,
+                       output_average=na)
             ctrl.name = self.name or "ffc"
             return ctrl
         if self.kind == "lqr":
             wc = cfg.lqr.deriv_cutoff if self.deriv_cutoff is None else self.deriv_cutoff
+            na = cfg.lqr.output_average if self.output_average is None else self.output_average
             return LQR(plant, self.K, T, deriv_cutoff=wc, u_min=sat.u_min,
-                       u_max=sat.u_max, name=self.name or "lqr", gravity_ff=cfg.lqr.gravity_ff)
+                       u_max=sat.u_max, name=self.name or "lqr", gravity_ff=cfg.lqr.gravity_ff,
+                       output_average=na)
         raise ValueError(f"unknown controller kind {self.kind!r} (allowed: ffc, lqr)")
 
     @property
@@ -172,10 +180,11 @@ def _plant_arrays(plants: list[PlantParams]) -> dict:
 
 
 def _group_key(ctrl: Controller) -> tuple:
+    """(kind, ..., output_average): the runs of one group share the loop's structure."""
     if isinstance(ctrl, FFC):
-        return ("ffc", ctrl.pitch.m, ctrl.yaw.m, bool(ctrl.phi_known))
+        return ("ffc", ctrl.pitch.m, ctrl.yaw.m, bool(ctrl.phi_known), ctrl.output_average)
     if isinstance(ctrl, LQR):
-        return ("lqr",)
+        return ("lqr", ctrl.output_average)
     raise TypeError(f"the batch simulation supports FFC and LQR controllers, not {type(ctrl).__name__}")
 
 
@@ -262,6 +271,14 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
     tmp = np.empty((2, N))
 
     kind = key[0]
+    # the output stage: clamp, then the moving average of ``Controller._output`` (same operations)
+    navg = key[-1]
+    if navg > 1:
+        a_ring = np.zeros((navg, 2, N))
+        a_sum = np.zeros((2, N))
+        a_sat = np.empty((2, N))
+        a_i = 0
+        a_nf = float(navg)
     if kind == "ffc":
         m = key[1]
         if key[2] != m:
@@ -410,7 +427,22 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
                 z += T * em
             u = b_u[j]
             # maximum/minimum propagate NaN, as the scalar clamp does
-            np.minimum(np.maximum(raw, lo), hi, out=u)
+            if navg == 1:
+                np.minimum(np.maximum(raw, lo), hi, out=u)
+            else:
+                np.minimum(np.maximum(raw, lo), hi, out=a_sat)
+                sub(a_sat, a_ring[a_i], out=tmp)
+                a_sum += tmp
+                a_ring[a_i] = a_sat
+                a_i += 1
+                if a_i == navg:
+                    # exact recompute in ring order, as the scalar path does
+                    a_i = 0
+                    a_sum[...] = 0.0
+                    for jj in range(navg):
+                        a_sum += a_ring[jj]
+                div(a_sum, a_nf, out=u)
+                np.minimum(np.maximum(u, lo), hi, out=u)
             et = b_et[j]
             sub(X[0:2], r, out=et)
             # ------------------------------------------------------------ actuate
@@ -476,6 +508,9 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
                     thrust[:, bad] = 0.0
                     esc[:, bad] = 0.0
                     ring[:, :, bad] = 0.0
+                    if navg > 1:
+                        a_ring[:, :, bad] = 0.0
+                        a_sum[:, bad] = 0.0
                     if kind == "ffc":
                         eta[:, :, bad] = 0.0
                     else:

@@ -123,10 +123,20 @@ class AxisDesignConfig(_Model):
         return (len(self.poles) if self.poles is not None else len(self.k)) - 3
 
 
+#: ``output_average``: ticks of the controller's output moving average (the host-side anti-alias
+#: filter for the ESC's sample-and-hold, docs/control.md); 1 = off, the paper's controllers.
+#: The largest length is the controllers' own limit (``ffc.OUTPUT_AVERAGE_MAX``).
+from tdfh_rt.ffc import OUTPUT_AVERAGE_MAX  # noqa: E402
+_OUTPUT_AVERAGE_DOC = ("ticks: send the ESC the mean of the last N clamped commands (anti-alias "
+                       "filter for its 50 Hz latch; N = esc_period_ticks puts the zeros at every "
+                       "multiple of the ESC rate); 1 = off")
+
+
 class FFCConfig(_Model):
     pitch: AxisDesignConfig = AxisDesignConfig(poles=PITCH_POLES)
     yaw: AxisDesignConfig = AxisDesignConfig(poles=YAW_POLES)
     phi_known: bool = Field(False, description="invert K(phi) with the known phi (off in the paper)")
+    output_average: int = Field(1, ge=1, le=OUTPUT_AVERAGE_MAX, description=_OUTPUT_AVERAGE_DOC)
 
 
 # ------------------------------------------------------------------------------------------- LQR
@@ -147,6 +157,7 @@ class LQRConfig(_Model):
                                 description="rad/s, velocity-estimate filter")
     gravity_ff: Literal["measured", "trim"] = Field(
         "measured", description="u_g on the measured theta, or the constant u_g(0) of the trim point")
+    output_average: int = Field(1, ge=1, le=OUTPUT_AVERAGE_MAX, description=_OUTPUT_AVERAGE_DOC)
 
 
 # ------------------------------------------------------------------------------- limits and loop

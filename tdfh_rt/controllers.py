@@ -7,6 +7,10 @@
 - ``ffc-tuned``: the FFC with the poles that ``tdfh-rt tune`` chose (``presets/tuned.toml``).
 - ``lqr-tuned``: our LQR with the Q, R and velocity-filter cut-off that ``tdfh-rt tune`` chose, designed
   on the config's plant model (docs/tuning.md).
+
+The output average (``output_average``, the ESC anti-alias filter) comes from the config's ``[ffc]``
+or ``[lqr]`` section for ``ffc``, ``ffc-paper``, ``lqr``, ``lqr-paper`` (default 1 = off), and from
+the preset file for the tuned two: it is part of the tuned design, whose margins were checked with it.
 """
 
 from __future__ import annotations
@@ -52,28 +56,30 @@ def make_controller(name: str, cfg: Config) -> Controller:
             pitch = AxisDesign.from_poles(_poles(PITCH_POLES), T)
             yaw = AxisDesign.from_poles(_poles(YAW_POLES), T)
         ctrl = FFC(plant, pitch, yaw, u_min=sat.u_min, u_max=sat.u_max,
-                   phi_known=cfg.ffc.phi_known)
+                   phi_known=cfg.ffc.phi_known, output_average=cfg.ffc.output_average)
         ctrl.name = name
         return ctrl
     if name == "ffc-tuned":
         pre = tuned_preset().ffc
         ctrl = FFC(plant, AxisDesign.from_poles(pre.pitch.pole_list(), T),
                    AxisDesign.from_poles(pre.yaw.pole_list(), T), u_min=sat.u_min, u_max=sat.u_max,
-                   phi_known=cfg.ffc.phi_known)
+                   phi_known=cfg.ffc.phi_known, output_average=pre.output_average)
         ctrl.name = name
         return ctrl
     if name == "lqr-tuned":
         pre = tuned_preset().lqr
         K = design_lqr(plant, pre.Q, pre.R)
         return LQR(plant, K, T, deriv_cutoff=pre.deriv_cutoff, u_min=sat.u_min, u_max=sat.u_max,
-                   name=name, gravity_ff=cfg.lqr.gravity_ff)
+                   name=name, gravity_ff=cfg.lqr.gravity_ff, output_average=pre.output_average)
     if name == "lqr-paper":
         return LQR(plant, PAPER_K, T, deriv_cutoff=cfg.lqr.deriv_cutoff, u_min=sat.u_min,
-                   u_max=sat.u_max, name=name, gravity_ff=cfg.lqr.gravity_ff)
+                   u_max=sat.u_max, name=name, gravity_ff=cfg.lqr.gravity_ff,
+                   output_average=cfg.lqr.output_average)
     if name == "lqr":
         K = design_lqr(plant, cfg.lqr.Q, cfg.lqr.R)
         return LQR(plant, K, T, deriv_cutoff=cfg.lqr.deriv_cutoff, u_min=sat.u_min,
-                   u_max=sat.u_max, name=name, gravity_ff=cfg.lqr.gravity_ff)
+                   u_max=sat.u_max, name=name, gravity_ff=cfg.lqr.gravity_ff,
+                   output_average=cfg.lqr.output_average)
     raise ValueError(f"unknown controller '{name}' (allowed: {', '.join(ALL_NAMES)}, all)")
 
 

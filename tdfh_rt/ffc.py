@@ -221,12 +221,26 @@ class FFCAxis:
         return ev
 
 
+#: largest ``output_average`` (ticks) a controller accepts
+OUTPUT_AVERAGE_MAX = 100
+
+
 class Controller:
     """Common surface of the controllers the loop calls.
 
     ``step`` is real-time side. It reads the measured angles, the references (value, first and second
-    derivative) and phi, and leaves the saturated command in ``u_theta``/``u_psi`` and the unsaturated
+    derivative) and phi, and leaves the command to send in ``u_theta``/``u_psi`` and the unsaturated
     one in ``u_theta_raw``/``u_psi_raw``. ``reset`` zeroes all states (on arm and re-arm).
+
+    **Output stage** (``_output``), the same for every controller: the command is clamped to
+    [u_min, u_max], then, with ``output_average = N > 1``, replaced by the moving average of the last N
+    clamped commands (a boxcar FIR, the host-side anti-alias filter for the ESC's sample-and-hold:
+    with N equal to the ESC frame, 20 ticks at 1 kHz, its zeros sit at every multiple of 50 Hz, so
+    what the ESC latches is the frame's mean command whatever the latch phase; docs/control.md). The
+    average of clamped values is in range; a final clamp removes a last-bit excursion of the running
+    sum. N = 1 is the plain clamp. The ring starts at 0 (the zero command the ESCs receive while
+    arming). ``u_theta_raw``/``u_psi_raw`` stay the unsaturated inversion output: a tick is
+    saturated when they are outside [u_min, u_max].
     """
 
     name = "controller"
@@ -234,6 +248,72 @@ class Controller:
     u_psi: float
     u_theta_raw: float
     u_psi_raw: float
+    u_min: float
+    u_max: float
+    output_average: int = 1
+
+    def _init_output(self, output_average: int) -> None:
+        """Preallocate the output average (lifecycle side). ValueError for a bad length."""
+        n = output_average
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= OUTPUT_AVERAGE_MAX:
+            raise ValueError(f"output_average must be an integer number of ticks in "
+                             f"1..{OUTPUT_AVERAGE_MAX} (1 = off), got {output_average!r}")
+        self.output_average = n
+        self._avg_nf = float(n)
+        self._avg_b1 = [0.0] * n
+        self._avg_b2 = [0.0] * n
+        self._avg_i = 0
+        self._avg_s1 = self._avg_s2 = 0.0
+
+    def _reset_output(self) -> None:
+        """Clear the output average: ring, running sums and index (lifecycle side, on reset)."""
+        b1 = self._avg_b1
+        b2 = self._avg_b2
+        for j in range(len(b1)):
+            b1[j] = 0.0
+            b2[j] = 0.0
+        self._avg_i = 0
+        self._avg_s1 = self._avg_s2 = 0.0
+
+    def _output(self, u1: float, u2: float) -> None:
+        """Clamp, then average over the last ``output_average`` ticks, into ``u_theta``/``u_psi``.
+
+        Real-time side: scalar code on the preallocated ring. The running sum is recomputed exactly,
+        in ring order, each time the index wraps, so it cannot drift, and the result depends only on
+        the command sequence since the last reset (a replay is bit-exact).
+        """
+        lo = self.u_min
+        hi = self.u_max
+        # NaN falls through both comparisons and stays NaN: the supervisor catches it
+        u1 = lo if u1 < lo else (hi if u1 > hi else u1)
+        u2 = lo if u2 < lo else (hi if u2 > hi else u2)
+        n = self.output_average
+        if n == 1:
+            self.u_theta = u1
+            self.u_psi = u2
+            return
+        b1 = self._avg_b1
+        b2 = self._avg_b2
+        i = self._avg_i
+        s1 = self._avg_s1 + (u1 - b1[i])
+        s2 = self._avg_s2 + (u2 - b2[i])
+        b1[i] = u1
+        b2[i] = u2
+        i += 1
+        if i == n:
+            i = 0
+            s1 = 0.0
+            s2 = 0.0
+            for j in range(n):
+                s1 += b1[j]
+                s2 += b2[j]
+        self._avg_i = i
+        self._avg_s1 = s1
+        self._avg_s2 = s2
+        y1 = s1 / self._avg_nf
+        y2 = s2 / self._avg_nf
+        self.u_theta = lo if y1 < lo else (hi if y1 > hi else y1)
+        self.u_psi = lo if y2 < lo else (hi if y2 > hi else y2)
 
     def reset(self) -> None:  # pragma: no cover - interface
         raise NotImplementedError
@@ -251,13 +331,15 @@ class FFC(Controller):
     """Two-axis FFC with the input inversion u = K^-1 [D(q) v + g(q)] (SPEC §2, sign corrected).
 
     The nominal K(0) is used unless ``phi_known`` is set, in which case K(phi) is inverted with the phi
-    passed to ``step``. D(q) and g(q) use the measured theta. U is clamped after the inversion.
+    passed to ``step``. D(q) and g(q) use the measured theta. U is clamped after the inversion, then
+    averaged over ``output_average`` ticks (the output stage of ``Controller``; 1 = off).
     """
 
     name = "ffc"
 
     def __init__(self, plant: PlantParams, pitch: AxisDesign, yaw: AxisDesign,
-                 u_min: float = 0.0, u_max: float = 6.0, phi_known: bool = False) -> None:
+                 u_min: float = 0.0, u_max: float = 6.0, phi_known: bool = False,
+                 output_average: int = 1) -> None:
         if pitch.T != yaw.T:
             raise ValueError("pitch and yaw must share the loop period")
         self.pitch = FFCAxis(pitch)
@@ -284,13 +366,15 @@ class FFC(Controller):
         self._kpt = plant.k_pt
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
         self.v_theta = self.v_psi = 0.0
+        self._init_output(output_average)
 
     def reset(self) -> None:
-        """Zero every state (lifecycle side)."""
+        """Zero every state, the output average included (lifecycle side)."""
         self.pitch.reset()
         self.yaw.reset()
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
         self.v_theta = self.v_psi = 0.0
+        self._reset_output()
 
     def step(self, theta: float, psi: float, th_r: float, th_rd: float, th_rdd: float,
              ps_r: float, ps_rd: float, ps_rdd: float, phi: float) -> None:
@@ -315,11 +399,7 @@ class FFC(Controller):
         self.v_psi = v2
         self.u_theta_raw = u1
         self.u_psi_raw = u2
-        lo = self.u_min
-        hi = self.u_max
-        # NaN falls through both comparisons and stays NaN: the supervisor catches it
-        self.u_theta = lo if u1 < lo else (hi if u1 > hi else u1)
-        self.u_psi = lo if u2 < lo else (hi if u2 > hi else u2)
+        self._output(u1, u2)
 
     def internal_states(self) -> tuple[float, ...]:
         return tuple(self.pitch.eta) + tuple(self.yaw.eta)

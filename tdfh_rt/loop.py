@@ -380,9 +380,11 @@ class Loop:
                     flags |= 64
                 if s.watchdog:
                     flags |= 128
-                if active and ctrl.u_theta_raw != u1:
+                # saturated: the unsaturated command is outside the limits (u1, u2 are what was
+                # sent, which the output average of the controller may have changed)
+                if active and not (lo <= ctrl.u_theta_raw <= hi):
                     flags |= 16
-                if active and ctrl.u_psi_raw != u2:
+                if active and not (lo <= ctrl.u_psi_raw <= hi):
                     flags |= 32
                 if not (theta - theta == 0.0 and psi - psi == 0.0):
                     flags |= 4

@@ -8,6 +8,9 @@ the measured angle (cut-off ``deriv_cutoff`` rad/s) minus the reference velocity
 are forward-Euler sums at the loop period. All states start at 0; the difference memory is seeded with
 the first sample so the first derivative estimate is 0 rather than a spike.
 
+The command is clamped, then averaged over ``output_average`` ticks (the output stage shared with
+the FFC, ``ffc.Controller._output``; 1 = off).
+
 Design functions use numpy/scipy; ``LQR.step`` is real-time side: scalar code.
 """
 
@@ -92,13 +95,14 @@ def discrete_closed_loop(p: PlantParams, K, T: float, deriv_cutoff: float) -> np
 
 
 class LQR(Controller):
-    """LQR with gravity feed-forward on the measured pitch. ``step`` is real-time side."""
+    """LQR with gravity feed-forward on the measured pitch, and the shared output stage (clamp, then
+    ``output_average``). ``step`` is real-time side."""
 
     name = "lqr"
 
     def __init__(self, plant: PlantParams, K, T: float, deriv_cutoff: float = 100.0,
                  u_min: float = 0.0, u_max: float = 6.0, name: str = "lqr",
-                 gravity_ff: str = "measured") -> None:
+                 gravity_ff: str = "measured", output_average: int = 1) -> None:
         K = np.asarray(K, dtype=float)
         if K.shape != (2, 6):
             raise ValueError("LQR gain must be 2x6")
@@ -121,15 +125,18 @@ class LQR(Controller):
         self._ff_measured = gravity_ff == "measured"
         self.u_min = u_min
         self.u_max = u_max
+        self._init_output(output_average)
         self.reset()
 
     def reset(self) -> None:
-        """Zero every state (lifecycle side). The difference memory is seeded on the first step."""
+        """Zero every state, the output average included (lifecycle side). The difference memory is
+        seeded on the first step."""
         self.z_th = self.z_ps = 0.0
         self.qd_th = self.qd_ps = 0.0
         self.prev_th = self.prev_ps = 0.0
         self._fresh = True
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
+        self._reset_output()
 
     def step(self, theta: float, psi: float, th_r: float, th_rd: float, th_rdd: float,
              ps_r: float, ps_rd: float, ps_rdd: float, phi: float) -> None:
@@ -162,10 +169,7 @@ class LQR(Controller):
         self.z_ps = z2 + T * e2
         self.u_theta_raw = u1
         self.u_psi_raw = u2
-        lo = self.u_min
-        hi = self.u_max
-        self.u_theta = lo if u1 < lo else (hi if u1 > hi else u1)
-        self.u_psi = lo if u2 < lo else (hi if u2 > hi else u2)
+        self._output(u1, u2)
 
     def internal_states(self) -> tuple[float, ...]:
         return (self.z_th, self.z_ps, self.qd_th, self.qd_ps)

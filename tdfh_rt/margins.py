@@ -5,7 +5,8 @@ the loop period T:
 
     tick k:  y = [theta, psi]            (ideal sensing: quantization and noise are left out)
              u = Cc c + Dc y              (controller linearized at the operating point, c its states)
-             cmd = u[k - d]               (input delay of d ticks)
+             uf = (u[k] + ... + u[k-N+1]) / N     (the controller's output average, N = output_average)
+             cmd = uf[k - d]              (input delay of d ticks)
              esc = cmd if k mod P == 0 else esc      (the ESC latches every P ticks: 50 Hz hold)
              thrust = (1 - beta) thrust + beta esc   (first-order rotor lag)
              x[k+1] = Ad x + Bd thrust    (eq. 10 linearized at rest, zero-order hold over T)
@@ -265,8 +266,11 @@ class TickModel:
 def tick_model(ctrl: Controller, plants, timing: Timing, theta0, phi0=0.0) -> TickModel:
     """Assemble the tick maps for S plant samples (``plants``: PlantParams or a list of them).
 
-    State layout: [x (4) | thrust (2) | controller (nc) | delay buffer u[k-1..k-d] (2d) | esc (2)].
-    ``theta0`` and ``phi0`` are scalars or arrays (S,).
+    State layout: [x (4) | thrust (2) | controller (nc) | output average u[k-1..k-N+1] (2(N-1)) |
+    delay buffer (2d) | esc (2)]. The output average of ``Controller._output`` (N =
+    ``ctrl.output_average`` ticks) is the FIR ``(u[k] + u[k-1] + ... + u[k-N+1]) / N`` of the
+    controller's command, the N - 1 past commands of each channel its states; its output is what the
+    delay line and the ESC receive. ``theta0`` and ``phi0`` are scalars or arrays (S,).
     """
     P = _params(plants)
     S = P["k_tt"].shape[0]
@@ -274,12 +278,14 @@ def tick_model(ctrl: Controller, plants, timing: Timing, theta0, phi0=0.0) -> Ti
     Ad, Bd = zoh(A, B, timing.T)
     Ac, Bc, Cc, Dc = controller_linear(ctrl, theta0, u0, phi0)
     nc = Ac.shape[0]
+    na = int(getattr(ctrl, "output_average", 1)) - 1      # FIR states per channel
     d = timing.delay
     beta = timing.beta
-    n = 4 + 2 + nc + 2 * d + 2
+    n = 4 + 2 + nc + 2 * na + 2 * d + 2
     ix, ith = slice(0, 4), slice(4, 6)
     ic = slice(6, 6 + nc)
-    ib0 = 6 + nc
+    ia0 = 6 + nc
+    ib0 = ia0 + 2 * na
     ie = slice(ib0 + 2 * d, n)
 
     def sel(sl) -> np.ndarray:
@@ -288,18 +294,27 @@ def tick_model(ctrl: Controller, plants, timing: Timing, theta0, phi0=0.0) -> Ti
         M[:, sl] = np.eye(rows)
         return M
 
-    Y = np.broadcast_to(sel(slice(0, 2)), (S, 2, n))
     U = np.zeros((S, 2, n))
     U[:, :, ic] = Cc
     U[:, :, 0:2] += Dc
-    CMD = U if d == 0 else np.broadcast_to(sel(slice(ib0 + 2 * (d - 1), ib0 + 2 * d)), (S, 2, n))
+    # the output average: UF = (U + sum of the N - 1 stored commands) / N; the store shifts by one
+    fir = []
+    if na:
+        UF = U.copy()
+        UF[:, :, ia0:ib0] += np.tile(np.eye(2), na)[None]
+        UF /= na + 1
+        fir = [U] + [np.broadcast_to(sel(slice(ia0 + 2 * j, ia0 + 2 * j + 2)), (S, 2, n))
+                     for j in range(na - 1)]
+    else:
+        UF = U
+    CMD = UF if d == 0 else np.broadcast_to(sel(slice(ib0 + 2 * (d - 1), ib0 + 2 * d)), (S, 2, n))
     CN = np.broadcast_to(Ac @ sel(ic) + Bc @ sel(slice(0, 2)), (S, nc, n))
-    bufs = [U] + [np.broadcast_to(sel(slice(ib0 + 2 * j, ib0 + 2 * j + 2)), (S, 2, n)) for j in range(d - 1)]
+    bufs = [UF] + [np.broadcast_to(sel(slice(ib0 + 2 * j, ib0 + 2 * j + 2)), (S, 2, n)) for j in range(d - 1)]
 
     def assemble(ESC) -> np.ndarray:
         TH = (1.0 - beta) * sel(ith)[None] + beta * ESC
         XP = Ad @ sel(ix)[None] + Bd @ TH
-        rows = [XP, TH, CN] + (bufs if d else []) + [ESC]
+        rows = [XP, TH, CN] + fir + (bufs if d else []) + [ESC]
         return np.concatenate(rows, axis=1)
 
     A_latch = assemble(CMD)
@@ -308,12 +323,37 @@ def tick_model(ctrl: Controller, plants, timing: Timing, theta0, phi0=0.0) -> Ti
     E[:, ie, :] = np.eye(2)
     E[:, ith, :] = beta * np.eye(2)
     E[:, ix, :] = beta * Bd
-    del Y
     return TickModel(A_latch=A_latch, A_hold=A_hold, E=E, Ccmd=np.ascontiguousarray(CMD),
                      timing=timing, n_ctrl=nc)
 
 
+def _nonzero_columns(M: np.ndarray) -> np.ndarray | None:
+    """Indices of the columns of the stack M (S, n, n) that are nonzero in some sample, or None if
+    there is no all-zero column. Repeated on the kept block until none is left."""
+    keep = np.arange(M.shape[-1])
+    while True:
+        sub = M[..., keep[:, None], keep[None, :]]
+        nz = np.any(sub != 0.0, axis=tuple(range(sub.ndim - 2)) + (sub.ndim - 2,))
+        if nz.all():
+            return None if keep.size == M.shape[-1] else keep
+        keep = keep[nz]
+
+
 def spectral_radius(M: np.ndarray) -> np.ndarray:
+    """Largest |eigenvalue| of each matrix of the stack M (..., n, n).
+
+    States whose column is exactly zero in every matrix (values overwritten within the frame: the
+    ESC latch, the delay line, the output average when it spans at most a frame) are dropped first:
+    with the zero columns last, M = [[M_kk, 0], [M_zk, 0]] is block triangular, so its eigenvalues are
+    those of M_kk and zeros. The exact zeros come from the structure of the tick maps.
+    """
+    M = np.asarray(M)
+    if M.ndim >= 2 and M.shape[-1] > 0:
+        keep = _nonzero_columns(M.reshape((-1,) + M.shape[-2:]))
+        if keep is not None:
+            if keep.size == 0:
+                return np.zeros(M.shape[:-2])
+            M = M[..., keep[:, None], keep[None, :]]
     return np.abs(np.linalg.eigvals(M)).max(axis=-1)
 
 

@@ -190,8 +190,9 @@ def summarize(log, s: dict) -> dict:
                 scen_now, case_now = sc, ca
         e1 = np.nan_to_num(s["e_theta"][a0:a1])
         e2 = np.nan_to_num(s["e_psi"][a0:a1])
-        raw1, raw2 = s["u_theta_raw"][a0:a1], s["u_psi_raw"][a0:a1]
-        sat = np.mean((raw1 != s["u_theta"][a0:a1]) | (raw2 != s["u_psi"][a0:a1])) if a1 > a0 else 0.0
+        # the loop's saturation flags (16: U_theta, 32: U_psi): the unsaturated command was outside
+        # the limits; comparing raw with the sent command would count the output average's ticks
+        sat = np.mean((s["flags"][a0:a1] & 48) != 0) if a1 > a0 else 0.0
         runs.append({"start_s": t0, "active_s": (a1 - a0) * T, "scenario": scen_now, "case": case_now,
                      "ise_theta": float(T * np.sum(e1 * e1)), "ise_psi": float(T * np.sum(e2 * e2)),
                      "max_abs_e_theta": float(np.max(np.abs(e1))) if a1 > a0 else 0.0,

@@ -9,11 +9,12 @@ simulated with the batched loop (``batch.py``) under ``config.REALISTIC`` plus t
   command of the nominal model at the pitch reference; default w_u = 0.002 (1 % PWM of RMS excess
   command over a 150 s case costs 0.3).
 - R_c = T sum_k |(U[k] - U[k-1]) / T|^2 ((% PWM/s)^2 s): chatter, the rate of change of the
-  saturated command; default w_r = 1e-8 (an RMS rate of 100 %/s over a 150 s case costs 0.015, of
+  command sent (saturated, then averaged by the output stage); default w_r = 1e-8 (an RMS rate of 100 %/s over a 150 s case costs 0.015, of
   1000 %/s, 1.5).
 
 **Constraints**, checked before any simulation on the linearized sampled loop of ``margins.py``
-(50 Hz hold, 50 ms rotor lag and the 1-tick delay included), at the pitches -0.8, -0.3 and 0.2 rad:
+(50 Hz hold, 50 ms rotor lag, the 1-tick delay and the controller's output average included), at the
+pitches -0.8, -0.3 and 0.2 rad:
 
 - upper and lower gain margin >= 6 dB and phase margin >= 30 deg at each ESC input, loop broken one
   channel at a time with the other closed;
@@ -35,6 +36,15 @@ gets ``alternatives`` (default 6) independent trial points; the worker simulates
 passes the cheap linear checks, so few simulation slots go to designs that would be rejected anyway.
 ``budget`` counts the designs scored (population x generations). The result depends only on the
 seed, the budget and the settings, not on the executor or the number of workers.
+
+**Output average**: both designs are tuned with the same output stage, the moving average of the
+last ``output_average`` clamped commands (``Controller._output``), fixed at 20 ticks for the shipped
+presets (``--output-average``, default: the ESC frame ``esc_period_ticks``). It is not searched: the
+ESC latches the latest command once per 20-tick frame, so the encoder noise the controller passes
+at high frequency aliases down into the loop's band; the 20-tap boxcar has its zeros at every
+multiple of 50 Hz, so what the ESC latches is the frame's mean command whatever the latch phase, and
+it is the shortest average that does so (more taps only add lag, which the phase-margin constraint
+pays for). The linear checks model it (N - 1 states per channel, ``margins.tick_model``).
 
 Search spaces (log10 of the magnitudes):
 
@@ -58,6 +68,8 @@ from tdfh_rt.batch import ControllerSpec, RunSpec, simulate_batch
 from tdfh_rt.margins import THETAS, Timing, loop_margins, robust_stability
 
 CASES = (1, 2, 3, 4, 5)
+#: the output average of the tuned designs (ticks): the ESC frame at 1 kHz / 50 Hz (see the module doc)
+OUTPUT_AVERAGE = 20
 
 
 @dataclass(frozen=True)
@@ -98,6 +110,7 @@ class FFCSpace:
     pole_range: tuple[float, float] = (0.1, 300.0)
     zeta_range: tuple[float, float] = (0.2, 0.99)
     order: int = 1
+    output_average: int = OUTPUT_AVERAGE
     kind: str = "ffc"
 
     @property
@@ -124,9 +137,11 @@ class FFCSpace:
         for i in (0, n):
             reals = [10.0 ** v for v in x[i:i + self.order + 1]]
             axes.append(self.axis_poles(reals, 10.0 ** x[i + self.order + 1], x[i + n - 1]))
-        spec = ControllerSpec("ffc", name=name, pitch=tuple(axes[0]), yaw=tuple(axes[1]))
+        spec = ControllerSpec("ffc", name=name, pitch=tuple(axes[0]), yaw=tuple(axes[1]),
+                              output_average=self.output_average)
         design = {"m": self.order, "pitch_poles": [[p.real, p.imag] for p in axes[0]],
-                  "yaw_poles": [[p.real, p.imag] for p in axes[1]]}
+                  "yaw_poles": [[p.real, p.imag] for p in axes[1]],
+                  "output_average": self.output_average}
         return spec, design
 
 
@@ -137,6 +152,7 @@ class LQRSpace:
     weight_range: tuple[float, float] = (1e-3, 1e5)
     r_range: tuple[float, float] = (1e-2, 1e2)
     cutoff_range: tuple[float, float] = (5.0, 500.0)
+    output_average: int = OUTPUT_AVERAGE
     kind: str = "lqr"
 
     @property
@@ -159,8 +175,9 @@ class LQRSpace:
         wc = 10.0 ** x[7]
         K = design_lqr(nominal, Q, R)
         spec = ControllerSpec("lqr", name=name, K=tuple(tuple(float(v) for v in row) for row in K),
-                              deriv_cutoff=wc)
-        return spec, {"Q": Q, "R": R, "deriv_cutoff": wc, "K": K.tolist()}
+                              deriv_cutoff=wc, output_average=self.output_average)
+        return spec, {"Q": Q, "R": R, "deriv_cutoff": wc, "K": K.tolist(),
+                      "output_average": self.output_average}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -424,6 +441,8 @@ def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int
             executor.close()
     result.meta = {"seed": seed, "budget": budget, "popsize": popsize, "generations": gens,
                    "alternatives": alternatives,
+                   "output_average": {k: int(getattr(spaces[k], "output_average", 1)) for k in kinds},
+                   "order": int(getattr(spaces.get("ffc"), "order", 1)) if "ffc" in kinds else None,
                    "evaluations": {k: len(everything[k]) for k in kinds},
                    "simulated": {k: sum(1 for e in everything[k] if "cases" in e) for k in kinds},
                    "feasible": {k: sum(1 for e in everything[k] if e["feasible"]) for k in kinds},
@@ -454,6 +473,10 @@ def result_toml(result: TuneResult, header: list[str] | None = None) -> str:
     lines.append(f"# tdfh-rt tune: seed {meta.get('seed')}, budget {meta.get('budget')} designs per "
                  f"controller (population {meta.get('popsize')}), scenario {meta.get('scenario')}, "
                  f"{meta.get('duration')} s per case, realistic actuation")
+    navg = sorted(set((meta.get("output_average") or {}).values()))
+    if navg:
+        lines.append(f"# output average (anti-alias filter for the 50 Hz ESC latch): "
+                     f"{', '.join(str(v) for v in navg)} ticks, the same for each controller")
     ob = meta.get("objective", {})
     lines.append(f"# objective: sum over cases {ob.get('cases')} of ISE_theta + ISE_psi (true) + "
                  f"{ob.get('effort_weight')} x effort + {ob.get('chatter_weight')} x chatter")
@@ -463,6 +486,9 @@ def result_toml(result: TuneResult, header: list[str] | None = None) -> str:
         lines.append(f"# ffc-tuned: J = {ffc['J']:.6g} (ISE {ffc['ise']:.6g}, effort {ffc['effort']:.6g}, "
                      f"chatter {ffc['chatter']:.6g})")
         lines.append("# " + _margin_line(ffc["check"]))
+        lines.append("[ffc]")
+        lines.append(f"output_average = {int(ffc['design'].get('output_average', 1))}")
+        lines.append("")
         for ax in ("pitch", "yaw"):
             lines.append(f"[ffc.{ax}]")
             poles = ffc["design"][f"{ax}_poles"]
@@ -479,6 +505,7 @@ def result_toml(result: TuneResult, header: list[str] | None = None) -> str:
         lines.append("Q = [" + ", ".join(_num(v) for v in d["Q"]) + "]")
         lines.append("R = [" + ", ".join(_num(v) for v in d["R"]) + "]")
         lines.append(f"deriv_cutoff = {_num(d['deriv_cutoff'])}")
+        lines.append(f"output_average = {int(d.get('output_average', 1))}")
         lines.append("")
     return "\n".join(lines)
 

@@ -94,8 +94,14 @@ def cmd_tune(args) -> int:
     cutoff = _range(args.cutoff_range, "--cutoff-range", 0.1, 3000.0)
     _positive_int(args.ffc_order, "--ffc-order", 1, 4)
     _positive_int(args.alternatives, "--alternatives", 1, 100)
-    spaces = {"ffc": FFCSpace(pole_range=poles, order=args.ffc_order),
-              "lqr": LQRSpace(weight_range=weights, cutoff_range=cutoff)}
+    from tdfh_rt.config import OUTPUT_AVERAGE_MAX
+    if args.output_average is None:
+        navg = cfg.actuation.esc_period_ticks if cfg.actuation.esc_hold else 1
+        navg = min(navg, OUTPUT_AVERAGE_MAX)
+    else:
+        navg = _positive_int(args.output_average, "--output-average", 1, OUTPUT_AVERAGE_MAX)
+    spaces = {"ffc": FFCSpace(pole_range=poles, order=args.ffc_order, output_average=navg),
+              "lqr": LQRSpace(weight_range=weights, cutoff_range=cutoff, output_average=navg)}
     objective = Objective(effort_weight=args.effort_weight, chatter_weight=args.chatter_weight,
                           sim_seed=args.sim_seed)
     with _executor(args) as ex:
@@ -247,6 +253,9 @@ def register(sub) -> None:
     t.add_argument("--alternatives", type=int, default=6,
                    help="trial points per member screened by the cheap checks (default 6)")
     t.add_argument("--ffc-order", type=int, default=1, help="FFC extended-state order m (default 1)")
+    t.add_argument("--output-average", type=int, default=None, metavar="N",
+                   help="ticks of the controllers' output moving average, the ESC anti-alias filter, "
+                        "the same for both (default: the ESC frame, esc_period_ticks = 20; 1 = off)")
     t.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
     t.add_argument("--sim-seed", type=int, default=0, help="noise seed of the simulations (default 0)")
     t.add_argument("--effort-weight", type=float, default=0.002,

@@ -39,10 +39,12 @@ def assert_same(scalar, batch, tol=1e-9):
     assert batch["ticks"] == scalar["ticks"]
 
 
+@pytest.mark.parametrize("avg", [1, 20], ids=["no-average", "average-20"])
 @pytest.mark.parametrize("act,stops", [(None, None), (NO_QUANT, True), (NO_QUANT, False)],
                          ids=["paper-ideal", "realistic-no-quantization", "no-stops"])
-def test_matches_the_scalar_path_for_ffc_and_lqr(act, stops):
-    cfg, scen = load(act, stops)
+def test_matches_the_scalar_path_for_ffc_and_lqr(act, stops, avg):
+    """With the controllers' output average off and on (20 ticks, the ESC frame)."""
+    cfg, scen = load(act, stops, {"ffc": {"output_average": avg}, "lqr": {"output_average": avg}})
     runs = [RunSpec(c, case=k, seed=7 + k) for c in ("ffc", "lqr-paper", "lqr") for k in (1, 2, 3, 5)]
     res = simulate_batch(cfg, scen, runs, duration=2.5)
     for r, b in zip(runs, res):
@@ -52,11 +54,12 @@ def test_matches_the_scalar_path_for_ffc_and_lqr(act, stops):
 
 
 def test_matches_across_a_reference_move_and_a_perturbed_config_plant():
-    """Scenario times where the pitch reference moves (46-66 s), with a +20 % J / -20 % k plant."""
+    """Scenario times where the pitch reference moves (46-66 s), with a +20 % J / -20 % k plant;
+    the tuned presets run with their output average."""
     cfg, scen = load(NO_QUANT, True, {"plant": {"J_theta": 0.09359 * 1.2, "k_pp": -0.5078 * 0.8}})
     scen = scen.model_copy(update={"theta": scen.theta.model_copy(
         update={"moves": [C.MoveConfig(t_i=0.5, t_f=2.5, to=0.2)]})})
-    runs = [RunSpec(c, case=4, seed=1) for c in ("ffc", "lqr-paper")]
+    runs = [RunSpec(c, case=4, seed=1) for c in ("ffc", "lqr-paper", "ffc-tuned", "lqr-tuned")]
     for r, b in zip(runs, simulate_batch(cfg, scen, runs, duration=3.0)):
         assert_same(simulate(cfg, scen, 4, r.controller, seed=1, duration=3.0), b)
 

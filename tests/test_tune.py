@@ -232,6 +232,9 @@ def test_tune_is_deterministic_across_executors_and_writes_a_valid_config(tmp_pa
     assert a.history == b.history
     assert a.meta["evaluations"] == {"ffc": 8, "lqr": 8}
     text = result_toml(a)
+    found = sum(1 for k in ("ffc", "lqr") if a.best.get(k))
+    assert found >= 1 and text.count("output_average = 20") == found   # each design carries its output stage
+    assert a.meta["output_average"] == {"ffc": 20, "lqr": 20}
     path = tmp_path / "t.toml"
     path.write_text(text)
     assert C.check_file(path) == []
@@ -251,7 +254,9 @@ def test_tuned_presets_are_selectable_and_all_is_unchanged():
 
 @pytest.mark.parametrize("name", ["ffc-tuned", "lqr-tuned"])
 def test_shipped_presets_meet_the_tuning_constraints(name):
+    """With their output average (20 ticks, the same for both: equal conditions) in the model."""
     ctrl = make_controller(name, REAL)
+    assert ctrl.output_average == 20
     m = loop_margins(ctrl, P, TIMING)
     assert m["gm_upper_db"] >= 6.0 and m["gm_lower_db"] >= 6.0 and m["pm_deg"] >= 30.0
     r = robust_stability(ctrl, P, TIMING, phis=(-0.6, -0.3, 0.0, 0.3, 0.6), n_interior=64)
