@@ -278,3 +278,106 @@ def figures(res: dict, out) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, out / "stable_vs_phi.png")
+
+
+# --------------------------------------------------------------------------------------------------
+# ISE against effort: the FFC and the LQR tuned at several prices of effort
+# --------------------------------------------------------------------------------------------------
+
+def effort_curve(cfg, scenario, weights, *, budget: int, popsize: int = 32, seed: int = 0,
+                 executor=None, duration: float | None = None, progress: bool = True,
+                 spaces: dict | None = None, objective_kw: dict | None = None) -> dict:
+    """Tune both controllers once per effort weight (same seed, budget, constraints and output stage
+    for both), and return each chosen design's ISE, effort and chatter: two curves of ISE against
+    the effort actually spent, so that the two structures can be compared at equal effort rather
+    than at an equal price of it. Lifecycle side (design and reports)."""
+    from tdfh_rt.tune import Constraints, Objective, tune
+
+    points = {"ffc": [], "lqr": []}
+    wall0 = time.perf_counter()
+    for w in weights:
+        obj = Objective(effort_weight=float(w), **(objective_kw or {}))
+        res = tune(cfg, scenario, kinds=("ffc", "lqr"), budget=budget, popsize=popsize, seed=seed,
+                   executor=executor, objective=obj, constraints=Constraints(), spaces=spaces,
+                   duration=duration, progress=progress)
+        for k in ("ffc", "lqr"):
+            b = res.best.get(k)
+            if not b:
+                points[k].append({"effort_weight": float(w), "feasible": False})
+                continue
+            chk = b.get("check") or {}
+            points[k].append({"effort_weight": float(w), "feasible": True, "ise": b["ise"],
+                              "effort": b["effort"], "chatter": b["chatter"], "design": b["design"],
+                              "pm_deg": chk.get("pm_deg"), "gm_upper_db": chk.get("gm_upper_db"),
+                              "gm_lower_db": chk.get("gm_lower_db")})
+    return {"meta": {"weights": [float(w) for w in weights], "budget": budget, "popsize": popsize,
+                     "seed": seed, "scenario": scenario.name,
+                     "duration": duration if duration is not None else scenario.duration,
+                     "wall_seconds": time.perf_counter() - wall0},
+            "points": points, "equal_effort": equal_effort(points)}
+
+
+def equal_effort(points: dict) -> list[dict]:
+    """For each FFC point, the LQR's ISE at the same effort, interpolated along the LQR's curve
+    (linear in log effort and log ISE between its two neighbouring points); None outside its span."""
+    lqr = sorted((p["effort"], p["ise"]) for p in points["lqr"] if p.get("feasible"))
+    out = []
+    for p in points["ffc"]:
+        if not p.get("feasible"):
+            continue
+        e = p["effort"]
+        at = None
+        for (e0, i0), (e1, i1) in zip(lqr, lqr[1:]):
+            if e0 <= e <= e1 and e1 > e0:
+                s = (math.log(e) - math.log(e0)) / (math.log(e1) - math.log(e0))
+                at = math.exp(math.log(i0) + s * (math.log(i1) - math.log(i0)))
+                break
+        out.append({"effort": e, "ise_ffc": p["ise"], "ise_lqr": at,
+                    "ratio_lqr_over_ffc": (at / p["ise"]) if at is not None else None})
+    return out
+
+
+def format_effort_table(res: dict) -> str:
+    lines = ["| effort weight | FFC effort | FFC ISE | LQR effort | LQR ISE |", "|---|---|---|---|---|"]
+    for pf, pl in zip(res["points"]["ffc"], res["points"]["lqr"]):
+        def cells(p):
+            if not p.get("feasible"):
+                return "no feasible design | -"
+            return f"{p['effort']:.2f} | {p['ise']:.4g}"
+        lines.append(f"| {pf['effort_weight']:g} | {cells(pf)} | {cells(pl)} |")
+    eq = [q for q in res["equal_effort"] if q["ise_lqr"] is not None]
+    if eq:
+        lines += ["", "At the FFC's effort, the LQR curve (interpolated) gives:", "",
+                  "| effort | FFC ISE | LQR ISE | LQR / FFC |", "|---|---|---|---|"]
+        lines += [f"| {q['effort']:.2f} | {q['ise_ffc']:.4g} | {q['ise_lqr']:.4g} | "
+                  f"{q['ratio_lqr_over_ffc']:.2f} |" for q in eq]
+    m = res["meta"]
+    lines += ["", f"(budget {m['budget']} designs per controller and weight, seed {m['seed']}, "
+              f"scenario {m['scenario']}, {m['duration']:g} s per case, {m['wall_seconds']:.0f} s wall)"]
+    return "\n".join(lines)
+
+
+def write_effort_outputs(res: dict, out_dir) -> None:
+    """results.json, table.md and ise_vs_effort.png."""
+    import json
+    from pathlib import Path
+
+    from tdfh_rt.plots import _save, plt
+    out = Path(out_dir)
+    (out / "results.json").write_text(json.dumps(res, indent=1, allow_nan=False) + "\n")
+    (out / "table.md").write_text(format_effort_table(res) + "\n")
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for k, label in (("ffc", "FFC (tuned)"), ("lqr", "LQR (tuned)")):
+        pts = sorted((p["effort"], p["ise"], p["effort_weight"]) for p in res["points"][k] if p.get("feasible"))
+        if not pts:
+            continue
+        line = ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)[0]
+        for e, i, w in pts:
+            ax.annotate(f"{w:g}", (e, i), textcoords="offset points", xytext=(4, 4), fontsize=7,
+                        color=line.get_color())
+    ax.set_xlabel("effort, sum over cases 1-5 (% PWM^2 s)")
+    ax.set_ylabel("ISE_theta + ISE_psi, sum over cases 1-5")
+    ax.set_title("ISE against effort at equal constraints (labels: effort weight)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    _save(fig, out / "ise_vs_effort.png")

@@ -94,12 +94,7 @@ def cmd_tune(args) -> int:
     cutoff = _range(args.cutoff_range, "--cutoff-range", 0.1, 3000.0)
     _positive_int(args.ffc_order, "--ffc-order", 1, 4)
     _positive_int(args.alternatives, "--alternatives", 1, 100)
-    from tdfh_rt.config import OUTPUT_AVERAGE_MAX
-    if args.output_average is None:
-        navg = cfg.actuation.esc_period_ticks if cfg.actuation.esc_hold else 1
-        navg = min(navg, OUTPUT_AVERAGE_MAX)
-    else:
-        navg = _positive_int(args.output_average, "--output-average", 1, OUTPUT_AVERAGE_MAX)
+    navg = _output_average(args, cfg)
     spaces = {"ffc": FFCSpace(pole_range=poles, order=args.ffc_order, output_average=navg),
               "lqr": LQRSpace(weight_range=weights, cutoff_range=cutoff, output_average=navg)}
     objective = Objective(effort_weight=args.effort_weight, chatter_weight=args.chatter_weight,
@@ -129,6 +124,14 @@ def cmd_tune(args) -> int:
         print(f"warning: no feasible design found for {', '.join(missing)} within the budget; "
               "raise --budget or widen the ranges", file=sys.stderr)
     return EXIT_OK
+
+
+def _output_average(args, cfg) -> int:
+    """--output-average, or by default the ESC frame (esc_period_ticks) when the ESC holds."""
+    from tdfh_rt.config import OUTPUT_AVERAGE_MAX
+    if args.output_average is None:
+        return min(cfg.actuation.esc_period_ticks if cfg.actuation.esc_hold else 1, OUTPUT_AVERAGE_MAX)
+    return _positive_int(args.output_average, "--output-average", 1, OUTPUT_AVERAGE_MAX)
 
 
 def _parse(text: str) -> dict:
@@ -226,6 +229,44 @@ def cmd_study_robustness(args) -> int:
     return EXIT_OK
 
 
+def cmd_study_effort(args) -> int:
+    from tdfh_rt.study import effort_curve, format_effort_table, write_effort_outputs
+    from tdfh_rt.tune import FFCSpace, LQRSpace
+
+    try:
+        weights = [float(v) for v in args.weights.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--weights: '{args.weights}' (allowed: comma-separated numbers, e.g. "
+                         "0.0005,0.002,0.008)") from None
+    if len(weights) < 2 or any(not (0.0 <= w <= 1e6) or w != w for w in weights):
+        raise UsageError(f"--weights: '{args.weights}' (allowed: at least two effort weights in 0..1e6)")
+    _positive_int(args.popsize, "--popsize", 4, 10000)
+    _positive_int(args.budget, "--budget", args.popsize, 10_000_000)
+    if args.seed < 0:
+        raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
+    _duration(args.duration)
+    out_dir = _writable_dir(args.out, "--out") if args.out else None
+    cfg, scen = _load(args)
+    navg = _output_average(args, cfg)
+    spaces = {"ffc": FFCSpace(output_average=navg), "lqr": LQRSpace(output_average=navg)}
+    with _executor(args) as ex:
+        res = effort_curve(cfg, scen, weights, budget=args.budget, popsize=args.popsize, seed=args.seed,
+                           executor=ex, duration=args.duration, progress=not args.no_progress,
+                           spaces=spaces)
+    res["meta"]["output_average"] = navg
+    res["meta"]["executor"] = args.executor
+    if out_dir:
+        write_effort_outputs(res, out_dir)
+    if args.json:
+        json.dump(res, sys.stdout, indent=1, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(format_effort_table(res))
+        if out_dir:
+            print(f"wrote {out_dir}/", file=sys.stderr)
+    return EXIT_OK
+
+
 # ------------------------------------------------------------------------------------ parser
 
 def _common(p, *, actuation: bool) -> None:
@@ -286,6 +327,20 @@ def register(sub) -> None:
     r.add_argument("--out", metavar="DIR", help="write table.md, results.json and PNGs there")
     r.set_defaults(func=cmd_study_robustness)
 
+    e = ss.add_parser("effort", help="ISE against effort: both controllers tuned at several effort weights")
+    _common(e, actuation=True)
+    e.add_argument("--weights", default="0.0005,0.002,0.008,0.032", metavar="W,W,...",
+                   help="effort weights, one tuning of each controller per weight "
+                        "(default 0.0005,0.002,0.008,0.032)")
+    e.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+                   help=f"designs per controller and weight (default {DEFAULT_BUDGET})")
+    e.add_argument("--popsize", type=int, default=DEFAULT_POPSIZE, help=f"(default {DEFAULT_POPSIZE})")
+    e.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
+    e.add_argument("--output-average", type=int, default=None, metavar="N",
+                   help="as for tune (default: the ESC frame)")
+    e.add_argument("--out", metavar="DIR", help="write table.md, results.json and ise_vs_effort.png there")
+    e.set_defaults(func=cmd_study_effort)
+
     def no_study(args) -> int:
-        raise UsageError("study: name a study (allowed: robustness)")
+        raise UsageError("study: name a study (allowed: robustness, effort)")
     s.set_defaults(func=no_study)

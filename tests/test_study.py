@@ -156,3 +156,52 @@ def test_study_bad_input_exits_2(args, needle, capsys):
     assert main([*args, "--no-progress"] if len(args) > 1 and args[1] == "robustness" else args) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
+
+
+# ------------------------------------------------------------------------------- ISE against effort
+
+def test_equal_effort_interpolates_the_lqr_curve_in_log_log():
+    from tdfh_rt.study import equal_effort
+    # an LQR curve ISE = 2 / effort (a power law is a straight line in log-log, so exact)
+    lqr = [{"feasible": True, "effort": e, "ise": 2.0 / e} for e in (1.0, 4.0, 16.0)]
+    ffc = [{"feasible": True, "effort": 2.0, "ise": 0.5}, {"feasible": True, "effort": 8.0, "ise": 0.1},
+           {"feasible": True, "effort": 40.0, "ise": 0.01}, {"feasible": False}]
+    eq = equal_effort({"ffc": ffc, "lqr": lqr})
+    assert len(eq) == 3
+    assert eq[0]["ise_lqr"] == pytest.approx(1.0) and eq[0]["ratio_lqr_over_ffc"] == pytest.approx(2.0)
+    assert eq[1]["ise_lqr"] == pytest.approx(0.25) and eq[1]["ratio_lqr_over_ffc"] == pytest.approx(2.5)
+    assert eq[2]["ise_lqr"] is None            # outside the LQR's span: no extrapolation
+
+
+def test_effort_curve_points_are_the_designs_tune_chooses_at_each_weight():
+    from tdfh_rt.study import effort_curve
+    from tdfh_rt.tune import Objective, tune
+    kw = dict(budget=8, popsize=4, seed=3, duration=0.3, progress=False)
+    with LocalExecutor(2) as ex:
+        res = effort_curve(CFG, SCEN, [0.001, 0.05], executor=ex, **kw)
+        direct = tune(CFG, SCEN, kinds=("ffc", "lqr"), executor=ex, objective=Objective(effort_weight=0.05),
+                      **kw)
+    for k in ("ffc", "lqr"):
+        p = res["points"][k][1]
+        b = direct.best.get(k)
+        assert p["feasible"] == bool(b)
+        if b:
+            assert (p["ise"], p["effort"], p["design"]) == (b["ise"], b["effort"], b["design"])
+            assert p["pm_deg"] >= 30.0
+    assert [p["effort_weight"] for p in res["points"]["ffc"]] == [0.001, 0.05]
+
+
+def test_study_effort_command_writes_its_outputs_and_refuses_bad_weights(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tdfh_rt", "study", "effort", "--budget", "8", "--popsize", "4",
+                        "--duration", "0.3", "--weights", "0.001,0.01", "--no-progress", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "| effort weight | FFC effort | FFC ISE | LQR effort | LQR ISE |" in r.stdout
+    assert {p.name for p in tmp_path.iterdir()} >= {"results.json", "table.md", "ise_vs_effort.png"}
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["meta"]["weights"] == [0.001, 0.01] and res["meta"]["output_average"] == 20
+    for args, needle in ((["--weights", "0.002"], "at least two"), (["--weights", "a,b"], "--weights"),
+                         (["--weights", "0.1,-1"], "at least two"), (["--budget", "2"], "--budget")):
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "study", "effort", *args, "--no-progress"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
