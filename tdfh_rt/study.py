@@ -308,6 +308,7 @@ def effort_curve(cfg, scenario, weights, *, budget: int, popsize: int = 32, seed
             chk = b.get("check") or {}
             points[k].append({"effort_weight": float(w), "feasible": True, "ise": b["ise"],
                               "effort": b["effort"], "chatter": b["chatter"], "design": b["design"],
+                              "cases": b.get("cases"),
                               "pm_deg": chk.get("pm_deg"), "gm_upper_db": chk.get("gm_upper_db"),
                               "gm_lower_db": chk.get("gm_lower_db")})
     return {"meta": {"weights": [float(w) for w in weights], "budget": budget, "popsize": popsize,
@@ -368,13 +369,17 @@ def write_effort_outputs(res: dict, out_dir) -> None:
     (out / "table.md").write_text(format_effort_table(res) + "\n")
     fig, ax = plt.subplots(figsize=(7, 5))
     for k, label in (("ffc", "FFC (tuned)"), ("lqr", "LQR (tuned)")):
-        pts = sorted((p["effort"], p["ise"], p["effort_weight"]) for p in res["points"][k] if p.get("feasible"))
+        labels: dict = {}          # weights that chose the same design share one point
+        for p in res["points"][k]:
+            if p.get("feasible"):
+                labels.setdefault((p["effort"], p["ise"]), []).append(f"{p['effort_weight']:g}")
+        pts = sorted(labels)
         if not pts:
             continue
         line = ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)[0]
-        for e, i, w in pts:
-            ax.annotate(f"{w:g}", (e, i), textcoords="offset points", xytext=(4, 4), fontsize=7,
-                        color=line.get_color())
+        for e, i in pts:
+            ax.annotate(", ".join(labels[(e, i)]), (e, i), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7, color=line.get_color())
     ax.set_xlabel("effort, sum over cases 1-5 (% PWM^2 s)")
     ax.set_ylabel("ISE_theta + ISE_psi, sum over cases 1-5")
     ax.set_title("ISE against effort at equal constraints (labels: effort weight)")
