@@ -1,6 +1,7 @@
 """What several test files share: the HIL emulator in its own process on a real pty
-(``python -m hil serial``), the environment child processes get, and a scripted mailbox that stands
-in for the sidecar's side of the loop's command channel."""
+(``python -m hil serial``), the environment child processes get, a scripted mailbox that stands
+in for the sidecar's side of the loop's command channel, and the nonlinear bench loop run beside its
+linear tick model."""
 
 from __future__ import annotations
 
@@ -79,3 +80,59 @@ class ScriptMailbox:
 
     def ack(self, result, reason):
         self.acks.append((self.k, result, reason))
+
+
+def nonlinear_vs_linear(name, dx, *, th_r=0.2, ticks=3000, kappa=1.0, config=None):
+    """The scalar bench and controller ``name`` from an equilibrium at pitch ``th_r`` perturbed by
+    ``dx``, beside the margins' tick model of the same loop (ESC rounding is left to the caller).
+    ``kappa`` scales k_tt and k_pt of the true plant; ``config`` is merged into the config. The
+    controller's integrators and output ring start at the equilibrium. Returns (largest angle
+    mismatch, the pitch error trajectory, the tick model)."""
+    import math
+
+    import numpy as np
+
+    from tdfh_rt import config as C
+    from tdfh_rt import simplant
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.margins import Timing, tick_model
+    from tdfh_rt.model import PlantParams, steady_input
+
+    cfg = C.validate_config(C.deep_merge(config or {}, {
+        "actuation": dict(C.REALISTIC, counts_per_rev=0, noise_counts=0.0), "plant": {"stops": False}}))
+    ctrl = make_controller(name, cfg)
+    ctrl.reset()
+    true = PlantParams().scaled(k_tt=kappa, k_pt=kappa)
+    b = simplant.SimBench(true, cfg.loop.period, th_r + dx[0], dx[1], stops=False, esc_hold=True,
+                          rotor_lag=0.05, input_delay=1)
+    u0 = steady_input(true, th_r)
+    if name.startswith("lqr"):
+        # start the integrators at the equilibrium: u_g(theta) - K_z z0 = u0 of the true plant
+        K = np.array(ctrl.K)
+        ug = np.array([ctrl._g1, ctrl._g2]) * math.cos(th_r)
+        ctrl.z_th, ctrl.z_ps = np.linalg.solve(K[:, 4:6], ug - np.array(u0))
+    n = ctrl.output_average
+    if n > 1:
+        ctrl._avg_b1[:] = [u0[0]] * n
+        ctrl._avg_b2[:] = [u0[1]] * n
+        ctrl._avg_s1 = math.fsum(ctrl._avg_b1)
+        ctrl._avg_s2 = math.fsum(ctrl._avg_b2)
+    b.thrust1, b.thrust2 = u0
+    b.esc1, b.esc2 = u0
+    b._queue1, b._queue2 = [u0[0]] * 2, [u0[1]] * 2
+    tm = tick_model(ctrl, true, Timing.from_config(cfg), th_r)
+    s = np.zeros(tm.n)
+    s[0:2] = dx
+    if name.startswith("lqr"):
+        s[6 + 2:6 + 4] = dx        # the rate filter's memory is seeded with the first sample
+    err = 0.0
+    traj = []
+    for k in range(ticks):
+        b.sense()
+        ctrl.step(b.th_m, b.ps_m, th_r, 0, 0, 0.0, 0, 0, 0.0)
+        b.actuate(ctrl.u_theta, ctrl.u_psi, 0.0)
+        b.advance()
+        s = (tm.A_latch[0] if k % 20 == 0 else tm.A_hold[0]) @ s
+        err = max(err, abs(b.plant.th - th_r - s[0]), abs(b.plant.ps - s[1]))
+        traj.append(b.plant.th - th_r)
+    return err, np.array(traj), tm

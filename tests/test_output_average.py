@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from support import nonlinear_vs_linear
 from tdfh_rt import config as C
 from tdfh_rt import simplant
 from tdfh_rt.batch import ControllerSpec, RunSpec, simulate_batch
@@ -217,41 +218,9 @@ def test_effort_and_chatter_are_of_the_command_sent():
 def _nonlinear_vs_linear(name, dx, th_r=0.2, ticks=3000):
     """Scalar bench + controller with the filter on, from a perturbed equilibrium, against the tick
     model (ESC rounding off); the ring starts at the equilibrium command."""
-    cfg = C.validate_config(C.deep_merge(AVG, {"actuation": dict(C.REALISTIC, counts_per_rev=0,
-                                                                 noise_counts=0.0),
-                                               "plant": {"stops": False}}))
-    timing = Timing.from_config(cfg)
-    ctrl = make_controller(name, cfg)
-    ctrl.reset()
-    b = simplant.SimBench(P, T, th_r + dx[0], dx[1], stops=False, esc_hold=True, rotor_lag=0.05,
-                          input_delay=1)
-    u0 = steady_input(P, th_r)
-    if name.startswith("lqr"):
-        K = np.array(ctrl.K)
-        ug = np.array([ctrl._g1, ctrl._g2]) * math.cos(th_r)
-        ctrl.z_th, ctrl.z_ps = np.linalg.solve(K[:, 4:6], ug - np.array(u0))
-    n = ctrl.output_average
-    ctrl._avg_b1[:] = [u0[0]] * n
-    ctrl._avg_b2[:] = [u0[1]] * n
-    ctrl._avg_s1 = math.fsum(ctrl._avg_b1)
-    ctrl._avg_s2 = math.fsum(ctrl._avg_b2)
-    b.thrust1, b.thrust2 = u0
-    b.esc1, b.esc2 = u0
-    b._queue1, b._queue2 = [u0[0]] * 2, [u0[1]] * 2
-    tm = tick_model(ctrl, P, timing, th_r)
+    err, _, tm = nonlinear_vs_linear(name, dx, th_r=th_r, ticks=ticks, config=AVG)
+    n = 20
     assert tm.n == 4 + 2 + tm.n_ctrl + 2 * (n - 1) + 2 + 2
-    s = np.zeros(tm.n)
-    s[0:2] = dx
-    if name.startswith("lqr"):
-        s[6 + 2:6 + 4] = dx
-    err = 0.0
-    for k in range(ticks):
-        b.sense()
-        ctrl.step(b.th_m, b.ps_m, th_r, 0, 0, 0.0, 0, 0, 0.0)
-        b.actuate(ctrl.u_theta, ctrl.u_psi, 0.0)
-        b.advance()
-        s = (tm.A_latch[0] if k % 20 == 0 else tm.A_hold[0]) @ s
-        err = max(err, abs(b.plant.th - th_r - s[0]), abs(b.plant.ps - s[1]))
     return err
 
 

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from support import nonlinear_vs_linear
 from tdfh_rt import config as C
 from tdfh_rt import simplant
 from tdfh_rt.batch import LocalExecutor
@@ -15,8 +16,8 @@ from tdfh_rt.controllers import make_controller
 from tdfh_rt.ffc import discrete_coefficients, nominal_closed_loop
 from tdfh_rt.margins import (Timing, gain_margins, loop_margins, phase_margin, robust_stability,
                              spectral_radius, tick_model)
-from tdfh_rt.model import PlantParams, steady_input
-from tdfh_rt.tune import (Constraints, DifferentialEvolution, FFCSpace, LQRSpace, Objective,
+from tdfh_rt.model import PlantParams
+from tdfh_rt.tune import (Constraints, DifferentialEvolution, FFCSpace, Objective,
                           evaluate_candidates, result_toml, tune)
 
 T = 1e-3
@@ -81,38 +82,8 @@ def test_conditionally_stable_loop_gets_both_margins_as_the_root_locus_says():
 
 def _nonlinear_vs_linear(name, dx, th_r=0.2, ticks=3000, kappa=1.0):
     """Scalar bench + controller from a perturbed equilibrium, and the tick model; ESC rounding off."""
-    cfg = C.validate_config({"actuation": dict(C.REALISTIC, counts_per_rev=0, noise_counts=0.0),
-                             "plant": {"stops": False}})
-    ctrl = make_controller(name, cfg)
-    ctrl.reset()
-    true = P.scaled(k_tt=kappa, k_pt=kappa)
-    b = simplant.SimBench(true, T, th_r + dx[0], dx[1], stops=False, esc_hold=True, rotor_lag=0.05,
-                          input_delay=1)
-    u0 = steady_input(true, th_r)
-    if name.startswith("lqr"):
-        # start the integrators at the equilibrium: u_g(theta) - K_z z0 = u0 of the true plant
-        K = np.array(ctrl.K)
-        ug = np.array([ctrl._g1, ctrl._g2]) * math.cos(th_r)
-        ctrl.z_th, ctrl.z_ps = np.linalg.solve(K[:, 4:6], ug - np.array(u0))
-    b.thrust1, b.thrust2 = u0
-    b.esc1, b.esc2 = u0
-    b._queue1, b._queue2 = [u0[0]] * 2, [u0[1]] * 2
-    tm = tick_model(ctrl, true, TIMING, th_r)
-    s = np.zeros(tm.n)
-    s[0:2] = dx
-    if name.startswith("lqr"):
-        s[6 + 2:6 + 4] = dx        # the rate filter's memory is seeded with the first sample
-    err = 0.0
-    traj = []
-    for k in range(ticks):
-        b.sense()
-        ctrl.step(b.th_m, b.ps_m, th_r, 0, 0, 0.0, 0, 0, 0.0)
-        b.actuate(ctrl.u_theta, ctrl.u_psi, 0.0)
-        b.advance()
-        s = (tm.A_latch[0] if k % 20 == 0 else tm.A_hold[0]) @ s
-        err = max(err, abs(b.plant.th - th_r - s[0]), abs(b.plant.ps - s[1]))
-        traj.append(b.plant.th - th_r)
-    return err, np.array(traj)
+    err, traj, _ = nonlinear_vs_linear(name, dx, th_r=th_r, ticks=ticks, kappa=kappa)
+    return err, traj
 
 
 @pytest.mark.parametrize("name", ["ffc", "lqr-paper"])
