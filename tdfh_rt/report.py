@@ -95,41 +95,24 @@ def write_figures(log, s: dict, out: Path, title: str) -> None:
     act = s["active"][d]
     xlabel = "loop time [s]"
 
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    fig.suptitle(title, fontsize=10)
-    panel_angle(ax[0], t, s["theta"][d], _masked(s["theta_ref"][d], act), "pitch", r"\theta")
-    panel_angle(ax[1], t, s["psi"][d], _masked(s["psi_ref"][d], act), "yaw", r"\psi")
-    _shade(ax, s, t)
-    finish_axes(ax, xlabel)
-    fig.tight_layout()
-    _save(fig, out / "angles.png")
+    def time_figure(name: str, height: float, *panels) -> None:
+        """One PNG of stacked panels over loop time, the ACTIVE spans shaded."""
+        fig, ax = plt.subplots(len(panels), 1, figsize=(9, height), sharex=True, squeeze=False)
+        ax = ax[:, 0]
+        fig.suptitle(title, fontsize=10)
+        for a, draw in zip(ax, panels):
+            draw(a)
+        _shade(ax, s, t)
+        finish_axes(ax, xlabel)
+        fig.tight_layout()
+        _save(fig, out / name)
 
-    fig, ax = plt.subplots(1, 1, figsize=(9, 3.5), squeeze=False)
-    ax = ax[:, 0]
-    fig.suptitle(title, fontsize=10)
-    panel_u(ax[0], t, s["u_theta"][d], s["u_psi"][d])
-    _shade(ax, s, t)
-    finish_axes(ax, xlabel)
-    fig.tight_layout()
-    _save(fig, out / "u.png")
-
-    fig, ax = plt.subplots(1, 1, figsize=(9, 3.5), squeeze=False)
-    ax = ax[:, 0]
-    fig.suptitle(title, fontsize=10)
-    panel_phi(ax[0], t, s["phi"][d])
-    _shade(ax, s, t)
-    finish_axes(ax, xlabel)
-    fig.tight_layout()
-    _save(fig, out / "phi.png")
-
-    fig, ax = plt.subplots(1, 1, figsize=(9, 4), squeeze=False)
-    ax = ax[:, 0]
-    fig.suptitle(title, fontsize=10)
-    panel_ise(ax[0], t, s["ise_theta"][d], s["ise_psi"][d])
-    _shade(ax, s, t)
-    finish_axes(ax, xlabel)
-    fig.tight_layout()
-    _save(fig, out / "ise.png")
+    time_figure("angles.png", 6,
+                lambda a: panel_angle(a, t, s["theta"][d], _masked(s["theta_ref"][d], act), "pitch", r"\theta"),
+                lambda a: panel_angle(a, t, s["psi"][d], _masked(s["psi_ref"][d], act), "yaw", r"\psi"))
+    time_figure("u.png", 3.5, lambda a: panel_u(a, t, s["u_theta"][d], s["u_psi"][d]))
+    time_figure("phi.png", 3.5, lambda a: panel_phi(a, t, s["phi"][d]))
+    time_figure("ise.png", 4, lambda a: panel_ise(a, t, s["ise_theta"][d], s["ise_psi"][d]))
 
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.8))
     fig.suptitle(title, fontsize=10)
