@@ -207,6 +207,14 @@ class Peer:
         return (acks[0] if acks else None), texts
 
 
+def start_daemon(tmp, cfg, port: int, duration: float, *log_args: str) -> subprocess.Popen:
+    """``tdfh-rt run`` disarmed on sim://, streaming MAVLink to 127.0.0.1:port."""
+    return subprocess.Popen([sys.executable, "-m", "tdfh_rt", "run", "--config", str(cfg), "--no-auto-arm",
+                             "--duration", str(duration), "--mavlink", f"udpout:127.0.0.1:{port}", "--json",
+                             "--quiet", *log_args, "--ctl-socket", str(tmp / "c.sock")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+
+
 @pytest.fixture
 def bench(tmp_path):
     key_file = tmp_path / "tdfh.key"
@@ -220,10 +228,7 @@ def test_live_telemetry_and_the_signed_command_channel(bench):
     tmp, cfg = bench
     gcs = Peer(KEY)
     log = tmp / "run.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "tdfh_rt", "run", "--config", str(cfg), "--no-auto-arm",
-                          "--duration", "1.5", "--mavlink", f"udpout:127.0.0.1:{gcs.port}", "--json",
-                          "--quiet", "--log", str(log), "--ctl-socket", str(tmp / "c.sock")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+    p = start_daemon(tmp, cfg, gcs.port, 1.5, "--log", str(log))
     try:
         hb = gcs.wait("HEARTBEAT", 20.0)
         assert (hb.type, hb.autopilot) == (mavlink2.MAV_TYPE_HELICOPTER, mavlink2.MAV_AUTOPILOT_GENERIC)
@@ -312,10 +317,7 @@ def test_signed_param_set_changes_the_gain_when_allowed(bench):
     cfg.write_text(cfg.read_text() + "allow_param_write = true\n")
     gcs = Peer(KEY)
     log = tmp / "run.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "tdfh_rt", "run", "--config", str(cfg), "--no-auto-arm",
-                          "--duration", "0.5", "--mavlink", f"udpout:127.0.0.1:{gcs.port}", "--json",
-                          "--quiet", "--log", str(log), "--ctl-socket", str(tmp / "c.sock")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+    p = start_daemon(tmp, cfg, gcs.port, 0.5, "--log", str(log))
     try:
         gcs.wait("HEARTBEAT", 20.0, lambda m: m.system_status == mavlink2.MAV_STATE_STANDBY)
         gcs.tx["signed"].param_set_send(SYSID, 1, b"FFC_P_K2", 95.0, mavlink2.MAV_PARAM_TYPE_REAL32)
@@ -354,10 +356,7 @@ def test_mavproxy_as_a_ground_station_peer(bench):
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
-    daemon = subprocess.Popen([sys.executable, "-m", "tdfh_rt", "run", "--config", str(cfg), "--no-auto-arm",
-                               "--duration", "0.5", "--json", "--quiet", "--no-log",
-                               "--mavlink", f"udpout:127.0.0.1:{port}", "--ctl-socket", str(tmp / "c.sock")],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+    daemon = start_daemon(tmp, cfg, port, 0.5, "--no-log")
     env = dict(clean_env(), HOME=str(tmp), MAVLINK20="1")
     gcs = subprocess.Popen([sys.executable, mavproxy, f"--master=udpin:127.0.0.1:{port}", "--no-state",
                             "--default-modules=signing,arm,cmdlong", "--source-system=250",
