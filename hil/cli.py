@@ -164,9 +164,8 @@ def build(args, faults):
 def _emit(args, summary: dict) -> None:
     text = json.dumps(summary, allow_nan=False, default=str)
     if args.summary_json:
-        with open(args.summary_json + ".tmp", "w") as f:
-            f.write(text + "\n")
-        os.replace(args.summary_json + ".tmp", args.summary_json)
+        from tdfh_rt.fileio import write_atomic
+        write_atomic(args.summary_json, text + "\n")
     else:
         sys.stdout.write(text + "\n")
         sys.stdout.flush()

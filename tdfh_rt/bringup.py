@@ -35,8 +35,10 @@ import os
 import select
 import sys
 import time
+from pathlib import Path
 
 from firmware_bridge import codec as C
+from tdfh_rt.backends.base import BackendError
 from tdfh_rt.cli import EXIT_OK, EXIT_USAGE, UsageError
 
 EXIT_FAILED = 1
@@ -166,7 +168,6 @@ class Bench:
 
     # -------------------------------------------------------------- life cycle
     def open(self) -> None:
-        from tdfh_rt.backends.base import BackendError
         try:
             self.b.open()
         except BackendError as e:
@@ -226,7 +227,6 @@ class Bench:
 
     def service(self, timeout: float) -> None:
         """Keep-alive when due, then receive for up to ``timeout`` seconds."""
-        from tdfh_rt.backends.base import BackendError
         if time.monotonic() >= self.next_send:
             self._send()
         try:
@@ -335,10 +335,7 @@ class Bench:
 def load_config(path: str | None):
     """The bench's config file alone (no scenario: bring-up runs none). Bad files raise ConfigError."""
     from tdfh_rt import config as CF
-    if path is None:
-        return CF.Config()
-    data = CF.read_toml(path)
-    return CF.validate_config({k: v for k, v in data.items() if k != "scenario"}, source=path)
+    return CF.load_file(path) if path else CF.Config()
 
 
 def _open_bench(args):
@@ -489,10 +486,9 @@ def write_servo_section(path: str, values: dict) -> str:
 
     from tdfh_rt import config as CF
 
-    old = open(path, encoding="utf-8").read() if os.path.exists(path) else ""
+    old = Path(path).read_text(encoding="utf-8") if os.path.exists(path) else ""
     if old:
-        data = CF.read_toml(path)
-        CF.validate_config({k: v for k, v in data.items() if k != "scenario"}, source=path)   # refuse to edit a file that is already bad
+        CF.load_file(path)    # refuse to edit a file that is already bad
     lines = old.splitlines()
     header = re.compile(r"^\s*\[\s*servo\s*\]\s*(#.*)?$")
     any_header = re.compile(r"^\s*\[")
@@ -518,19 +514,14 @@ def write_servo_section(path: str, values: dict) -> str:
         data = tomllib.loads(new)
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"{path}: the edited file would not be valid TOML ({e}); nothing was changed") from None
-    CF.validate_config({k: v for k, v in data.items() if k != "scenario"}, source=path)
+    CF.config_only(data, source=path)
     got = data.get("servo", {})
     if any(abs(float(got.get(k, math.nan)) - float(v)) > 1e-9 for k, v in values.items()):
         raise UsageError(f"{path}: the edit did not take (the file sets [servo] twice?); nothing was changed")
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(new)
-        f.flush()
-        os.fsync(f.fileno())
+    from tdfh_rt.fileio import write_atomic
     if old:
-        with open(path + ".bak", "w", encoding="utf-8") as f:
-            f.write(old)
-    os.replace(tmp, path)
+        write_atomic(path + ".bak", old)
+    write_atomic(path, new)
     return f"wrote [servo] {', '.join(f'{k} = {v}' for k, v in values.items())} into {path}" + \
         (f" (the previous file is {path}.bak)" if old else "")
 
@@ -581,10 +572,7 @@ def _report_servo_fit(con: Console, fit: dict, args, cfg_path: str | None) -> in
         con.say(f"  note: phi = +-0.8 rad would need {min(lo, hi):.0f}-{max(lo, hi):.0f} us, beyond the "
                 f"servo output's {C.SERVO_MIN_US}-{C.SERVO_MAX_US} us; keep servo.phi_min/phi_max inside")
     from tdfh_rt import config as CF
-    try:
-        CF.ServoConfig(**values)
-    except Exception as e:
-        raise UsageError(f"the fitted servo map is outside the config's limits: {e}") from None
+    CF.validate_config({"servo": values}, source="the fitted servo map")
     target = args.write or cfg_path
     if target:
         con.say(write_servo_section(target, values))

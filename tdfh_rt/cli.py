@@ -147,7 +147,7 @@ def cmd_bode(args) -> int:
     from tdfh_rt import config as C
     from tdfh_rt.analysis import attenuation_report
     out = _writable_file(args.plot, "--plot") if args.plot else None
-    cfg = C.validate_config(C.read_toml(args.config), source=args.config) if args.config else C.Config()
+    cfg = C.load_file(args.config) if args.config else C.Config()
     data = attenuation_report(cfg)
     if out:
         from tdfh_rt.plots import bode_figure

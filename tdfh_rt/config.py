@@ -529,6 +529,16 @@ def validate_config(data: dict, source: str = "") -> Config:
         raise ConfigError([f"{source}: {line}" if source else line for line in format_errors(e)]) from None
 
 
+def config_only(data: dict, source: str = "") -> Config:
+    """A config file's own sections validated; a ``[scenario]`` table in it is ignored here."""
+    return validate_config({k: v for k, v in data.items() if k != "scenario"}, source=source)
+
+
+def load_file(path: str | Path) -> Config:
+    """One config file alone (no scenario applied), validated. Bad files raise ConfigError."""
+    return config_only(read_toml(path), source=str(path))
+
+
 def scenario_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 

@@ -330,9 +330,8 @@ def _zero(backend) -> None:
 
 
 def _write_json(path, obj) -> None:
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    from tdfh_rt.fileio import write_atomic
+    write_atomic(path, json.dumps(obj, indent=1, allow_nan=False))
 
 
 def format_summary(s: dict) -> str:

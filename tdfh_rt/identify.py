@@ -267,9 +267,8 @@ def cmd_identify(args) -> int:
     except IdentifyError as e:
         raise UsageError(f"identify: {e}") from None
     if out is not None:
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(plant_toml(f, args.mass, args.length, args.g))
-        tmp.replace(out)
+        from tdfh_rt.fileio import write_atomic
+        write_atomic(out, plant_toml(f, args.mass, args.length, args.g))
     if args.json:
         print(json.dumps({"values": f.values, "ci95": f.ci95, "samples": f.samples,
                           "segments": f.segments, "residual_rms": f.residual_rms}))

@@ -579,11 +579,8 @@ def _leave_realtime(cpus) -> None:
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-        f.write("\n")
-    os.replace(tmp, path)
+    from tdfh_rt.fileio import write_atomic
+    write_atomic(path, json.dumps(obj, indent=1, default=str) + "\n")
 
 
 def _child_main(cfg: dict, conn) -> None:

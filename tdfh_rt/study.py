@@ -210,8 +210,9 @@ def write_outputs(res: dict, out_dir) -> None:
     import json
     from pathlib import Path
     out = Path(out_dir)
-    (out / "results.json").write_text(json.dumps(res, indent=1, allow_nan=False) + "\n")
-    (out / "table.md").write_text(format_table(res) + "\n")
+    from tdfh_rt.fileio import write_atomic
+    write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
+    write_atomic(out / "table.md", format_table(res) + "\n")
     figures(res, out)
 
 
@@ -365,8 +366,9 @@ def write_effort_outputs(res: dict, out_dir) -> None:
 
     from tdfh_rt.plots import _save, plt
     out = Path(out_dir)
-    (out / "results.json").write_text(json.dumps(res, indent=1, allow_nan=False) + "\n")
-    (out / "table.md").write_text(format_effort_table(res) + "\n")
+    from tdfh_rt.fileio import write_atomic
+    write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
+    write_atomic(out / "table.md", format_effort_table(res) + "\n")
     fig, ax = plt.subplots(figsize=(7, 5))
     for k, label in (("ffc", "FFC (tuned)"), ("lqr", "LQR (tuned)")):
         labels: dict = {}          # weights that chose the same design share one point

@@ -94,18 +94,10 @@ def write_key_file(path: str | Path, key: bytes, force: bool = False) -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise TelemetryError(f"keygen: folder '{parent}' does not exist")
-    tmp = parent / f".{p.name}.tmp{os.getpid()}"
+    from tdfh_rt.fileio import write_atomic
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{KEY_HEADER}\n{key.hex()}\n")
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, p)
+        write_atomic(p, f"{KEY_HEADER}\n{key.hex()}\n", mode=0o600)
     except OSError as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
         raise TelemetryError(f"keygen: cannot write '{p}': {e.strerror or e}") from None
     return p
 
@@ -705,11 +697,9 @@ class MavlinkTelemetry:
     def _save_timestamp(self) -> None:
         if not self.timestamp_file:
             return
-        p = Path(self.timestamp_file)
-        tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+        from tdfh_rt.fileio import write_atomic
         try:
-            tmp.write_text(f"{self.mav.signing.timestamp}\n")
-            os.replace(tmp, p)
+            write_atomic(self.timestamp_file, f"{self.mav.signing.timestamp}\n")
         except OSError:
             self.counts["timestamp_save_errors"] = self.counts.get("timestamp_save_errors", 0) + 1
 

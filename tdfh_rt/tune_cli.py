@@ -11,6 +11,7 @@ import os
 import sys
 
 from tdfh_rt.cli import EXIT_OK, UsageError, _writable_dir, _writable_file, actuation_overrides
+from tdfh_rt.fileio import write_atomic
 
 DEFAULT_BUDGET = 320
 DEFAULT_POPSIZE = 32
@@ -109,10 +110,10 @@ def cmd_tune(args) -> int:
     text = result_toml(res)
     from tdfh_rt import config as C
     C.validate_config(_parse(text), source="tune output")   # the file is a valid config
-    _atomic_write(out, text + "\n")
+    write_atomic(out, text + "\n")
     if report:
-        _atomic_write(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
-                                         indent=1, allow_nan=False) + "\n")
+        write_atomic(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
+                                        indent=1, allow_nan=False) + "\n")
     summary = {"meta": res.meta, "best": {k: _brief(v) for k, v in res.best.items()}, "out": str(out)}
     if args.json:
         json.dump(summary, sys.stdout, indent=1, allow_nan=False)
@@ -137,21 +138,6 @@ def _output_average(args, cfg) -> int:
 def _parse(text: str) -> dict:
     import tomllib
     return tomllib.loads(text)
-
-
-def _atomic_write(path, text: str) -> None:
-    import tempfile
-    from pathlib import Path
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=p.parent if str(p.parent) else ".")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _brief(e):

@@ -1,0 +1,43 @@
+"""Replacing a file atomically, so that a crash or a full disk never leaves it half written.
+
+Lifecycle side only: it does I/O and is never called from the 1 kHz loop.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def write_atomic(path, text: str, *, mode: int | None = None) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder, flushed to disk, then
+    renamed over it. The permissions are ``mode`` if given, else those of the file being replaced,
+    else the default (0666 less the umask). On any error the temporary file is removed and the old
+    file is left as it was."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    if mode is None:
+        try:
+            mode = p.stat().st_mode & 0o7777
+        except OSError:
+            mode = None
+    try:
+        os.unlink(tmp)            # a stale one of a crashed writer with this pid
+    except FileNotFoundError:
+        pass
+    # O_EXCL | O_NOFOLLOW: never through a file or symlink someone else put at the temporary name
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666 if mode is None else mode)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            if mode is not None:
+                os.fchmod(f.fileno(), mode)
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
