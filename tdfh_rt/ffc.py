@@ -185,7 +185,7 @@ class AxisDesign:
 class FFCAxis:
     """Discrete compensation network for one axis. ``step`` is real-time side: scalar, no allocation."""
 
-    __slots__ = ("m", "T", "eta", "_c", "_c_top", "_h_top", "_alpha", "ev")
+    __slots__ = ("m", "T", "eta", "_c", "_c_top", "_h_top", "_alpha")
 
     def __init__(self, design: AxisDesign) -> None:
         self.m = design.m
@@ -195,14 +195,12 @@ class FFCAxis:
         self._h_top = design.c[design.m + 1] * design.alpha - design.c[design.m]
         self._alpha = design.alpha
         self.eta = [0.0] * (design.m + 1)
-        self.ev = 0.0
 
     def reset(self) -> None:
         """Zero the states (lifecycle side, also called on re-arm)."""
         eta = self.eta
         for j in range(len(eta)):
             eta[j] = 0.0
-        self.ev = 0.0
 
     def step(self, e: float) -> float:
         """Output e_v[k] from e[k], then advance the states to k+1. Real-time side."""
@@ -212,12 +210,10 @@ class FFCAxis:
         c = self._c
         top = eta[m]
         ev = -self._c_top * e + self._h_top * top
-        for j in range(m):
+        for j in range(m):        # eta[j] is read before, eta[j + 1] after this j's update
             ev -= c[j] * eta[j]
-        for j in range(m):
             eta[j] += T * eta[j + 1]
         eta[m] = top + T * (e - self._alpha * top)
-        self.ev = ev
         return ev
 
 
@@ -365,7 +361,6 @@ class FFC(Controller):
         self._ktt = plant.k_tt
         self._kpt = plant.k_pt
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
-        self.v_theta = self.v_psi = 0.0
         self._init_output(output_average)
 
     def reset(self) -> None:
@@ -373,7 +368,6 @@ class FFC(Controller):
         self.pitch.reset()
         self.yaw.reset()
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
-        self.v_theta = self.v_psi = 0.0
         self._reset_output()
 
     def step(self, theta: float, psi: float, th_r: float, th_rd: float, th_rdd: float,
@@ -395,8 +389,6 @@ class FFC(Controller):
         else:
             u1 = self._i11 * w1 + self._i12 * w2
             u2 = self._i21 * w1 + self._i22 * w2
-        self.v_theta = v1
-        self.v_psi = v2
         self.u_theta_raw = u1
         self.u_psi_raw = u2
         self._output(u1, u2)
