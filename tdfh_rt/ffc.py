@@ -236,7 +236,7 @@ class Controller:
     average of clamped values is in range; a final clamp removes a last-bit excursion of the running
     sum. N = 1 is the plain clamp. The ring starts at 0 (the zero command the ESCs receive while
     arming). ``u_theta_raw``/``u_psi_raw`` stay the unsaturated inversion output: a tick is
-    saturated when they are outside [u_min, u_max].
+    saturated when one of them is at or beyond u_min or u_max.
     """
 
     name = "controller"

@@ -22,12 +22,12 @@ from tdfh_rt.reference import Move, Reference
 from tdfh_rt.supervisor import ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, STATE_NAMES
 from tdfh_rt.timing import LatencyHist
 
-from tdfh_rt.record import (ARM, DISARM, MODE, MODE_NAMES, REFUSED_ARMED, REFUSED_BAD_GAIN,
+from tdfh_rt.record import (ARM, DISARM, FLAG_ESTOP, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
+                            FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG, MODE, MODE_HOLD, MODE_NAMES,
+                            MODE_SCENARIO, MODE_SETPOINT, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
                             REFUSED_FAILSAFE_LATCHED, REFUSED_NOT_DISARMED, REFUSED_UNKNOWN_COMMAND,
                             SELECT, SET_GAIN, STOP)
-
-MODE_SCENARIO, MODE_HOLD, MODE_SETPOINT = 0, 1, 2
 
 
 class StopFlag:
@@ -316,9 +316,12 @@ class Loop:
                 sup.trip(k, BACKEND, str(e))
                 self.error = str(e)
             t_done = real_now()
-            h_comp.add(t_comp - t_real0)
-            h_done.add((t_done - t_real0) + lateness)
-            h_age.add(age + (t_done - t_real0))
+            compute_ns = t_comp - t_real0
+            completion_ns = t_done - t_real0 + lateness
+            age_at_write = age + (t_done - t_real0)      # the sample's age when its command went out
+            h_comp.add(compute_ns)
+            h_done.add(completion_ns)
+            h_age.add(age_at_write)
 
             # ---- figures of the run
             if active:
@@ -332,12 +335,17 @@ class Loop:
                 self.sq_ps_true += et2 * et2
                 ur1 = ctrl.u_theta_raw
                 ur2 = ctrl.u_psi_raw
-                if not (lo < ur1 < hi and lo < ur2 < hi):
+                # saturated: the unsaturated command is outside the limits (u1, u2 are what was
+                # sent, which the output average of the controller may have changed)
+                sat = (0 if lo < ur1 < hi else FLAG_SAT_THETA) | (0 if lo < ur2 < hi else FLAG_SAT_PSI)
+                if sat:
                     self.saturated += 1
                 self.k_active += 1
                 self.active_ticks += 1
             else:
                 e1 = e2 = 0.0
+                ur1 = ur2 = 0.0
+                sat = 0
 
             # ---- record hand-off
             if rec is not None:
@@ -358,8 +366,8 @@ class Loop:
                 rec.e_psi = e2
                 rec.u_theta = u1
                 rec.u_psi = u2
-                rec.u_theta_raw = ctrl.u_theta_raw if active else 0.0
-                rec.u_psi_raw = ctrl.u_psi_raw if active else 0.0
+                rec.u_theta_raw = ur1
+                rec.u_psi_raw = ur2
                 rec.pulse_mr = cmd.pulse_mr
                 rec.pulse_tr = cmd.pulse_tr
                 rec.pulse_servo = cmd.pulse_servo
@@ -369,27 +377,21 @@ class Loop:
                 rec.theta_true = s.theta_true
                 rec.psi_true = s.psi_true
                 rec.wake_ns = lateness
-                rec.compute_ns = t_comp - t_real0
-                rec.completion_ns = t_done - t_real0 + lateness
-                rec.sample_age_ns = age
+                rec.compute_ns = compute_ns
+                rec.completion_ns = completion_ns
+                rec.sample_age_ns = age_at_write
                 rec.sample_seq = s.seq & 0xFFFFFFFF
-                flags = 0
+                flags = sat
                 if not s.valid:
-                    flags |= 2
+                    flags |= FLAG_INVALID
                 if s.estop:
-                    flags |= 64
+                    flags |= FLAG_ESTOP
                 if s.watchdog:
-                    flags |= 128
-                # saturated: the unsaturated command is outside the limits (u1, u2 are what was
-                # sent, which the output average of the controller may have changed)
-                if active and not (lo <= ctrl.u_theta_raw <= hi):
-                    flags |= 16
-                if active and not (lo <= ctrl.u_psi_raw <= hi):
-                    flags |= 32
+                    flags |= FLAG_WATCHDOG
                 if not (theta - theta == 0.0 and psi - psi == 0.0):
-                    flags |= 4
+                    flags |= FLAG_NONFINITE
                 if overran:
-                    flags |= 8
+                    flags |= FLAG_OVERRUN
                     overran = False
                 if sup.state == FAILSAFE:
                     flags |= sup.reason_code << 10   # the reason travels with the record
