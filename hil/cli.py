@@ -73,13 +73,17 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
 def register(sub) -> None:
     """``tdfh-rt hil ...`` (through tdfh_rt.cli.COMMAND_MODULES)."""
     h = sub.add_parser("hil", help="the hardware-in-the-loop emulator (serial pty or CAN)")
-    hs = h.add_subparsers(dest="hil_cmd", metavar="serial|can")
+    _add_transports(h.add_subparsers(dest="hil_cmd", metavar="serial|can"))
+    h.set_defaults(func=_missing)
+
+
+def _add_transports(sub) -> None:
+    """``serial`` and ``can``, for ``tdfh-rt hil`` and ``python -m hil`` alike."""
     for name, helptext in (("serial", "impersonate the MCU on a pty"),
                            ("can", "impersonate the MCU on a CAN bus")):
-        p = hs.add_parser(name, help=helptext)
+        p = sub.add_parser(name, help=helptext)
         add_arguments(p, name)
         p.set_defaults(func=cmd_hil, transport=name)
-    h.set_defaults(func=_missing)
 
 
 def _missing(args):
@@ -224,8 +228,5 @@ def main(argv: list[str] | None = None) -> int:
     from tdfh_rt.cli import _Parser, run_parser
     p = _Parser(prog="python -m hil", description="HIL emulator of the tdfh bench MCU (docs/hil.md)")
     sub = p.add_subparsers(dest="hil_cmd", metavar="serial|can", parser_class=_Parser)
-    for name in ("serial", "can"):
-        sp = sub.add_parser(name, help=f"impersonate the MCU on {'a pty' if name == 'serial' else 'a CAN bus'}")
-        add_arguments(sp, name)
-        sp.set_defaults(func=cmd_hil, transport=name)
+    _add_transports(sub)
     return run_parser(p, argv)

@@ -38,12 +38,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tdfh_rt.actuation import ESC_US_PER_PCT, ESC_ZERO_US
 from tdfh_rt.config import Config, ScenarioConfig
 from tdfh_rt.disturbance import phi_case
 from tdfh_rt.ffc import FFC, AxisDesign, Controller
 from tdfh_rt.lqr import LQR
 from tdfh_rt.model import PlantParams, steady_input
-from tdfh_rt.simplant import ESC_US_PER_PCT, ESC_ZERO_US, NOISE_BLOCK, TWO_PI
+from tdfh_rt.simplant import NOISE_BLOCK, TWO_PI
 
 #: ticks recorded between reductions (and divergence checks)
 CHUNK = 500

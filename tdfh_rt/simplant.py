@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from tdfh_rt.actuation import ESC_US_PER_PCT, ESC_ZERO_US, pulse_us
+from tdfh_rt.actuation import ESC_ZERO_US, pulse_to_u, pulse_us
 from tdfh_rt.model import Plant, PlantParams
 
 NOISE_BLOCK = 8192
@@ -130,8 +130,8 @@ class SimBench:
                 p2 = pulse_us(u2)
                 self.pulse1 = p1
                 self.pulse2 = p2
-                self.esc1 = (p1 - ESC_ZERO_US) / ESC_US_PER_PCT
-                self.esc2 = (p2 - ESC_ZERO_US) / ESC_US_PER_PCT
+                self.esc1 = pulse_to_u(p1)
+                self.esc2 = pulse_to_u(p2)
         else:
             self.esc1 = u1
             self.esc2 = u2

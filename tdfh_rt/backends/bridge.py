@@ -31,6 +31,9 @@ from tdfh_rt.backends.base import Backend, BackendError, Sample
 from tdfh_rt.timing import LatencyHist
 
 TWO_PI = 2.0 * math.pi
+_F_INVALID = C.F_ENC_FAULT | C.F_ARM_REFUSED    # a sample with either flag is not valid
+_F_ESTOP = C.F_ESTOP
+_F_WATCHDOG = C.F_WATCHDOG
 
 
 class BridgeBackend(Backend):
@@ -173,9 +176,9 @@ class BridgeBackend(Backend):
         s.theta = self._q_th[i]
         s.psi = self._q_ps[i]
         s.arrival_ns = self._q_arr[i]
-        s.valid = self.hello_ok and not (f & 0x41)      # F_ENC_FAULT | F_ARM_REFUSED
-        s.estop = bool(f & 0x02)
-        s.watchdog = bool(f & 0x04)
+        s.valid = self.hello_ok and not (f & _F_INVALID)
+        s.estop = bool(f & _F_ESTOP)
+        s.watchdog = bool(f & _F_WATCHDOG)
         self.flags = f
         self._fresh = True
         return True
@@ -208,7 +211,6 @@ class BridgeBackend(Backend):
     # ------------------------------------------------------------------ lifecycle side
     def check_hello(self, h: dict) -> str:
         """'' when the MCU's HELLO fits this daemon, else why not (a clear message)."""
-        e = self.cfg.encoder
         if h["proto"] != C.PROTOCOL_VERSION:
             return (f"protocol version mismatch: the MCU on {self.where} speaks v{h['proto']}, this "
                     f"daemon v{C.PROTOCOL_VERSION}; refusing to arm (update the firmware or the daemon)")
@@ -223,7 +225,6 @@ class BridgeBackend(Backend):
         if not 1 <= h["wd_ms"] <= self.watchdog_max_ms:
             return (f"the MCU on {self.where} has a command watchdog of {h['wd_ms']} ms (allowed: 1 to "
                     f"bridge.watchdog_max_ms = {self.watchdog_max_ms}); refusing to arm")
-        del e
         return ""
 
     # ------------------------------------------------------------------ bring-up (lifecycle side)
@@ -245,10 +246,6 @@ class BridgeBackend(Backend):
         while self._take():
             got = True
         return self.s if got else None
-
-    def mcu_status(self) -> dict | None:
-        """The MCU's last STATUS frame as fields with ``state_bits``, or None before the first."""
-        return self.health()["mcu_status"]
 
     def drop_queue(self) -> None:
         """Forget the samples received so far (after the handshake). Lifecycle side."""
