@@ -88,7 +88,7 @@ def _decimate(n: int, limit: int = 20000) -> slice:
     return slice(None, None, max(1, n // limit))
 
 
-def write_figures(log, s: dict, out: Path, title: str) -> None:
+def write_figures(s: dict, out: Path, title: str) -> None:
     from tdfh_rt.plots import finish_axes, panel_angle, panel_ise, panel_phi, panel_u, plt, _save
     d = _decimate(len(s["t_loop"]))
     t = s["t_loop"][d]
@@ -102,7 +102,7 @@ def write_figures(log, s: dict, out: Path, title: str) -> None:
         fig.suptitle(title, fontsize=10)
         for a, draw in zip(ax, panels):
             draw(a)
-        _shade(ax, s, t)
+        _shade(ax, s)
         finish_axes(ax, xlabel)
         fig.tight_layout()
         _save(fig, out / name)
@@ -133,7 +133,7 @@ def write_figures(log, s: dict, out: Path, title: str) -> None:
     _save(fig, out / "timing.png")
 
 
-def _shade(ax, s, t) -> None:
+def _shade(ax, s) -> None:
     """Mark the ACTIVE spans on every panel."""
     tl = s["t_loop"]
     for a0, a1, _ in s["segments"]:
@@ -153,7 +153,7 @@ def _pcts(values_ns) -> dict:
 def summarize(log, s: dict) -> dict:
     """The run's summary: what ran, each arm's ISE, the loop timing, the drops and the events."""
     import numpy as np
-    from tdfh_rt.record import FLAG_OVERRUN, STATE_NAMES
+    from tdfh_rt.record import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
     cfg = log.config
     meta = log.meta.get("tdfh-rt", {})
     T = s["period"]
@@ -175,7 +175,7 @@ def summarize(log, s: dict) -> dict:
         e2 = np.nan_to_num(s["e_psi"][a0:a1])
         # the loop's saturation flags (16: U_theta, 32: U_psi): the unsaturated command was outside
         # the limits; comparing raw with the sent command would count the output average's ticks
-        sat = np.mean((s["flags"][a0:a1] & 48) != 0) if a1 > a0 else 0.0
+        sat = np.mean((s["flags"][a0:a1] & (FLAG_SAT_THETA | FLAG_SAT_PSI)) != 0) if a1 > a0 else 0.0
         runs.append({"start_s": t0, "active_s": (a1 - a0) * T, "scenario": scen_now, "case": case_now,
                      "ise_theta": float(T * np.sum(e1 * e1)), "ise_psi": float(T * np.sum(e2 * e2)),
                      "max_abs_e_theta": float(np.max(np.abs(e1))) if a1 > a0 else 0.0,
@@ -258,7 +258,7 @@ def report(path, out_dir) -> dict:
     s = series(log)
     summary = summarize(log, s)
     title = f"{summary['scenario']}  case {summary['case']}  {summary['controller']}  ({Path(path).name})"
-    write_figures(log, s, out, title)
+    write_figures(s, out, title)
     write_html(summary, out)
     summary["out"] = str(out)
     return summary
