@@ -222,6 +222,28 @@ def test_wraps_of_sequence_time_and_counts(opened):
     assert b.lost == 1 and b.duplicates == 0
 
 
+def test_the_start_flush_is_not_counted_as_lost_frames(fake):
+    """Samples decoded before the run (during the handshake) and frames that piled up in the device
+    are flushed by the first wait; the sequence gap to the first fresh sample is not a loss. A gap
+    after that still is."""
+    b = serial_backend(fake.path, FAST)
+    b.open()
+    try:
+        for seq in range(5):
+            fake.send(sensor(seq, seq * 1000, 0, 0))
+        b.pump(0.1)                                   # decoded and queued before the run
+        assert b._q_len == 5
+        fake.send(b"".join(sensor(seq, seq * 1000, 0, 0) for seq in range(5, 40)))
+        time.sleep(0.05)                              # piled up in the device
+        threading.Timer(0.05, fake.send, (sensor(60, 60_000, 0, 0),)).start()
+        assert b.wait(0) and b.read().seq == 60       # the first fresh sample
+        assert b.lost == 0 and b.flushed >= 40
+        fake.send(sensor(62, 62_000, 0, 0))
+        assert take(b).seq == 62 and b.lost == 1
+    finally:
+        b.close()
+
+
 def test_duplicates_and_old_frames_are_dropped(opened):
     b, fake = opened
     for seq in (100, 100, 99, 101):

@@ -6,7 +6,9 @@ one SENSOR frame (serial) or one COUNTS + META pair (CAN). ``wait`` returns as s
 makes the oldest one current, so the loop runs one tick per sample, in order; if more than
 ``bridge.rx_queue`` are waiting, the oldest are dropped and counted (``overflow``). The first ``wait``
 of a run throws away what piled up in the device since ``open`` (counted as ``flushed``) and waits
-for the first fresh sample: the loop starts on fresh samples.
+for the first fresh sample: the loop starts on fresh samples. The sequence gap that the flush leaves
+is not counted as ``lost`` (nothing of the run was lost), and neither is what the MCU could not send
+while the device filled up before the run.
 
 Wraps, handled on arrival:
 
@@ -250,6 +252,20 @@ class BridgeBackend(Backend):
     def drop_queue(self) -> None:
         """Forget the samples received so far (after the handshake). Lifecycle side."""
         self._q_head = self._q_len = 0
+
+    def _begin_flush(self) -> int:
+        """Start of the first ``wait``'s flush: the decoded samples waiting are flushed too. Returns
+        the ``lost`` count to restore once the first fresh sample is in (``_end_flush``). Lifecycle
+        work, once a run."""
+        self._started = True
+        self.flushed += self._q_len
+        self.drop_queue()
+        return self.lost
+
+    def _end_flush(self, lost_before: int) -> None:
+        """After the first fresh sample: the sequence gap to the last sample before the flush is the
+        flush itself, not frames lost in the run. Lifecycle work, once a run."""
+        self.lost = lost_before
 
     def zero_command(self):
         from tdfh_rt.backends.base import Command

@@ -183,17 +183,16 @@ class CanBackend(BridgeBackend):
     def wait(self, timeout_ns: int) -> bool:
         """Block until a sample is waiting or the timeout passes; make it current. Real-time side."""
         if not self._started:
-            self._started = True
+            lost_before = self._begin_flush()
             while self.bus.recv(0.0) is not None:      # what piled up since open
                 self.flushed += 1
             self._counts = None
-            self.flushed += self._q_len
-            self.drop_queue()
             end = time.perf_counter_ns() + int(self.hello_timeout * 1e9)   # the first fresh sample
             while not self._q_len and time.perf_counter_ns() < end:
                 msg = self.bus.recv(0.01)
                 if msg is not None:
                     self._on_frame(msg, time.perf_counter_ns())
+            self._end_flush(lost_before)
         if self._q_len:
             return self._take()
         now = time.perf_counter_ns

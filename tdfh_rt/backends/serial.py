@@ -246,7 +246,7 @@ class SerialBackend(BridgeBackend):
     def _flush_backlog(self) -> None:
         """First wait of the run (once): drop what piled up since open, then wait for the first fresh
         sample (up to ``bridge.hello_timeout``). Lifecycle work, done once."""
-        self._started = True
+        lost_before = self._begin_flush()
         if self.fd >= 0:
             import termios
             try:
@@ -259,8 +259,6 @@ class SerialBackend(BridgeBackend):
             except OSError:
                 pass
         self.dec.reset()
-        self.flushed += self._q_len
-        self.drop_queue()
         # and the first fresh sample, so that the run does not start on a sample of 'never'
         deadline = time.perf_counter_ns() + int(self.hello_timeout * 1e9)
         while not self._q_len and self.fd >= 0:
@@ -269,6 +267,7 @@ class SerialBackend(BridgeBackend):
                 break
             if self._poll.poll(left * 1e-6):
                 self._read_available()
+        self._end_flush(lost_before)
 
     def wait(self, timeout_ns: int) -> bool:
         """Block until a sample is waiting or the timeout passes; make it current. Real-time side."""
