@@ -32,6 +32,8 @@ import numpy as np
 
 from tdfh_rt.model import K_matrix, PlantParams
 
+_NAN = float("nan")
+
 
 # --------------------------------------------------------------------------------------------------
 # design side
@@ -280,7 +282,12 @@ class Controller:
         """
         lo = self.u_min
         hi = self.u_max
-        # NaN falls through both comparisons and stays NaN: the supervisor catches it
+        # An infinite raw output is a broken controller, not a saturated one: it becomes NaN. NaN
+        # falls through both comparisons and stays NaN: the supervisor trips on it.
+        if u1 - u1 != 0.0:
+            u1 = _NAN
+        if u2 - u2 != 0.0:
+            u2 = _NAN
         u1 = lo if u1 < lo else (hi if u1 > hi else u1)
         u2 = lo if u2 < lo else (hi if u2 > hi else u2)
         n = self.output_average

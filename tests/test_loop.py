@@ -87,6 +87,28 @@ def test_each_trigger_latches_failsafe_and_zeroes_the_outputs(fault, reason, rin
     assert out["ticks"] * 1e-3 == pytest.approx(t_trip + 0.5, abs=0.01)
 
 
+def test_the_sim_error_fault_raises_once_then_the_sample_goes_stale():
+    from tdfh_rt.backends.base import BackendError, Command
+    from tdfh_rt.supervisor import ACTIVE
+    cfg, scen = C.load(None, "paper")
+    b = open_backend("sim://?fault=error@0.003", cfg, scen)
+    b.on_state(ACTIVE)
+    cmd = Command()
+    cmd.active = True
+    raised = []
+    for k in range(10):
+        try:
+            s = b.read()
+        except BackendError as e:
+            raised.append((k, str(e)))
+            s = b.sample
+        if k == 2:
+            last_fresh = (s.seq, s.arrival_ns, s.theta)
+        b.write(cmd)
+    assert raised == [(3, "injected backend fault")]
+    assert (s.seq, s.arrival_ns, s.theta) == last_fresh     # nothing new after the failure
+
+
 class LateClock(SimClock):
     """A simulated clock that wakes 1.5 periods late for the ticks in a window."""
 

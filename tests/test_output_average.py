@@ -70,6 +70,30 @@ def test_n_1_is_the_plain_clamp():
         assert (c.u_theta, c.u_psi) == (min(max(a, 0.0), 6.0), min(max(b, 0.0), 6.0))
 
 
+@pytest.mark.parametrize("n", [1, 20])
+def test_an_infinite_or_nan_raw_command_trips_instead_of_saturating(n):
+    """A clamp would turn +-inf into u_max/u_min, a valid-looking command: the stage makes it NaN, and
+    the supervisor trips 'non-finite controller output'."""
+    from tdfh_rt.supervisor import ACTIVE, Supervisor
+    for bad in (float("inf"), float("-inf"), float("nan")):
+        c = _stage(n)
+        c.feed(3.0, 3.0)
+        assert c.u_theta == c.u_theta                    # finite in, finite out
+        c.feed(bad, 3.0)
+        assert math.isnan(c.u_theta) and not math.isnan(c.u_psi)
+        c.feed(3.0, bad)
+        assert math.isnan(c.u_psi)
+        s = Supervisor(T, arm_time=0.0)
+        s.arm(0)
+        s.advance_arming(1)
+        assert s.state == ACTIVE
+        s.check_output(2, c.u_theta, c.u_psi)
+        assert s.reason == "non-finite controller output"
+        c.reset()
+        c.feed(3.0, 3.0)                                 # a re-arm starts from a cleared ring
+        assert c.u_theta == pytest.approx(3.0 / n) and c.u_psi == pytest.approx(3.0 / n)
+
+
 def test_running_sum_does_not_drift_and_is_deterministic():
     """2e5 ticks of values spanning 12 decades: the periodic exact recompute keeps the running sum
     equal to the exact mean of the window; two instances give the same bits."""

@@ -13,7 +13,7 @@ switches ``fault=KIND@SECONDS`` (repeatable, seconds of ACTIVE time) to exercise
 | ``nan`` | the measured angles are NaN |
 | ``invalid`` | the sample is flagged invalid |
 | ``estop`` / ``watchdog`` | the MCU reports its e-stop / its watchdog |
-| ``error`` | ``read`` raises a backend error |
+| ``error`` | ``read`` raises a backend error, once; then no fresh sample (the device is gone) |
 | ``jump`` | the measured pitch jumps by 0.5 rad (a rate trip) |
 | ``range`` | the measured pitch reads 1.5 rad (a range trip) |
 """
@@ -27,6 +27,7 @@ from tdfh_rt.supervisor import ACTIVE
 
 
 FAULTS = ("stale", "nan", "invalid", "estop", "watchdog", "error", "jump", "range")
+_NEVER = 1 << 62
 
 
 class SimBackend(Backend):
@@ -43,8 +44,7 @@ class SimBackend(Backend):
         self.clock = None  # set by the daemon: arrival times come from the loop's clock
         T = cfg.loop.period
         self.faults = dict(faults or {})
-        big = 1 << 62
-        self._f = {kind: (int(round(self.faults[kind] / T)) if kind in self.faults else big)
+        self._f = {kind: (int(round(self.faults[kind] / T)) if kind in self.faults else _NEVER)
                    for kind in FAULTS}
         s = self.sample
         s.valid = True
@@ -105,6 +105,10 @@ class SimBackend(Backend):
         f = self._f
         n = self.active_ticks
         if n >= f["error"]:
+            # once, as a real backend reports a failure; after it the device sends nothing new
+            f["error"] = _NEVER
+            if f["stale"] > n:
+                f["stale"] = n
             raise BackendError("injected backend fault")
         if n >= f["stale"]:
             return s  # nothing new: the sample keeps its old arrival time
