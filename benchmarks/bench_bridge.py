@@ -37,8 +37,11 @@ def bench_codec(n: int = 20000, rounds: int = 7) -> dict:
     cmds = [(i & 0xFFFF, 1200 + i % 50, 950 + i % 30, 1500 + i % 100, True) for i in range(n)]
     sink = []
     out = {}
+    # "command" is the daemon's write (the preallocated CommandEncoder); "command_alloc" the plain
+    # encode_command that allocates a frame per call, for comparison in the same run
     for name, enc, args, t in (("sensor", C.encode_sensor, sensor, C.SENSOR),
-                               ("command", C.encode_command, cmds, C.COMMAND)):
+                               ("command", C.CommandEncoder().encode, cmds, C.COMMAND),
+                               ("command_alloc", C.encode_command, cmds, C.COMMAND)):
         unpack = C.SENSOR_S.unpack if t == C.SENSOR else C.COMMAND_S.unpack
         d = C.Decoder({t: lambda p: sink.append(unpack(p))})
         per = []

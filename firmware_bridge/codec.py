@@ -10,11 +10,11 @@ Serial frame on the wire::
 
 ``payload`` starts with a type byte; every type has one fixed length. All integers are little-endian.
 
-Real-time side: ``crc32c``, ``cobs_encode``, ``cobs_decode``, the ``encode_*`` functions the loop and
-the emulator call per tick, ``Decoder.feed`` and the CAN functions (``can_sensor``, ``can_command``,
-``pair_check``, ``payload_of_can``). They are
-scalar code on preallocated tables and structs: no logging, no exceptions out of the decoder, no
-per-call dictionaries. Everything else here (``decode_frame``, ``describe``) is for tests and tools.
+Real-time side: ``crc32c``, ``cobs_encode``, ``cobs_decode``, the ``encode_*`` functions the
+emulator calls per tick, ``CommandEncoder`` (the daemon's 1 kHz command, into buffers allocated
+once), ``Decoder.feed`` and the CAN functions (``can_sensor``, ``can_command``, ``pair_check``,
+``payload_of_can``). They are scalar code on preallocated tables and structs: no logging, no
+exceptions out of the decoder, no per-call dictionaries. Everything else here (``decode_frame``, ``describe``) is for tests and tools.
 """
 
 from __future__ import annotations
@@ -266,6 +266,65 @@ def encode_command(seq: int, mr_us: int, tr_us: int, servo_us: int, armed: bool)
     p = COMMAND_S.pack(COMMAND, seq & 0xFFFF, mr_us & 0xFFFF, tr_us & 0xFFFF,
                        servo_us | (CMD_ARMED if armed else 0))
     return cobs_encode(p + CRC_S.pack(crc32c(p)))
+
+
+class CommandEncoder:
+    """COMMAND frames (serial) and CAN 0x100 data written into buffers allocated once, for the
+    daemon's 1 kHz write: ``frame`` and ``can_data`` are the same bytearrays on every call and hold
+    exactly what ``encode_command`` and ``can_command`` return. Real-time side (daemon)."""
+
+    __slots__ = ("_payload", "_raw", "frame", "can_data", "_crc")
+
+    _RAW = struct.Struct("<BHHHHI")      # the payload and its CRC, one pack
+    _CAN = struct.Struct("<HHHH")
+
+    def __init__(self) -> None:
+        self._payload = bytearray(COMMAND_S.size)
+        self._raw = bytearray(self._RAW.size)
+        #: the serial frame: COBS adds one code byte to a block shorter than 254, then the delimiter
+        self.frame = bytearray(self._RAW.size + 2)
+        self.can_data = bytearray(self._CAN.size)
+        self._crc = _FIXED[COMMAND_S.size]
+
+    def encode(self, seq: int, mr_us: int, tr_us: int, servo_us: int, armed: bool) -> bytearray:
+        """The serial COMMAND frame, in ``frame``. Real-time side: packs into the buffers and COBS
+        encodes in place, no new container."""
+        if servo_us < 0:
+            servo_us = 0
+        elif servo_us > CMD_SERVO_MASK:
+            servo_us = CMD_SERVO_MASK
+        word = servo_us | (CMD_ARMED if armed else 0)
+        seq &= 0xFFFF
+        mr_us &= 0xFFFF
+        tr_us &= 0xFFFF
+        COMMAND_S.pack_into(self._payload, 0, COMMAND, seq, mr_us, tr_us, word)
+        self._RAW.pack_into(self._raw, 0, COMMAND, seq, mr_us, tr_us, word, self._crc(self._payload))
+        out = self.frame
+        at = 0          # where the code byte of the current block goes
+        code = 1
+        j = 1
+        for b in self._raw:
+            if b == 0:
+                out[at] = code
+                at = j
+                code = 1
+            else:
+                out[j] = b
+                code += 1
+            j += 1
+        out[at] = code
+        out[j] = 0
+        return out
+
+    def encode_can(self, seq: int, mr_us: int, tr_us: int, servo_us: int, armed: bool) -> bytearray:
+        """The CAN 0x100 data, in ``can_data``. Real-time side."""
+        if servo_us < 0:
+            servo_us = 0
+        elif servo_us > CMD_SERVO_MASK:
+            servo_us = CMD_SERVO_MASK
+        self._CAN.pack_into(self.can_data, 0, seq & 0xFFFF, mr_us & 0xFFFF, tr_us & 0xFFFF,
+                            servo_us | (CMD_ARMED if armed else 0))
+        return self.can_data
 
 
 def status_payload(fw_major: int, fw_minor: int, state: int, wd_trips: int, rx_bad: int,

@@ -86,6 +86,27 @@ def test_vectors_fast_encoders_match_the_generic_path():
             f = msg_fields(kv)
             assert (bytes(C.encode_command(f["seq"], f["mr"], f["tr"], f["servo"], bool(f["armed"])))
                     == bytes.fromhex(kv["wire"]))
+            assert (bytes(ENC.encode(f["seq"], f["mr"], f["tr"], f["servo"], bool(f["armed"])))
+                    == bytes.fromhex(kv["wire"]))
+
+
+ENC = C.CommandEncoder()
+
+
+@given(seq=st.integers(0, 0x1FFFF), mr=st.integers(0, 0xFFFF) | st.sampled_from([0, 256, 512, 65280]),
+       tr=st.integers(0, 0xFFFF) | st.sampled_from([0, 256, 512]), servo=st.integers(-100, 5000),
+       armed=st.booleans())
+@settings(max_examples=500, deadline=None)
+def test_the_daemons_command_encoder_writes_the_same_bytes_into_its_own_buffers(seq, mr, tr, servo, armed):
+    """The preallocated encoder of the 1 kHz write: byte for byte what ``encode_command`` and
+    ``can_command`` give (zero bytes anywhere included), always in the same two buffers."""
+    frame = ENC.encode(seq, mr, tr, servo, armed)
+    assert frame is ENC.frame and bytes(frame) == bytes(C.encode_command(seq, mr, tr, servo, armed))
+    f = C.decode_frame(bytes(frame))
+    assert (f["seq"], f["mr"], f["tr"], f["servo"], f["armed"]) == (
+        seq & 0xFFFF, mr, tr, min(max(servo, 0), 0xFFF), int(armed))
+    data = ENC.encode_can(seq, mr, tr, servo, armed)
+    assert data is ENC.can_data and bytes(data) == C.can_command(seq, mr, tr, servo, armed)
 
 
 def test_vectors_bad_frames_are_refused_for_the_stated_reason():

@@ -73,6 +73,7 @@ class BridgeBackend(Backend):
         self._seq16 = self._t32 = self._pc32 = self._yc32 = 0
         self._seq = self._t = self._pc = self._yc = 0
         self._zero_servo = int(round(cfg.servo.center_us))
+        self._enc = C.CommandEncoder()     # the 1 kHz command, into buffers allocated once
         # counters
         self.samples = 0
         self.flushed = 0

@@ -80,7 +80,9 @@ class CanBackend(BridgeBackend):
                                + (f" (is it up? ip link show {self.channel})"
                                   if self.interface == "socketcan" else "")) from None
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in C.CAN_FROM_MCU])
-        self._msg = can.Message(arbitration_id=C.CAN_CMD, is_extended_id=False, data=bytearray(8))
+        # the message's data is the encoder's buffer (python-can keeps a bytearray as given), so a
+        # command is packed straight into it
+        self._msg = can.Message(arbitration_id=C.CAN_CMD, is_extended_id=False, data=self._enc.can_data)
         self._can_error = can.CanError
         deadline = time.monotonic() + self.hello_timeout
         next_req = 0.0
@@ -216,7 +218,7 @@ class CanBackend(BridgeBackend):
     def write(self, cmd) -> None:
         """One COMMAND frame (0x100). Real-time side."""
         m = self._msg
-        m.data[:] = C.can_command(cmd.seq, cmd.pulse_mr, cmd.pulse_tr, cmd.pulse_servo, cmd.armed)
+        self._enc.encode_can(cmd.seq, cmd.pulse_mr, cmd.pulse_tr, cmd.pulse_servo, cmd.armed)
         try:
             self.bus.send(m)
         except self._can_error:

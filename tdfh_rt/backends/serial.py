@@ -303,7 +303,7 @@ class SerialBackend(BridgeBackend):
         """One COMMAND frame, never blocking. Real-time side."""
         if self.fd < 0:
             return
-        frame = C.encode_command(cmd.seq, cmd.pulse_mr, cmd.pulse_tr, cmd.pulse_servo, cmd.armed)
+        frame = self._enc.encode(cmd.seq, cmd.pulse_mr, cmd.pulse_tr, cmd.pulse_servo, cmd.armed)
         try:
             n = os.write(self.fd, frame)
         except BlockingIOError:
