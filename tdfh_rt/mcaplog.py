@@ -4,11 +4,13 @@ Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file with
 
 - ``/tdfh/tick``: every 1 kHz record, the fields of ``tdfh_rt.record.RECORD_FIELDS`` plus
   ``state_name``; log time = run start (wall clock) + ``t_loop``.
-- ``/tdfh/events``: state changes, failsafe reasons, dropped records, logging start and stop, and
-  every command forwarded to the loop (ctl or MAVLink) with its answer.
+- ``/tdfh/events``: state changes, failsafe reasons, dropped records, slots the loop skipped after a
+  late wake (``overrun``: no tick ran, so no record is missing), logging start and stop, and every
+  command forwarded to the loop (ctl or MAVLink) with its answer.
 - ``/tdfh/config``: the full validated config and the scenario, once, at the start.
 - metadata ``tdfh-rt``: version, git describe, host, scenario, case, controller, backend, seed.
-- metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing and nulls counted by the writer.
+- metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing, skipped slots and nulls counted
+  by the writer.
 
 **Why JSON and not protobuf.** Measured on this machine, ``json.dumps`` of one tick (42 fields) plus
 ``add_message`` costs about 25 us, i.e. 2.5 % of one core at 1 kHz, in the sidecar; the loop only
@@ -144,6 +146,8 @@ class McapLogger:
         self.nulls = 0
         self.gaps = 0
         self.missing = 0
+        self.skipped = 0          # jumps into a FLAG_OVERRUN record: the loop skipped late slots
+        self.skipped_ticks = 0
         self._last_seq = None
         self._last_tloop = 0.0
         self._last_state = None
@@ -201,9 +205,16 @@ class McapLogger:
         for r in records:
             seq = r[i_seq]
             if self._last_seq is not None and seq != self._last_seq + 1:
-                self.gaps += 1
-                self.missing += seq - self._last_seq - 1
-                self._event(seq, r[i_tloop], "drop", f"{seq - self._last_seq - 1} record(s) missing")
+                n = seq - self._last_seq - 1
+                if n > 0 and r[i_flags] & R.FLAG_OVERRUN:
+                    # the loop woke late and skipped these slots: no tick ran, nothing is missing
+                    self.skipped += 1
+                    self.skipped_ticks += n
+                    self._event(seq, r[i_tloop], "overrun", f"{n} slot(s) skipped after a late wake")
+                else:
+                    self.gaps += 1
+                    self.missing += n
+                    self._event(seq, r[i_tloop], "drop", f"{n} record(s) missing")
             self._last_seq = seq
             self._last_tloop = r[i_tloop]
             state = r[i_state]
@@ -235,7 +246,8 @@ class McapLogger:
 
     def close(self) -> dict:
         out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,
-               "missing": self.missing, "nulls": self.nulls, "stopped": self.stopped}
+               "missing": self.missing, "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
+               "nulls": self.nulls, "stopped": self.stopped}
         if self.stopped:
             return out
         try:

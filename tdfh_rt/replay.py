@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC
+from tdfh_rt.record import FLAG_OVERRUN
 
 
 class LogError(Exception):
@@ -88,6 +89,7 @@ def info(path) -> dict:
            "duration_s": ((st.message_end_time - st.message_start_time) / 1e9) if st else None,
            "run": run,
            "drops": {"gaps": int(end.get("gaps", 0)), "missing": int(end.get("missing", 0)),
+                     "skipped": int(end.get("skipped", 0)), "skipped_ticks": int(end.get("skipped_ticks", 0)),
                      "nulls": int(end.get("nulls", 0))} if end else None}
     if TICK_TOPIC not in channels:
         raise LogError(f"{p}: an MCAP file, but not a tdfh-rt run log (no {TICK_TOPIC} channel)")
@@ -224,8 +226,12 @@ def verify(path) -> dict:
     log = load(path)
     cfg, _ = _config_of(log)
     name = log.config["controller"]
-    seqs = [d["seq"] for d in log.ticks]
-    gaps = [(a, b) for a, b in zip(seqs, seqs[1:]) if b != a + 1]
+    # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
+    # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
+    # record, after which the controller's state cannot be rebuilt.
+    t = log.ticks
+    gaps = [(a["seq"], b["seq"]) for a, b in zip(t, t[1:])
+            if b["seq"] != a["seq"] + 1 and not (b["seq"] > a["seq"] and (b.get("flags") or 0) & FLAG_OVERRUN)]
     if gaps:
         a, b = gaps[0]
         return {"ok": False, "ticks": 0, "first_difference": None,
@@ -339,7 +345,8 @@ def cmd_info(args) -> int:
         print("  run: " + ", ".join(f"{k} {run[k]}" for k in ("scenario", "case", "controller", "backend",
                                                               "git", "host") if k in run))
     d = out["drops"]
-    print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s)" if d
+    print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s); "
+          f"{d['skipped_ticks']} slot(s) skipped by the loop after late wakes" if d
           else "  drops: unknown (no end-of-run summary: the run did not finish cleanly)")
     return 0
 

@@ -87,7 +87,7 @@ def test_log_info(run20):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["channels"]["/tdfh/tick"]["messages"] == 22001
-    assert info["drops"] == {"gaps": 0, "missing": 0, "nulls": 0}
+    assert info["drops"] == {"gaps": 0, "missing": 0, "skipped": 0, "skipped_ticks": 0, "nulls": 0}
     assert info["duration_s"] == pytest.approx(21.999, abs=0.01)
     r = tdfh("log", "info", str(path))
     assert "/tdfh/tick" in r.stdout and "drops during the run: 0" in r.stdout
@@ -282,3 +282,89 @@ def test_foreign_mcap_exits_2(tmp_path):
         assert r.returncode == 2 and "not a tdfh-rt run log" in r.stderr, r.stderr
     r = tdfh("replay", str(p))
     assert r.returncode == 2 and "--verify" in r.stderr
+
+
+class _LateClock:
+    """A simulated clock that wakes 2.5 periods late at the given deadlines (the loop skips two slots)."""
+
+    def __init__(self, late_at_s):
+        from tdfh_rt.timing import SimClock
+        self.c = SimClock()
+        self.late = {int(round(t * 1e9)) for t in late_at_s}
+
+    def now(self):
+        return self.c.now()
+
+    def sleep_until(self, deadline_ns):
+        if deadline_ns in self.late:
+            deadline_ns += 2_500_000
+        return self.c.sleep_until(deadline_ns)
+
+    def __getattr__(self, name):
+        return getattr(self.c, name)
+
+
+class _Losing:
+    """A record sink that loses the records with the given sequence numbers (a full ring)."""
+
+    def __init__(self, inner, lose):
+        self.inner, self.lose = inner, set(lose)
+        self.capacity = inner.capacity
+        self.pending = inner.pending
+
+    def push(self, rec):
+        return True if rec.seq in self.lose else self.inner.push(rec)
+
+
+def _logged_run(path, *, late_at_s=(), lose=()):
+    """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes or lost
+    records injected; the tuned output average on, so the controller carries history."""
+    from tdfh_rt import config as C
+    from tdfh_rt.actuation import servo_from_config
+    from tdfh_rt.backends.sim import SimBackend
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.daemon import logger_spec
+    from tdfh_rt.disturbance import phi_case
+    from tdfh_rt.loop import Loop
+    from tdfh_rt.runlog import DirectSink
+    from tdfh_rt.supervisor import supervisor_from_config
+    cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
+    backend = SimBackend(cfg, scen, seed=0)
+    backend.url = "sim://?seed=0"
+    _, kw = logger_spec(path, cfg, scen, controller="ffc", case=3, backend=backend.url, seed=0,
+                        lockstep=True)
+    logger = McapLogger(**kw)
+    direct = DirectSink(logger)
+    loop = Loop(cfg=cfg, scenario=scen, controller=make_controller("ffc", cfg), backend=backend,
+                supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg), phi_of=phi_case(3),
+                clock=_LateClock(late_at_s), ring=_Losing(direct, lose), record=R.TickRecord(),
+                duration=4.0, auto_arm=True)
+    out = loop.run()
+    direct.flush()
+    return out, logger.close()
+
+
+def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goes_on(tmp_path):
+    """A late wake makes the loop skip its slots (no tick, no step, FLAG_OVERRUN on the next record):
+    the log says 'overrun', not 'drop', and replay --verify checks every tick that ran. A record that
+    was lost (the loop did tick) still ends the verification: the controller's history is gone."""
+    from tdfh_rt import replay
+    path = tmp_path / "late.mcap"
+    out, log = _logged_run(path, late_at_s=(0.3, 3.0))       # one while arming, one while ACTIVE
+    assert out["overruns"] == 4 and out["final_state"] == "DISARMED"
+    assert (log["gaps"], log["missing"], log["skipped"], log["skipped_ticks"]) == (0, 0, 2, 4)
+    loaded = replay.load(path)
+    assert [e["detail"] for e in loaded.events if e["kind"] == "overrun"] == [
+        "2 slot(s) skipped after a late wake"] * 2
+    assert not [e for e in loaded.events if e["kind"] == "drop"]
+    v = replay.verify(path)
+    assert v["ok"] and v["ticks"] == sum(1 for d in loaded.ticks if d["state"] == 2) > 1900, v
+    r = tdfh("log", "info", str(path), "--json")
+    assert json.loads(r.stdout)["drops"] == {"gaps": 0, "missing": 0, "skipped": 2, "skipped_ticks": 4,
+                                              "nulls": 0}
+
+    lost = tmp_path / "lost.mcap"
+    _, log = _logged_run(lost, lose=(3000,))
+    assert (log["gaps"], log["missing"], log["skipped"]) == (1, 1, 0)
+    v = replay.verify(lost)
+    assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
