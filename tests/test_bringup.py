@@ -27,6 +27,10 @@ CONFIG = """\
 arm_time = 0.5
 """
 OFF, ACTIVE = C.CAL_OFF, C.CAL_ACTIVE
+#: The emulated MCU's watchdogs at 100 ms (the most a default config accepts) instead of 50. The tool
+#: is an ordinary process that feeds them every 10 ms; on a loaded machine it can be held off for 50 ms,
+#: which the MCU rightly takes for a dead host. What these tests check does not depend on the limit.
+SLACK = ("--watchdog-ms", "100")
 
 
 class Operator:
@@ -67,8 +71,16 @@ class Operator:
         self.type(text)
 
     def type(self, text: str) -> None:
-        self.p.stdin.write(text + "\n")
-        self.p.stdin.flush()
+        try:
+            self.p.stdin.write(text + "\n")
+            self.p.stdin.flush()
+        except BrokenPipeError:
+            self.p.wait(timeout=30)
+            rest = []
+            while (line := self.lines.get(timeout=5)) is not None:
+                rest.append(line)
+            raise AssertionError(f"the tool ended before '{text}' was typed (exit {self.p.returncode}):\n"
+                                 f"{''.join(self.seen + rest)}{self.p.stderr.read()}") from None
 
     def finish(self) -> tuple[int, str, str]:
         try:
@@ -220,7 +232,7 @@ def test_servo_points_fit_writes_the_config_and_a_bad_config_is_left_alone(tmp_p
 # ------------------------------------------------------------------------------------ against the MCU
 
 def test_calibrate_esc_goes_max_then_min_inside_the_calibration_mode(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "esc", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "esc", *SLACK, "--config", str(cfgfile))
     op = Operator("calibrate", "esc", "--backend", f"serial://{emu.link}", "--props-off", "--config",
                   str(cfgfile))
     op.answer("Type 'props off'", "props off")
@@ -244,7 +256,7 @@ def test_calibrate_esc_goes_max_then_min_inside_the_calibration_mode(tmp_path, c
 
 
 def test_calibrate_esc_refuses_without_the_typed_confirmation(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "noconf", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "noconf", *SLACK, "--config", str(cfgfile))
     op = Operator("calibrate", "esc", "--backend", f"serial://{emu.link}", "--props-off")
     op.answer("Type 'props off'", "yes")
     rc, out, _ = op.finish()
@@ -255,7 +267,7 @@ def test_calibrate_esc_refuses_without_the_typed_confirmation(tmp_path, cfgfile)
 
 
 def test_calibrate_esc_abort_at_max_and_end_of_input_zero_the_escs(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "abort", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "abort", *SLACK, "--config", str(cfgfile))
     op = Operator("calibrate", "esc", "--backend", f"serial://{emu.link}", "--props-off", "--rotor", "main")
     op.answer("Type 'props off'", "props off")
     op.answer("unpowered?", "yes")
@@ -271,7 +283,7 @@ def test_calibrate_esc_abort_at_max_and_end_of_input_zero_the_escs(tmp_path, cfg
 
 
 def test_calibrate_esc_is_refused_by_the_mcu_while_the_estop_is_open(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "estop", "--config", str(cfgfile), "--fault", "estop@0", "--fault-clock", "start")
+    emu = Emu(tmp_path, "estop", *SLACK, "--config", str(cfgfile), "--fault", "estop@0", "--fault-clock", "start")
     op = Operator("calibrate", "esc", "--backend", f"serial://{emu.link}", "--props-off")
     op.answer("Type 'props off'", "props off")
     op.answer("unpowered?", "yes")
@@ -282,7 +294,7 @@ def test_calibrate_esc_is_refused_by_the_mcu_while_the_estop_is_open(tmp_path, c
 
 
 def test_a_killed_calibration_ends_by_the_mcu_watchdog(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "kill", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "kill", *SLACK, "--config", str(cfgfile))
     op = Operator("calibrate", "esc", "--backend", f"serial://{emu.link}", "--props-off")
     op.answer("Type 'props off'", "props off")
     op.answer("unpowered?", "yes")
@@ -299,7 +311,7 @@ def test_a_killed_calibration_ends_by_the_mcu_watchdog(tmp_path, cfgfile):
 
 
 def test_check_motors_spins_each_rotor_alone_at_the_low_pulse(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "motors", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "motors", *SLACK, "--config", str(cfgfile))
     op = Operator("check", "motors", "--backend", f"serial://{emu.link}", "--props-off", "--seconds", "1",
                   "--pulse-us", "880", "--config", str(cfgfile))
     op.answer("e-stop in reach", "props off")
@@ -320,7 +332,7 @@ def test_check_motors_spins_each_rotor_alone_at_the_low_pulse(tmp_path, cfgfile)
 
 
 def test_check_motors_stops_at_once_on_enter_and_reports_a_no(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "stop", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "stop", *SLACK, "--config", str(cfgfile))
     op = Operator("check", "motors", "--backend", f"serial://{emu.link}", "--props-off", "--seconds", "8",
                   "--config", str(cfgfile))
     op.answer("e-stop in reach", "props off")
@@ -336,7 +348,7 @@ def test_check_motors_stops_at_once_on_enter_and_reports_a_no(tmp_path, cfgfile)
 
 
 def test_calibrate_servo_visits_the_pulses_and_writes_the_fit(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "servo", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "servo", *SLACK, "--config", str(cfgfile))
     true_center, true_scale = 1490.0, 620.0      # the "protractor" reads this map, within 0.2 deg
     pulses = [1200, 1350, 1500, 1650, 1800]
     op = Operator("calibrate", "servo", "--backend", f"serial://{emu.link}", "--config", str(cfgfile),
@@ -358,7 +370,7 @@ def test_calibrate_servo_visits_the_pulses_and_writes_the_fit(tmp_path, cfgfile)
 
 
 def test_check_sensors_watch_shows_the_rest_angle_and_the_guided_check_fails_without_motion(tmp_path, cfgfile):
-    emu = Emu(tmp_path, "sensors", "--config", str(cfgfile))
+    emu = Emu(tmp_path, "sensors", *SLACK, "--config", str(cfgfile))
     r = subprocess.run([PY, "-m", "tdfh_rt", "check", "sensors", "--backend", f"serial://{emu.link}",
                         "--watch", "1.5"], capture_output=True, text=True, env=env(), timeout=60,
                        stdin=subprocess.DEVNULL)

@@ -176,9 +176,17 @@ def test_crash_loses_at_most_about_a_second_and_recover(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "tdfh_rt", "run", "--duration", "0", "--quiet",
                           "--log", str(path), "--ctl-socket", str(sock)], env=clean_env(),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    time.sleep(6.0)
+    # run until the sidecar has taken 6 s of ticks (a loaded machine starts the daemon slowly)
+    received = 0
+    t_end = time.monotonic() + 120
+    while received < 6000 and time.monotonic() < t_end and p.poll() is None:
+        st = tdfh("ctl", "--socket", str(sock), "status", timeout=30)
+        if st.returncode == 0:
+            received = json.loads(st.stdout)["received"]
+        time.sleep(0.2)
     os.killpg(p.pid, signal.SIGKILL)    # the daemon and its sidecar die without finishing the file
     p.wait()
+    assert received >= 6000, "the daemon did not get going"
     r = tdfh("log", "info", str(path))
     assert r.returncode == 2 and "log recover" in r.stderr and "Traceback" not in r.stderr
     r = tdfh("replay", str(path), "--verify")
@@ -187,8 +195,9 @@ def test_crash_loses_at_most_about_a_second_and_recover(tmp_path):
     r = tdfh("log", "recover", str(path), str(fixed))
     assert r.returncode == 0, r.stderr
     saved = int(r.stdout.split()[1])
-    # ~6 s of ticks were produced; at most about 1 s may be lost
-    assert saved >= 4000
+    # at least `received` ticks had reached the writer; at most about 1 s (the flush interval, plus
+    # the chunk being filled) may be lost
+    assert saved >= received - 1500
     _, meta, topics = read_all(fixed)
     n = len(topics["/tdfh/tick"])
     assert n >= 4000 and "tdfh-rt" in meta and len(topics["/tdfh/config"]) == 1
