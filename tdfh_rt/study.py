@@ -205,15 +205,21 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(res: dict, out_dir) -> None:
-    """results.json, table.md and the figures."""
+def _write_results(res: dict, out_dir, table: str):
+    """results.json and table.md into ``out_dir``, each written atomically; returns the directory."""
     import json
     from pathlib import Path
-    out = Path(out_dir)
+
     from tdfh_rt.fileio import write_atomic
+    out = Path(out_dir)
     write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
-    write_atomic(out / "table.md", format_table(res) + "\n")
-    figures(res, out)
+    write_atomic(out / "table.md", table + "\n")
+    return out
+
+
+def write_outputs(res: dict, out_dir) -> None:
+    """results.json, table.md and the figures."""
+    figures(res, _write_results(res, out_dir, format_table(res)))
 
 
 def figures(res: dict, out) -> None:
@@ -361,14 +367,8 @@ def format_effort_table(res: dict) -> str:
 
 def write_effort_outputs(res: dict, out_dir) -> None:
     """results.json, table.md and ise_vs_effort.png."""
-    import json
-    from pathlib import Path
-
     from tdfh_rt.plots import _save, plt
-    out = Path(out_dir)
-    from tdfh_rt.fileio import write_atomic
-    write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
-    write_atomic(out / "table.md", format_effort_table(res) + "\n")
+    out = _write_results(res, out_dir, format_effort_table(res))
     fig, ax = plt.subplots(figsize=(7, 5))
     for k, label in (("ffc", "FFC (tuned)"), ("lqr", "LQR (tuned)")):
         labels: dict = {}          # weights that chose the same design share one point

@@ -203,16 +203,8 @@ def cmd_study_robustness(args) -> int:
                          progress=not args.no_progress)
     res["meta"]["executor"] = args.executor
     res["meta"]["actuation"] = args.actuation or "realistic"
-    if out_dir:
-        write_outputs(res, out_dir)
-    if args.json:
-        json.dump({"meta": res["meta"], "summary": res["summary"]}, sys.stdout, indent=1, allow_nan=False)
-        sys.stdout.write("\n")
-    else:
-        print(format_table(res))
-        if out_dir:
-            print(f"wrote {out_dir}/", file=sys.stderr)
-    return EXIT_OK
+    return _report(args, out_dir, res, write_outputs, format_table,
+                   {"meta": res["meta"], "summary": res["summary"]})
 
 
 def cmd_study_effort(args) -> int:
@@ -241,13 +233,19 @@ def cmd_study_effort(args) -> int:
                            spaces=spaces)
     res["meta"]["output_average"] = navg
     res["meta"]["executor"] = args.executor
+    return _report(args, out_dir, res, write_effort_outputs, format_effort_table, res)
+
+
+def _report(args, out_dir, res: dict, write, fmt, json_out: dict) -> int:
+    """A study's ending: its files into ``out_dir`` (if given), then ``json_out`` (--json) or the
+    table ``fmt(res)`` on stdout."""
     if out_dir:
-        write_effort_outputs(res, out_dir)
+        write(res, out_dir)
     if args.json:
-        json.dump(res, sys.stdout, indent=1, allow_nan=False)
+        json.dump(json_out, sys.stdout, indent=1, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(format_effort_table(res))
+        print(fmt(res))
         if out_dir:
             print(f"wrote {out_dir}/", file=sys.stderr)
     return EXIT_OK
