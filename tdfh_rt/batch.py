@@ -270,6 +270,7 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
     ri = 0
     qm = np.empty((2, N))
     tmp = np.empty((2, N))
+    b_fin = np.empty((2, N))        # the raw command with infinities made NaN
 
     kind = key[0]
     # the output stage: clamp, then the moving average of ``Controller._output`` (same operations)
@@ -427,11 +428,15 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
                 sub(gff * c, acc, out=raw)
                 z += T * em
             u = b_u[j]
+            # as the scalar output stage: an infinite raw command becomes NaN (raw + 0 raw), and
             # maximum/minimum propagate NaN, as the scalar clamp does
+            fin = b_fin
+            np.multiply(raw, 0.0, out=fin)
+            fin += raw
             if navg == 1:
-                np.minimum(np.maximum(raw, lo), hi, out=u)
+                np.minimum(np.maximum(fin, lo), hi, out=u)
             else:
-                np.minimum(np.maximum(raw, lo), hi, out=a_sat)
+                np.minimum(np.maximum(fin, lo), hi, out=a_sat)
                 sub(a_sat, a_ring[a_i], out=tmp)
                 a_sum += tmp
                 a_ring[a_i] = a_sat

@@ -186,3 +186,19 @@ def test_executor_spec_parsing():
     assert parse_executor("dask://127.0.0.1:8786") == ("dask", "tcp://127.0.0.1:8786")
     ex = make_executor("local", 1)
     assert ex.map(math.sqrt, [4.0, 9.0]) == [2.0, 3.0]
+
+
+@pytest.mark.parametrize("avg", [1, 20])
+def test_an_infinite_command_diverges_the_run_in_both_paths(avg):
+    """An infinite pitch gain makes the command +-inf on the first pitch error: the output stage makes
+    it NaN (not a saturated command), in the scalar controller and in the batch alike, and the run is
+    flagged diverged, not flown at full throttle."""
+    cfg, scen = load(None, None)
+    K = np.array(PAPER_K, float)
+    K[0, 0] = math.inf
+    spec = ControllerSpec("lqr", K=tuple(map(tuple, K)), output_average=avg)
+    batch = simulate_batch(cfg, scen, [RunSpec(spec, case=1)], duration=1.0)[0]
+    ctrl = spec.build(cfg)
+    ctrl.step(0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert math.isinf(ctrl.u_theta_raw) and math.isnan(ctrl.u_theta)
+    assert batch["diverged"] and batch["final_theta"] is None
