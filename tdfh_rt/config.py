@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tdfh_rt import model as _model
+from tdfh_rt.ffc import OUTPUT_AVERAGE_MAX
 
 _STRICT = ConfigDict(strict=True, frozen=True, extra="forbid")
 
@@ -126,7 +127,6 @@ class AxisDesignConfig(_Model):
 #: ``output_average``: ticks of the controller's output moving average (the host-side anti-alias
 #: filter for the ESC's sample-and-hold, docs/control.md); 1 = off, the paper's controllers.
 #: The largest length is the controllers' own limit (``ffc.OUTPUT_AVERAGE_MAX``).
-from tdfh_rt.ffc import OUTPUT_AVERAGE_MAX  # noqa: E402
 _OUTPUT_AVERAGE_DOC = ("ticks: send the ESC the mean of the last N clamped commands (anti-alias "
                        "filter for its 50 Hz latch; N = esc_period_ticks puts the zeros at every "
                        "multiple of the ESC rate); 1 = off")
