@@ -14,7 +14,7 @@ import signal
 import sys
 from pathlib import Path
 
-from tdfh_rt.cli import EXIT_OK, EXIT_USAGE, UsageError, _writable_dir, _writable_file
+from tdfh_rt.cli import EXIT_OK, UsageError, _writable_dir, _writable_file
 
 EXIT_FAILSAFE = 3
 

@@ -2,7 +2,6 @@
 failsafe trigger through the real loop (the sim backend's fault switches), overruns on an injected
 clock, re-arming, and the modes."""
 
-import math
 
 import pytest
 

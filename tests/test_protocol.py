@@ -3,7 +3,6 @@ guarantees, property tests of the streaming decoder, and the MCU rules of the em
 
 from __future__ import annotations
 
-import struct
 import subprocess
 import sys
 from itertools import combinations

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 
 from firmware_bridge import codec as C
-from tdfh_rt.backends.base import Backend, BackendError, Sample
+from tdfh_rt.backends.base import Backend, BackendError
 from tdfh_rt.timing import LatencyHist
 
 TWO_PI = 2.0 * math.pi
