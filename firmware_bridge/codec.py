@@ -62,8 +62,10 @@ F_ARMED = 0x08       # the ESC outputs follow the commands
 F_CALIB = 0x10       # ESC-calibration mode
 F_LINK = 0x20        # a valid command arrived within the watchdog time
 F_ARM_REFUSED = 0x40  # armed commands are refused until a disarmed command arrives
+F_BOOT = 0x80        # no disarmed command since the MCU booted: armed commands are refused
 SENSOR_FLAG_NAMES = {F_ENC_FAULT: "enc_fault", F_ESTOP: "estop", F_WATCHDOG: "watchdog",
-                     F_ARMED: "armed", F_CALIB: "calib", F_LINK: "link", F_ARM_REFUSED: "arm_refused"}
+                     F_ARMED: "armed", F_CALIB: "calib", F_LINK: "link", F_ARM_REFUSED: "arm_refused",
+                     F_BOOT: "boot"}
 
 # COMMAND: the last u16 holds the servo pulse (bits 0-11) and the flags (bits 12-15)
 CMD_SERVO_MASK = 0x0FFF

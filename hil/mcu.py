@@ -30,6 +30,7 @@ class Mcu:
         self.armed = self.link = self.have_cmd = False
         self.wd_latched = self.estop_latched = self.estop_input = self.arm_refused = False
         self.enc_fault = False
+        self.boot = True           # cleared by the first valid disarmed command (the arming edge)
         self.last_cmd_ms = 0
         self.cmd_mr = self.cmd_tr = C.ESC_ZERO_US
         self.cmd_servo = servo_center_us
@@ -80,8 +81,9 @@ class Mcu:
                 self.estop_latched = False
             self.arm_refused = False
             self.enc_fault = False
+            self.boot = False
             return True
-        if self.wd_latched or self.estop_latched or self.estop_input or self.cal_state != C.CAL_OFF:
+        if self.boot or self.wd_latched or self.estop_latched or self.estop_input or self.cal_state != C.CAL_OFF:
             self.cal_state = C.CAL_OFF
             self.armed = False
             self.arm_refused = True
@@ -214,6 +216,8 @@ class Mcu:
             f |= C.F_LINK
         if self.arm_refused:
             f |= C.F_ARM_REFUSED
+        if self.boot:
+            f |= C.F_BOOT
         self.flags = f
         self.frame_seq = self.seq          # the SENSOR frame of this tick carries this sequence
         self.seq = (self.seq + 1) & 0xFFFF

@@ -16,6 +16,7 @@ void tdfh_mcu_init(tdfh_mcu_t *m, const tdfh_mcu_config_t *cfg, uint32_t seed)
     tdfh_zero(m, sizeof(*m));
     m->cfg = *cfg;
     m->rng = seed;
+    m->boot = 1;
     m->out.mr_us = TDFH_ESC_ZERO_US;
     m->out.tr_us = TDFH_ESC_ZERO_US;
     m->out.servo_us = cfg->servo_center_us;
@@ -46,9 +47,10 @@ static void on_command(tdfh_mcu_t *m, const tdfh_command_t *c)
             m->estop_latched = 0;
         m->arm_refused = 0;
         m->enc_fault = 0;
+        m->boot = 0;
         return;
     }
-    if (m->wd_latched || m->estop_latched || m->estop_input || m->cal_state != TDFH_CAL_OFF) {
+    if (m->boot || m->wd_latched || m->estop_latched || m->estop_input || m->cal_state != TDFH_CAL_OFF) {
         if (m->cal_state != TDFH_CAL_OFF)
             exit_calibration(m);
         m->armed = 0;
@@ -217,6 +219,8 @@ void tdfh_mcu_tick(tdfh_mcu_t *m, uint32_t t_us, int32_t pitch, int32_t yaw, int
         flags |= TDFH_F_LINK;
     if (m->arm_refused)
         flags |= TDFH_F_ARM_REFUSED;
+    if (m->boot)
+        flags |= TDFH_F_BOOT;
     tdfh_zero(sensor, sizeof(*sensor));
     sensor->type = TDFH_SENSOR;
     sensor->u.sensor.flags = flags;

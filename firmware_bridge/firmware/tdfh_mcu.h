@@ -14,6 +14,9 @@
  * - The e-stop input opening does the same at once, and latches (F_ESTOP) until the input is
  *   closed and a disarmed command arrives.
  * - An armed command is refused (F_ARM_REFUSED) while any latch is set or in calibration.
+ * - After boot an armed command is refused until a disarmed command has arrived (the arming edge):
+ *   a rebooted MCU never re-arms by itself. F_BOOT is set from boot until that disarmed command,
+ *   so the host also learns of the reboot from the flags when the boot HELLO is lost.
  * - Calibration is the only state in which the ESCs get more than 800 us while disarmed. It is
  *   entered with CALIB ENTER (magic) then CALIB CONFIRM (the token the MCU returned) within 1 s,
  *   only while disarmed and without e-stop; it has its own watchdog on CALIB PULSE frames and ends
@@ -40,6 +43,7 @@ typedef struct {
     tdfh_mcu_config_t cfg;
     uint32_t now_ms;
     uint8_t armed, link, have_cmd, wd_latched, estop_latched, estop_input, arm_refused, enc_fault;
+    uint8_t boot; /* set at boot, cleared by the first valid disarmed command */
     uint32_t last_cmd_ms;
     tdfh_command_t cmd;
     uint8_t cal_state;

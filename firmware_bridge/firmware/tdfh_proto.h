@@ -48,6 +48,7 @@ enum {
 #define TDFH_F_CALIB 0x10u
 #define TDFH_F_LINK 0x20u
 #define TDFH_F_ARM_REFUSED 0x40u
+#define TDFH_F_BOOT 0x80u /* no disarmed command since boot: armed commands are refused */
 
 /* COMMAND last word */
 #define TDFH_CMD_SERVO_MASK 0x0FFFu
