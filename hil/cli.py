@@ -61,7 +61,8 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
                    help="bursts of 1-16 garbage bytes per second")
     g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG]",
                    help="timed fault: stall@T:MS, disconnect@T:MS, freeze@T[:MS], garbage@T:N, "
-                        "envelope@T[:MS], servo-stuck@T[:MS], estop@T[:MS], drop@T:P, bitflip@T:P")
+                        "envelope@T[:MS], servo-stuck@T[:MS], estop@T[:MS], drop@T:P, bitflip@T:P, "
+                        "reset@T, reset-zero@T, reset-silent@T")
     g.add_argument("--schedule", metavar="FILE", help="timed faults from a TOML file ([[fault]])")
     g.add_argument("--fault-clock", choices=("arm", "start"), default="arm",
                    help="T counts from the first armed command (default) or from the start")

@@ -31,7 +31,7 @@ import time
 import tty
 
 from firmware_bridge import codec as C
-from hil.faults import Fault
+from hil.faults import RESETS, Fault
 from hil.mcu import Mcu
 from hil.plant import HilPlant
 
@@ -68,9 +68,13 @@ class Emulator:
         self.plant = HilPlant(cfg, scenario, rotor_lag=rotor_lag, esc_period_ticks=ticks,
                               servo_period_ticks=ticks, servo_slew=servo_slew, noise_counts=noise_counts,
                               pitch_cpr=pitch_cpr, yaw_cpr=yaw_cpr, seed=seed)
-        self.mcu = Mcu(wd_ms=wd_ms, enc_stuck_ms=enc_stuck_ms, servo_center_us=int(round(cfg.servo.center_us)),
-                       pitch_cpr=self.plant.pitch_cpr, yaw_cpr=self.plant.yaw_cpr, seed=seed or 1,
-                       proto=proto)
+        self._mcu_kw = dict(wd_ms=wd_ms, enc_stuck_ms=enc_stuck_ms,
+                            servo_center_us=int(round(cfg.servo.center_us)),
+                            pitch_cpr=self.plant.pitch_cpr, yaw_cpr=self.plant.yaw_cpr, proto=proto)
+        self.mcu = Mcu(seed=seed or 1, **self._mcu_kw)
+        self.count0 = (0, 0)      # encoder counts at the last reset-zero (the counters restart)
+        self.resets: list[Fault] = []
+        self.wd_trips_before = 0  # watchdog trips of the MCUs before the last reset
         self.mcu.seq = seq0 & 0xFFFF
         self.delay = max(0, int(transport_delay_ms))
         self.t0_us = t0_us
@@ -205,9 +209,28 @@ class Emulator:
             self.drop = f.arg
         elif kind == "bitflip":
             self.bitflip = f.arg
+        elif kind in RESETS:
+            self._reboot(f, now)
         if end is not None:
             self._ends.append((end, f))
         self.log(f"fault {kind}" + (f":{f.arg:g}" if f.arg is not None else "") + f" at {f.injected_s:.3f} s")
+
+    def _reboot(self, f: Fault, now: int) -> None:
+        """The MCU reboots: a fresh ``Mcu`` (disarmed, BOOT set), its sequence and clock restart at 0,
+        the boot HELLO goes out with the next frame (not for reset-silent); the encoder counts go on,
+        or restart at 0 (reset-zero). The plant keeps flying on the rotors' inertia."""
+        self.wd_trips_before += self.mcu.wd_trips
+        self.mcu = Mcu(seed=self.mcu.rng or 1, **self._mcu_kw)
+        self.t0_us = -self.k * self.us_per_tick      # the MCU timer restarts: t_us = 0 on this tick
+        if f.kind == "reset-zero":
+            self.count0 = (self.plant.pc, self.plant.yc)
+        if f.kind != "reset-silent":
+            self._replies.append(self.mcu.hello())
+        self._wd_seen = 0
+        f.notes.update({"counts": "restart" if f.kind == "reset-zero" else "continue",
+                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": C.ESC_ZERO_US,
+                        "armed_after": False})
+        self.resets.append(f)
 
     def _end(self, f: Fault, now: int) -> None:
         f.ended_s = self.now_s(now)
@@ -258,8 +281,18 @@ class Emulator:
                     self._on_payload(p, now)
         pl = self.plant
         pc, yc = pl.sense()
+        if self.count0 != (0, 0):
+            pc = (pc - self.count0[0] + 0x80000000) % 0x100000000 - 0x80000000
+            yc = (yc - self.count0[1] + 0x80000000) % 0x100000000 - 0x80000000
         mcu = self.mcu
         flags = mcu.tick(pc, yc, self.estop, False)
+        if self.resets:   # what the rebooted MCU drove (it must stay at the zero command)
+            n = self.resets[-1].notes
+            pulse = mcu.out_mr if mcu.out_mr > mcu.out_tr else mcu.out_tr
+            if pulse > n["max_esc_us_after"]:
+                n["max_esc_us_after"] = pulse
+            if mcu.armed:
+                n["armed_after"] = True
         if mcu.wd_trips != self._wd_seen:
             self._wd_seen = mcu.wd_trips
             self.watchdog.append({"t_s": round(self.now_s(now), 4),
@@ -359,7 +392,7 @@ class Emulator:
             "hello_requests": self.hello_requests, "calib_frames": self.calib_frames,
             "first_armed_s": None if self.first_armed_ns is None else round(self.now_s(self.first_armed_ns), 4),
             "last_command_s": None if not self.last_cmd_ns else round(self.now_s(self.last_cmd_ns), 4),
-            "watchdog_trips": m.wd_trips, "watchdog": self.watchdog,
+            "watchdog_trips": self.wd_trips_before + m.wd_trips, "watchdog": self.watchdog,
             "faults": [f.report() for f in self.faults],
             "mcu": {"wd_ms": m.wd_ms, "rx_ok": m.rx_ok, "rx_bad": m.rx_bad, "flags": m.flags,
                     "armed": m.armed, "outputs": {"mr_us": m.out_mr, "tr_us": m.out_tr,

@@ -20,6 +20,9 @@ emulator's start). A schedule file is TOML::
 | ``estop`` | ms (optional) | the e-stop input opens (and closes again after ARG ms) |
 | ``drop`` | probability | from T on, each frame is lost with this probability, both directions |
 | ``bitflip`` | probability | from T on, each frame gets one flipped bit with this probability |
+| ``reset`` | - | the MCU reboots: fresh state (disarmed, BOOT), sequence and clock from 0, a boot HELLO; the encoder counts continue |
+| ``reset-zero`` | - | the same, and the encoder counts restart at 0 |
+| ``reset-silent`` | - | the same as ``reset``, but the boot HELLO is lost |
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ import tomllib
 from dataclasses import dataclass, field
 
 KINDS = ("stall", "disconnect", "freeze", "garbage", "envelope", "servo-stuck", "estop", "drop",
-         "bitflip")
+         "bitflip", "reset", "reset-zero", "reset-silent")
+RESETS = ("reset", "reset-zero", "reset-silent")
 NEEDS_ARG = {"stall", "disconnect", "garbage", "drop", "bitflip"}
 PROBABILITY = {"drop", "bitflip"}
 
@@ -67,6 +71,8 @@ def _check(kind: str, at: float, arg, where: str) -> Fault:
     if arg is None and kind in NEEDS_ARG:
         raise FaultSpecError(f"{where}: '{kind}' needs an argument ({kind}@T:ARG, see python -m hil "
                              "serial --help)")
+    if arg is not None and kind in RESETS:
+        raise FaultSpecError(f"{where}: '{kind}' takes no argument ({kind}@T)")
     if arg is not None:
         if not isinstance(arg, (int, float)) or isinstance(arg, bool):
             raise FaultSpecError(f"{where}: argument '{arg}' of '{kind}' is not a number")

@@ -262,7 +262,7 @@ class Loop:
             try:
                 s = read()
             except BackendError as e:
-                sup.trip(k, BACKEND, str(e))
+                sup.trip(k, e.reason, str(e))
                 self.error = str(e)
                 s = backend.sample
             theta = s.theta

@@ -4,7 +4,9 @@
   becomes ACTIVE. ``disarm`` returns to DISARMED from any state. It is the only way out of FAILSAFE.
 - Every trigger latches FAILSAFE with a reason: stale sample, invalid or non-finite sample, theta
   outside the safety window, excessive rates, non-finite controller output, a streak of overruns, a
-  backend error, the MCU's e-stop or watchdog, and an operator stop.
+  backend error, the MCU's e-stop or watchdog, an operator stop, an MCU reset (the backend's
+  ``McuResetError``), and a degraded link (more MCU samples lost over a sliding window than
+  ``bridge.link_loss_max``; ``check_link``).
 - In every state except ACTIVE, the zero command goes out on every channel.
 
 ``check`` and the transition methods are real-time side: scalar comparisons, no allocation except
@@ -31,9 +33,11 @@ BACKEND = "backend error"
 ESTOP = "MCU e-stop"
 WATCHDOG = "MCU watchdog"
 OPERATOR = "operator stop"
+MCU_RESET = "MCU reset"
+LINK_DEGRADED = "link degraded"
 #: reason index -> text; the index travels in the per-tick record's flags (bits 10-15)
 REASONS = ("", STALE, INVALID, NONFINITE, THETA_RANGE, THETA_RATE, PSI_RATE, OUTPUT, OVERRUNS, BACKEND,
-           ESTOP, WATCHDOG, OPERATOR)
+           ESTOP, WATCHDOG, OPERATOR, MCU_RESET, LINK_DEGRADED)
 _REASON_CODE = {r: i for i, r in enumerate(REASONS)}
 
 

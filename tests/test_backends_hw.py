@@ -444,3 +444,73 @@ def test_socketcan_handshake_over_vcan():
 
 def test_scenario_type_is_what_backends_expect():
     assert isinstance(SCEN, ScenarioConfig)
+
+
+# ----------------------------------------------------------------------------- an MCU reset mid-run
+
+def test_lost_frames_and_old_frames_are_not_an_mcu_reset(opened):
+    """Frame loss moves the sequence and the MCU clock together; an old frame a step back is dropped."""
+    b, fake = opened
+    for seq in (10, 11, 15, 14, 16, 400):
+        fake.send(sensor(seq, seq * 1000, 0, 0))
+    got = [take(b).seq for _ in range(4)]
+    assert got == [10, 11, 15, 16] and take(b).seq == 400
+    assert b.lost == 3 + 383 and b.duplicates == 1 and b.resets == 0
+    b.read()                                   # nothing raised
+
+
+def _raises_reset(b, needle):
+    from tdfh_rt.backends.base import McuResetError
+    with pytest.raises(McuResetError, match=needle) as e:
+        for _ in range(5):
+            take(b)
+    assert e.value.reason == "MCU reset" and b.resets == 1
+    assert "rebooted" in str(e.value)
+
+
+@pytest.mark.parametrize("frames, needle", [
+    # a fresh MCU: sequence and clock restart (the sequence looks 'old', the clock too)
+    ([(5000, 5_000_000), (5001, 5_001_000), (0, 0), (1, 1000)], "discontinuity"),
+    # the sequence restarts forward of the old one (mod 2^16), the clock does not agree
+    ([(40000, 40_000_000), (40001, 40_001_000), (0, 0)], "discontinuity"),
+    # the same sequence step, a clock that jumped: not a lost frame
+    ([(7, 7000), (8, 8000), (9, 90_000)], "discontinuity"),
+    # a 'duplicate' with another timestamp
+    ([(7, 7000), (8, 8000), (8, 3000)], "discontinuity"),
+])
+def test_a_sequence_or_clock_discontinuity_is_an_mcu_reset(opened, frames, needle):
+    b, fake = opened
+    for seq, t in frames:
+        fake.send(sensor(seq, t, 0, 0))
+    _raises_reset(b, needle)
+
+
+def test_the_boot_flag_again_is_an_mcu_reset(opened):
+    """BOOT while the handshake's zero command is on its way is normal; BOOT again after it cleared
+    is a reboot whose HELLO was lost, even with a sequence and clock that look continuous."""
+    b, fake = opened
+    fake.send(sensor(1, 1000, 0, 0, C.F_BOOT))
+    fake.send(sensor(2, 2000, 0, 0, C.F_BOOT | C.F_LINK))
+    fake.send(sensor(3, 3000, 0, 0, C.F_LINK))
+    for _ in range(3):
+        take(b)
+    assert b.resets == 0
+    fake.send(sensor(4, 4000, 0, 0, C.F_BOOT))
+    _raises_reset(b, "BOOT flag is set again")
+
+
+def test_an_unrequested_hello_mid_run_is_an_mcu_reset(opened):
+    b, fake = opened
+    fake.send(sensor(1, 1000, 0, 0))
+    take(b)
+    time.sleep(1.3)                           # past bridge.hello_timeout (0.2 s) + 1 s after the request
+    fake.send(bytes(C.frame(fake.mcu.hello())) + sensor(2, 2000, 0, 0))
+    _raises_reset(b, "boot HELLO arrived mid-run")
+    assert b.hello_ok and b.hellos == 2
+
+
+def test_a_late_answer_to_the_handshake_is_not_an_mcu_reset(opened):
+    b, fake = opened
+    fake.send(bytes(C.frame(fake.mcu.hello())) + sensor(1, 1000, 0, 0))   # within hello_timeout
+    take(b)
+    assert b.resets == 0 and b.hellos == 2

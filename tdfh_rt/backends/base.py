@@ -11,7 +11,17 @@ from abc import ABC, abstractmethod
 
 
 class BackendError(Exception):
-    """The bench I/O failed (device gone, bus error, bad frame stream). The loop trips FAILSAFE."""
+    """The bench I/O failed (device gone, bus error, bad frame stream). The loop trips FAILSAFE with
+    ``reason`` (a ``tdfh_rt.supervisor`` reason)."""
+
+    reason = "backend error"
+
+
+class McuResetError(BackendError):
+    """The MCU rebooted under a running daemon: a boot HELLO nobody asked for, its BOOT flag again
+    after it had cleared, or a jump of its sequence or clock that no frame loss explains."""
+
+    reason = "MCU reset"
 
 
 class Sample:

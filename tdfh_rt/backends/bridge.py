@@ -21,21 +21,37 @@ Wraps, handled on arrival:
 A HELLO (the answer to the backend's HELLO_REQ, or the MCU's own at boot) restarts the unwrapping,
 because a rebooted MCU starts its counters again.
 
+An MCU reset under a running daemon is a failure (``McuResetError``, the loop latches FAILSAFE with
+"MCU reset"), detected three ways, so that losing one indication does not hide it:
+
+- a HELLO that no HELLO_REQ asked for (none sent within ``bridge.hello_timeout`` + 1 s): the boot
+  HELLO;
+- the BOOT flag set again after it had cleared since the handshake (the boot HELLO was lost);
+- a sequence/clock discontinuity: a frame whose sequence step and MCU-time step disagree by more than
+  half a period (plus 2000 ppm of drift), or whose sequence goes back by more than a few frames. Lost
+  frames move both together; a rebooted MCU restarts both.
+
+After a reset the unwrapping restarts on the new MCU's counters.
+
 ``_sample``, ``_take``, ``read`` and the handlers are real-time side: scalar code on preallocated lists.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 from firmware_bridge import codec as C
-from tdfh_rt.backends.base import Backend, BackendError
+from tdfh_rt.backends.base import Backend, BackendError, McuResetError
 from tdfh_rt.timing import LatencyHist
 
 TWO_PI = 2.0 * math.pi
 _F_INVALID = C.F_ENC_FAULT | C.F_ARM_REFUSED    # a sample with either flag is not valid
 _F_ESTOP = C.F_ESTOP
 _F_WATCHDOG = C.F_WATCHDOG
+_F_BOOT = C.F_BOOT
+PERIOD_US = 1000        # the MCU samples every millisecond (PROTOCOL.md)
+REORDER_MAX = 4         # a frame at most this many sequence numbers back is old, not a reset
 
 
 class BridgeBackend(Backend):
@@ -93,7 +109,14 @@ class BridgeBackend(Backend):
         self.hello_error = ""
         self.hellos = 0
         self.error = ""
+        self._error_kind = BackendError
         self.last_error = ""
+        self.resets = 0
+        self._running = False          # the handshake is done: a HELLO now is a boot HELLO
+        self._hello_req_ns = 0         # when the last HELLO_REQ went out
+        # an answer to it may come this late (a repeated request answered twice) and is no boot HELLO
+        self._hello_late_ns = int((self.hello_timeout + 1.0) * 1e9)
+        self._boot_cleared = False     # BOOT seen clear since the handshake
         self.failures = 0
         self.calib_ack: dict | None = None
         self.calib_acks = 0
@@ -103,15 +126,36 @@ class BridgeBackend(Backend):
     # ------------------------------------------------------------------ real-time side
     def _sample(self, flags: int, seq: int, t_us: int, pc: int, yc: int, arrival: int) -> None:
         """One sample from the MCU into the queue. Real-time side."""
+        if flags & _F_BOOT:
+            if self._boot_cleared:
+                self._boot_cleared = False
+                self._reset("its BOOT flag is set again")
+        elif self._running:
+            self._boot_cleared = True
         if self._have:
             d = (seq - self._seq16) & 0xFFFF
-            if d == 0 or d >= 0x8000:
-                self.duplicates += 1
-                return
+            dt = (t_us - self._t32) & 0xFFFFFFFF
+            if d < 0x8000:
+                off = dt - d * PERIOD_US
+                ok = d != 0 and -500 - 2 * d <= off <= 500 + 2 * d
+                if d == 0 and dt == 0:
+                    self.duplicates += 1
+                    return
+            else:
+                back = 0x10000 - d
+                off = (0x100000000 - dt) - back * PERIOD_US
+                ok = back <= REORDER_MAX and -500 <= off <= 500
+                if ok:
+                    self.duplicates += 1     # an old frame
+                    return
+            if not ok:
+                self._reset(f"sequence/clock discontinuity (seq {self._seq16} -> {seq}, t_us "
+                            f"{self._t32} -> {t_us})")
+        if self._have:
             if d > 1:
                 self.lost += d - 1
             self._seq += d
-            self._t += (t_us - self._t32) & 0xFFFFFFFF
+            self._t += dt
             self._pc += ((pc - self._pc32 + 0x80000000) & 0xFFFFFFFF) - 0x80000000
             self._yc += ((yc - self._yc32 + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         else:
@@ -145,23 +189,45 @@ class BridgeBackend(Backend):
         self.status_count += 1
 
     def _on_hello(self, payload) -> None:
-        """HELLO: check it, and restart the unwrapping (the MCU may have rebooted)."""
+        """HELLO: check it, and restart the unwrapping (the MCU may have rebooted). One that no
+        HELLO_REQ of ours asked for, after the handshake, is the MCU's boot HELLO: an MCU reset."""
         self.hellos += 1
         self.hello = C.fields(payload)
         self._have = False
         self.hello_error = self.check_hello(self.hello)
         self.hello_ok = not self.hello_error
+        if self._running and time.perf_counter_ns() - self._hello_req_ns > self._hello_late_ns:
+            self._reset("a boot HELLO arrived mid-run")
+
+    def _reset(self, why: str) -> None:
+        """The MCU rebooted under the run: a failure the loop latches as "MCU reset"; the unwrapping
+        restarts on the new counters. Real-time side (rare)."""
+        self.resets += 1
+        self._have = False
+        self._boot_cleared = False
+        self._fail(f"the MCU on {self.where} rebooted: {why}", McuResetError)
+
+    def _handshake_done(self) -> None:
+        """The HELLO matched and the zero command went out: from now on a HELLO nobody asked for,
+        BOOT set again or a discontinuity is an MCU reset. Lifecycle side."""
+        self._running = True
+        self._boot_cleared = False
+
+    def _sent_hello_req(self) -> None:
+        """A HELLO_REQ went out: the HELLO answering it is not a boot HELLO."""
+        self._hello_req_ns = time.perf_counter_ns()
 
     def _on_calib_ack(self, payload) -> None:
         """CALIB_ACK (bring-up only): kept as fields, counted."""
         self.calib_ack = C.fields(payload)
         self.calib_acks += 1
 
-    def _fail(self, msg: str) -> None:
-        """A device failure: the next ``read`` raises it, once (the failsafe it trips is latched).
-        Real-time side (rare)."""
+    def _fail(self, msg: str, kind=BackendError) -> None:
+        """A device failure: the next ``read`` raises it (as ``kind``), once (the failsafe it trips
+        is latched). Real-time side (rare)."""
         if not self.error:
             self.error = msg
+            self._error_kind = kind
         self.last_error = msg
         self.failures += 1
 
@@ -192,7 +258,7 @@ class BridgeBackend(Backend):
         if self.error:
             e = self.error
             self.error = ""
-            raise BackendError(e)
+            raise self._error_kind(e)
         return self.s
 
     def _tx_ok(self, t_ns: int) -> None:
@@ -288,6 +354,6 @@ class BridgeBackend(Backend):
                 "duplicates": self.duplicates, "overflow": self.overflow,
                 "tx_frames": self.tx_frames, "tx_failed": self.tx_failed, "hello": self.hello,
                 "hello_ok": self.hello_ok, "hello_error": self.hello_error or None,
-                "hellos": self.hellos, "mcu_status": st, "status_frames": self.status_count,
+                "hellos": self.hellos, "mcu_resets": self.resets, "mcu_status": st, "status_frames": self.status_count,
                 "failures": self.failures, "last_error": self.last_error or None,
                 "arrival_to_write_us": self.h_latency.summary()}

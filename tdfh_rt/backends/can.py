@@ -95,12 +95,14 @@ class CanBackend(BridgeBackend):
                                    f"{self.hello_timeout:g} s ({self.rx_frames} frames received){hint}")
             if now >= next_req:
                 self._send_raw(C.CAN_HELLO_REQ, bytes((C.PROTOCOL_VERSION,)))
+                self._sent_hello_req()
                 next_req = now + 0.2
             self._recv(min(deadline, next_req) - now)
         if not self.hello_ok:
             raise BackendError(self.hello_error)
         self.write(self.zero_command())
         self.drop_queue()
+        self._handshake_done()
 
     def _send_raw(self, cid: int, data: bytes) -> None:
         import can

@@ -124,6 +124,7 @@ class SerialBackend(BridgeBackend):
                     f"it the tdfh firmware (protocol v{C.PROTOCOL_VERSION}) at {self.baud} baud?")
             if now >= next_req:
                 self._send(C.encode_hello_req())
+                self._sent_hello_req()
                 next_req = now + 0.2
             self._pump(min(deadline, next_req) - now)
             if self.error:
@@ -134,6 +135,7 @@ class SerialBackend(BridgeBackend):
             raise BackendError(self.hello_error)
         self.write(self.zero_command())
         self.drop_queue()
+        self._handshake_done()
 
     def _send(self, frame) -> None:
         try:
@@ -211,6 +213,7 @@ class SerialBackend(BridgeBackend):
         self._have = False
         try:
             os.write(self.fd, C.encode_hello_req())
+            self._sent_hello_req()
         except OSError:
             pass
 
