@@ -371,6 +371,8 @@ class Emulator:
                 missed = late // PERIOD_NS
                 self.skipped_ticks += missed
                 self.k += missed
+                # the MCU's sequence keeps step with its clock: those frames are lost, not renumbered
+                self.mcu.seq = (self.mcu.seq + missed) & 0xFFFF
                 deadline += missed * PERIOD_NS
             self.tick(t)
             deadline += PERIOD_NS

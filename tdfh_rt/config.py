@@ -297,6 +297,11 @@ class BridgeConfig(_Model):
                                description="failed writes in a row that make a backend error")
     reconnect_s: float = Field(0.25, ge=0.01, le=10.0, allow_inf_nan=False,
                                description="s between attempts to reopen a lost serial device")
+    link_loss_max: float = Field(0.2, gt=0.0, le=1.0, allow_inf_nan=False,
+                                 description="share of the MCU's samples lost over the window that "
+                                 "trips 'link degraded' (1 = never)")
+    link_window_ms: int = Field(1000, ge=10, le=60000,
+                                description="sliding window of the loss check, in MCU samples (ms)")
 
 
 def parse_endpoint(text: str) -> tuple[str, str, int]:

@@ -4,6 +4,11 @@ The same code runs against every backend. Self-paced backends (``sim://``) run o
 of the injected clock (``next += period``, never ``sleep(period)``). Device-paced backends
 (serial, CAN) wake on the MCU's sensor frame k, with a timeout of one period plus the stale margin.
 
+On device-paced backends time follows the MCU: the scenario clock (references, disturbance schedule,
+the run's duration) advances by the MCU's sequence step, so lost samples' periods pass too, and a
+tick without a new sample (a timeout) holds: the controller does not step and the last command goes
+out again (``FLAG_HELD``). Why hold and not catch up or step with the true dt: docs/control.md.
+
 Per tick it measures the wake lateness, the compute time, the tick completion (deadline to command
 written) and the sample age when the command is written. A late tick (more than one period) is counted
 as an overrun: its slot is skipped and the outputs are held. A streak of overruns trips the failsafe.
@@ -22,7 +27,7 @@ from tdfh_rt.reference import Move, Reference
 from tdfh_rt.supervisor import ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, STATE_NAMES
 from tdfh_rt.timing import LatencyHist
 
-from tdfh_rt.record import (ARM, DISARM, FLAG_ESTOP, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
+from tdfh_rt.record import (ARM, DISARM, FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
                             FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG, MODE, MODE_HOLD, MODE_NAMES,
                             MODE_SCENARIO, MODE_SETPOINT, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
@@ -95,6 +100,8 @@ class Loop:
         self.active_ticks = 0
         self.sq_th = self.sq_ps = self.sq_th_true = self.sq_ps_true = 0.0
         self.saturated = 0
+        self.active_periods = 0      # MCU sample periods spent ACTIVE (= active_ticks without loss)
+        self.held_ticks = 0          # ACTIVE ticks without a new sample (the command was held)
         self.completed = False
         self.t_end = 0.0
         self.k_active = 0
@@ -211,6 +218,8 @@ class Loop:
             sup.arm(0)
         last_state = -1
         failsafe_ticks = 0
+        last_seq = None   # paced: the MCU sequence of the last sample (time follows the MCU)
+        adv = 1           # MCU sample periods since the last tick's sample (0: no new sample)
         k = 0
         deadline = now() + period
         overran = False   # the next record carries FLAG_OVERRUN: the slots before it were skipped
@@ -268,14 +277,28 @@ class Loop:
             theta = s.theta
             psi = s.psi
             age = wake - s.arrival_ns
+            if paced:
+                sq = s.seq
+                adv = 1 if last_seq is None else sq - last_seq
+                last_seq = sq
+                if adv < 0 or adv > 0x10000:
+                    adv = 1          # the unwrapping restarted: an MCU reset, already latched
+                if adv:
+                    sup.check_link(k, adv)
             sup.check_sample(k, theta, psi, s.valid, age, s.estop, s.watchdog)
             if activating and sup.state == ACTIVE:
                 self._activate(theta, psi)
+                adv = 1
 
             # ---- control
-            t = self.k_active * T
             active = sup.state == ACTIVE
-            if active:
+            held = active and adv == 0       # no new sample: hold (the controller does not step)
+            if active and adv > 1:
+                self.k_active += adv - 1     # the lost samples' periods passed on the MCU's clock
+            t = self.k_active * T
+            if held:
+                self.held_ticks += 1
+            elif active:
                 r1, r1d, r1dd = self.ref_th.at(t)
                 r2, r2d, r2dd = self.ref_ps.at(t)
                 phi = servo.step(phi_of(t))
@@ -324,15 +347,20 @@ class Loop:
             h_age.add(age_at_write)
 
             # ---- figures of the run
-            if active:
+            if held:
                 e1 = theta - r1
                 e2 = psi - r2
-                self.sq_th += e1 * e1
-                self.sq_ps += e2 * e2
+                self.active_ticks += 1
+            elif active:
+                e1 = theta - r1
+                e2 = psi - r2
+                # each sample stands for the periods since the last one (ISE over the MCU's time)
+                self.sq_th += e1 * e1 * adv
+                self.sq_ps += e2 * e2 * adv
                 et1 = s.theta_true - r1
                 et2 = s.psi_true - r2
-                self.sq_th_true += et1 * et1
-                self.sq_ps_true += et2 * et2
+                self.sq_th_true += et1 * et1 * adv
+                self.sq_ps_true += et2 * et2 * adv
                 ur1 = ctrl.u_theta_raw
                 ur2 = ctrl.u_psi_raw
                 # saturated: the unsaturated command is outside the limits (u1, u2 are what was
@@ -342,6 +370,7 @@ class Loop:
                     self.saturated += 1
                 self.k_active += 1
                 self.active_ticks += 1
+                self.active_periods += adv
             else:
                 e1 = e2 = 0.0
                 ur1 = ur2 = 0.0
@@ -393,6 +422,8 @@ class Loop:
                 if overran:
                     flags |= FLAG_OVERRUN
                     overran = False
+                if held:
+                    flags |= FLAG_HELD
                 if sup.state == FAILSAFE:
                     flags |= sup.reason_code << 10   # the reason travels with the record
                 rec.flags = flags
@@ -533,7 +564,9 @@ class Loop:
             "saturated_fraction": self.saturated / n if n else 0.0,
             "ticks": self.ticks,
             "active_ticks": n,
-            "sim_seconds": n * T,
+            "sim_seconds": self.active_periods * T,
+            "held_ticks": self.held_ticks,
+            "link": self.sup.link_summary(),
             "overruns": self.overruns,
             "completed": self.completed,
             "final_state": final,

@@ -6,7 +6,9 @@ Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file with
   ``state_name``; log time = run start (wall clock) + ``t_loop``.
 - ``/tdfh/events``: state changes, failsafe reasons, dropped records, slots the loop skipped after a
   late wake (``overrun``: no tick ran, so no record is missing), logging start and stop, and every
-  command forwarded to the loop (ctl or MAVLink) with its answer.
+  command forwarded to the loop (ctl or MAVLink) with its answer. MCU samples lost on the link (jumps
+  of the records' ``sample_seq``) are ``link`` events with their counts, at most one every
+  ``LINK_EVENT_EVERY`` s of loop time, not one per frame.
 - ``/tdfh/config``: the full validated config and the scenario, once, at the start.
 - metadata ``tdfh-rt``: version, git describe, host, scenario, case, controller, backend, seed.
 - metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing, skipped slots and nulls counted
@@ -44,6 +46,7 @@ TICK_TOPIC = "/tdfh/tick"
 EVENT_TOPIC = "/tdfh/events"
 CONFIG_TOPIC = "/tdfh/config"
 FLAG_NULLS = 256
+LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples) events at most
 #: the loop puts the index of the failsafe reason (tdfh_rt.supervisor.REASONS) in flags bits 10-15
 REASON_SHIFT = 10
 
@@ -157,6 +160,11 @@ class McapLogger:
         self._i_state = R.FIELD_INDEX["state"]
         self._i_flags = R.FIELD_INDEX["flags"]
         self._i_tloop = R.FIELD_INDEX["t_loop"]
+        self._i_sseq = R.FIELD_INDEX["sample_seq"]
+        self.samples_lost = 0     # MCU samples the link lost (sample_seq jumps)
+        self._lost_pending = 0    # ... not reported in a 'link' event yet
+        self._lost_since = 0.0    # t_loop of the last 'link' event
+        self._last_sseq = None
         self._encode = json.JSONEncoder(separators=(",", ":"), check_circular=False,
                                         allow_nan=False).encode
         self.stopped = ""
@@ -217,6 +225,15 @@ class McapLogger:
                     self._event(seq, r[i_tloop], "drop", f"{n} record(s) missing")
             self._last_seq = seq
             self._last_tloop = r[i_tloop]
+            ss = r[self._i_sseq]
+            if self._last_sseq is not None and ss != self._last_sseq:
+                d = (ss - self._last_sseq) & 0xFFFFFFFF
+                if 1 < d < 0x10000:          # not a restart of the MCU's counters
+                    self._lost_pending += d - 1
+                    self.samples_lost += d - 1
+            self._last_sseq = ss
+            if self._lost_pending and r[i_tloop] - self._lost_since >= LINK_EVENT_EVERY:
+                self._link_event(seq, r[i_tloop])
             state = r[i_state]
             if state != self._last_state:
                 name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
@@ -244,13 +261,22 @@ class McapLogger:
             self.w.flush()
             self._next_flush = now + self._flush_every
 
+    def _link_event(self, seq: int, t_loop: float) -> None:
+        """MCU samples lost since the last such event, with the run's total. Sidecar side."""
+        self._event(seq, t_loop, "link", f"{self._lost_pending} MCU sample(s) lost in the last "
+                    f"{t_loop - self._lost_since:.1f} s ({self.samples_lost} in the run)")
+        self._lost_pending = 0
+        self._lost_since = t_loop
+
     def close(self) -> dict:
         out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,
                "missing": self.missing, "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
-               "nulls": self.nulls, "stopped": self.stopped}
+               "nulls": self.nulls, "samples_lost": self.samples_lost, "stopped": self.stopped}
         if self.stopped:
             return out
         try:
+            if self._lost_pending:
+                self._link_event(self._last_seq or 0, self._last_tloop)
             self._event(self._last_seq or 0, self._last_tloop, "log", "logging finished")
             self.w.add_metadata("tdfh-rt-summary", {k: str(v) for k, v in out.items()})
             self.w.finish()

@@ -119,10 +119,11 @@ FLAG_SAT_THETA = 16
 FLAG_SAT_PSI = 32
 FLAG_ESTOP = 64
 FLAG_WATCHDOG = 128
+FLAG_HELD = 512        # no new MCU sample this tick: the controller did not step, the command was held
 FLAG_NAMES: dict[int, str] = {
     FLAG_STALE: "stale", FLAG_INVALID: "invalid", FLAG_NONFINITE: "nonfinite",
     FLAG_OVERRUN: "overrun", FLAG_SAT_THETA: "sat_theta", FLAG_SAT_PSI: "sat_psi",
-    FLAG_ESTOP: "estop", FLAG_WATCHDOG: "watchdog",
+    FLAG_ESTOP: "estop", FLAG_WATCHDOG: "watchdog", FLAG_HELD: "held",
 }
 
 _INT_CODES = frozenset("BHIQq")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC
-from tdfh_rt.record import FLAG_OVERRUN
+from tdfh_rt.record import FLAG_HELD, FLAG_OVERRUN
 
 
 class LogError(Exception):
@@ -211,6 +211,10 @@ def _run_open_loop(log: RunLog, controller):
             controller.reset()
         prev_state = d["state"]
         if not active:
+            continue
+        if (d.get("flags") or 0) & FLAG_HELD:
+            # no new MCU sample on that tick: the controller did not step, the command was held
+            yield d, (controller.u_theta, controller.u_psi, controller.u_theta_raw, controller.u_psi_raw)
             continue
         if d["theta"] is None or d["psi"] is None:
             yield d, None

@@ -46,7 +46,8 @@ class Supervisor:
 
     def __init__(self, T: float, *, arm_time: float = 2.0, stale_ms: float = 20.0,
                  theta_min: float = -1.2, theta_max: float = 1.2, theta_rate_max: float = 5.0,
-                 psi_rate_max: float = 10.0, rate_filter: float = 30.0, overrun_streak: int = 10) -> None:
+                 psi_rate_max: float = 10.0, rate_filter: float = 30.0, overrun_streak: int = 10,
+                 link_loss_max: float = 0.2, link_window: int = 1000) -> None:
         self.T = T
         self.arm_ticks = int(round(arm_time / T))
         self.stale_ns = int(stale_ms * 1e6)
@@ -67,6 +68,16 @@ class Supervisor:
         self._fresh = True
         self._prev_th = self._prev_ps = 0.0
         self.rate_th = self.rate_ps = 0.0
+        # the link: one byte per MCU sample period of the sliding window, 1 = that sample was lost
+        self.link_window = int(link_window)
+        self.link_loss_max = link_loss_max
+        self._link_limit = link_loss_max * self.link_window
+        self._link_ring = bytearray(self.link_window)
+        self._link_i = 0
+        self.link_lost_window = 0      # lost samples in the window now
+        self.link_lost_peak = 0        # the most the window ever held
+        self.link_lost = 0             # lost samples in the run
+        self.link_samples = 0          # samples received
 
     # ------------------------------------------------------------------ transitions
     def _event(self, tick: int, kind: str, detail: str) -> None:
@@ -150,6 +161,45 @@ class Supervisor:
         elif abs(self.rate_ps) > self.psi_rate_max:
             self.trip(tick, PSI_RATE, f"{self.rate_ps:.2f} rad/s")
 
+    def check_link(self, tick: int, adv: int) -> None:
+        """One new MCU sample, ``adv`` sample periods after the previous one (``adv - 1`` lost). More
+        than ``link_loss_max`` of the last ``link_window`` samples lost trips "link degraded" while
+        ARMING or ACTIVE. A preallocated ring of one byte per period, updated in place. Real-time
+        side."""
+        ring = self._link_ring
+        n = self.link_window
+        i = self._link_i
+        c = self.link_lost_window
+        lost = adv - 1
+        self.link_lost += lost
+        self.link_samples += 1
+        m = lost if lost < n else n
+        while m > 0:
+            c += 1 - ring[i]
+            ring[i] = 1
+            i += 1
+            if i == n:
+                i = 0
+            m -= 1
+        c -= ring[i]
+        ring[i] = 0
+        i += 1
+        if i == n:
+            i = 0
+        self._link_i = i
+        self.link_lost_window = c
+        if c > self.link_lost_peak:
+            self.link_lost_peak = c
+        if c > self._link_limit and (self.state == ACTIVE or self.state == ARMING):
+            self.trip(tick, LINK_DEGRADED, f"{c} of the last {n} MCU samples lost "
+                      f"(limit {self.link_loss_max:g})")
+
+    def link_summary(self) -> dict:
+        """The link's loss figures for the run summary. Lifecycle side."""
+        return {"samples": self.link_samples, "lost": self.link_lost,
+                "window_samples": self.link_window, "loss_max": self.link_loss_max,
+                "peak_lost_in_window": self.link_lost_peak}
+
     def check_output(self, tick: int, u1: float, u2: float) -> None:
         """Controller-output trigger. Real-time side."""
         if not (u1 - u1 == 0.0 and u2 - u2 == 0.0):  # NaN or inf
@@ -171,4 +221,5 @@ def supervisor_from_config(cfg) -> Supervisor:
     return Supervisor(cfg.loop.period, arm_time=cfg.esc.arm_time, stale_ms=s.stale_ms,
                       theta_min=s.theta_min, theta_max=s.theta_max, theta_rate_max=s.theta_rate_max,
                       psi_rate_max=s.psi_rate_max, rate_filter=s.rate_filter,
-                      overrun_streak=s.overrun_streak)
+                      overrun_streak=s.overrun_streak, link_loss_max=cfg.bridge.link_loss_max,
+                      link_window=cfg.bridge.link_window_ms)

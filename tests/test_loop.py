@@ -253,3 +253,111 @@ def test_an_exception_in_the_loop_still_sends_the_zero_command():
         loop.run()
     assert backend.bench.cmd1 == 0.0 and backend.bench.cmd2 == 0.0
     assert loop.cmd.pulse_mr == 800 and loop.cmd.pulse_tr == 800 and not loop.cmd.armed
+
+
+# ----------------------------------------------------------------------------- time follows the MCU
+
+class LossyMcu:
+    """A device-paced backend whose MCU sequence follows ``pattern`` tick by tick: the sequence step
+    of each wait, 0 for a wait that times out (no sample), 2 or more for lost samples. The attitude is
+    at rest; the sample is always valid."""
+
+    paced = True
+    url = "lossy://"
+
+    def __init__(self, pattern, clock):
+        from tdfh_rt.backends.base import Sample
+        self.sample = Sample()
+        self.sample.theta, self.sample.psi, self.sample.valid = -0.9, 0.0, True
+        self.pattern, self.clock, self.i = pattern, clock, 0
+        self.written = []
+
+    def wait(self, timeout_ns):
+        d = self.pattern[self.i % len(self.pattern)]
+        self.i += 1
+        self.clock.t += 1_000_000 * max(d, 1)
+        if d == 0:
+            return False
+        self.sample.seq += d
+        self.sample.arrival_ns = self.clock.t
+        return True
+
+    def read(self):
+        return self.sample
+
+    def write(self, cmd):
+        self.written.append((cmd.pulse_mr, cmd.pulse_tr, cmd.armed))
+
+    def on_state(self, state):
+        pass
+
+    def close(self):
+        pass
+
+    def health(self):
+        return {}
+
+
+class CountingController:
+    def __init__(self, inner):
+        self.inner, self.steps, self.times = inner, 0, []
+        self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
+
+    def reset(self):
+        self.inner.reset()
+
+    def step(self, *args):
+        self.inner.step(*args)
+        self.steps += 1
+        i = self.inner
+        self.u_theta, self.u_psi, self.u_theta_raw, self.u_psi_raw = i.u_theta, i.u_psi, i.u_theta_raw, i.u_psi_raw
+
+
+def test_scenario_time_follows_the_mcu_sequence_and_a_tick_without_a_sample_holds(ring):
+    """Per 5 ticks: 2 samples in order, two after a lost sample (2 periods each), one timeout. The 1 s
+    scenario lasts 1000 MCU periods (833 ticks), not 1000 ticks; the controller steps once per new
+    sample; the timeout ticks hold the command and are flagged."""
+    from tdfh_rt.record import FLAG_HELD, FIELD_INDEX
+    cfg, scen = C.load(None, "paper", {"esc": {"arm_time": 0.01}, "bridge": {"link_loss_max": 0.5}})
+    clock = SimClock()
+    backend = LossyMcu([1, 1, 2, 0, 2], clock)
+    ctrl = CountingController(make_controller("ffc", cfg))
+    loop = Loop(cfg=cfg, scenario=scen, controller=ctrl, backend=backend,
+                supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
+                phi_of=phi_case(3), clock=clock, ring=ring, record=TickRecord(), duration=1.0,
+                auto_arm=True)
+    out = loop.run()
+    assert out["completed"] and out["final_state"] == "DISARMED", out["events"]
+    assert out["sim_seconds"] == pytest.approx(1.0)
+    recs = records(ring)
+    act = [r for r in recs if r[FIELD_INDEX["state"]] == 2]
+    held = [r for r in act if r[FIELD_INDEX["flags"]] & FLAG_HELD]
+    fresh = [r for r in act if not r[FIELD_INDEX["flags"]] & FLAG_HELD]
+    assert ctrl.steps == len(fresh) and len(held) == out["held_ticks"] > 150
+    assert len(act) == pytest.approx(833, abs=3)
+    # the scenario clock of each step is its sample's MCU time since activation
+    s0 = fresh[0][FIELD_INDEX["sample_seq"]]
+    for r in fresh:
+        assert r[FIELD_INDEX["t"]] == pytest.approx((r[FIELD_INDEX["sample_seq"]] - s0) * 1e-3)
+    # a held tick sends the previous tick's command again
+    i_u = FIELD_INDEX["u_theta"]
+    pos = {id(r): n for n, r in enumerate(act)}
+    for r in held:
+        prev = act[pos[id(r)] - 1]
+        assert r[i_u] == prev[i_u] and r[FIELD_INDEX["pulse_mr"]] == prev[FIELD_INDEX["pulse_mr"]]
+    assert out["link"]["lost"] == pytest.approx(333, abs=5) and out["failsafe_reason"] == ""
+
+
+def test_a_lossy_link_beyond_the_limit_trips_link_degraded():
+    cfg, scen = C.load(None, "paper", {"esc": {"arm_time": 0.01}})
+    clock = SimClock()
+    backend = LossyMcu([1, 2, 2, 3], clock)          # 4 lost in 8 periods: 50 %
+    ctrl = make_controller("ffc", cfg)
+    loop = Loop(cfg=cfg, scenario=scen, controller=ctrl, backend=backend,
+                supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
+                phi_of=phi_case(3), clock=clock, duration=5.0, auto_arm=True)
+    out = loop.run()
+    assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == "link degraded"
+    assert backend.written[-1] == (800, 800, False)
+    t_trip = [e["t"] for e in out["events"] if e["kind"] == "failsafe"][0]
+    assert t_trip < 1.0                               # within the 1 s window of the default

@@ -104,3 +104,47 @@ def test_disarmed_ignores_sensor_faults():
     s = Supervisor(1e-3)
     s.check_sample(0, float("nan"), 0.0, False, 10**9, True, True)
     assert s.state == DISARMED
+
+
+# ----------------------------------------------------------------------------- the link's loss window
+
+def test_link_loss_over_the_sliding_window_trips_link_degraded():
+    s = armed(link_loss_max=0.2, link_window=100)
+    for k in range(300):                         # 1 lost in 10: 10 % over any 100 periods
+        s.check_link(k, 2 if k % 9 == 0 else 1)
+    assert s.state == ACTIVE and s.link_lost_window <= 12 and s.link_lost == 34
+    for k in range(300, 400):                    # every other sample lost: 50 %
+        s.check_link(k, 2)
+        if s.state == FAILSAFE:
+            break
+    assert s.state == FAILSAFE and s.reason == "link degraded"
+    assert "of the last 100 MCU samples lost (limit 0.2)" in s.events[-1][2]
+    assert k - 300 < 25                          # 21 lost on top of the ~10 still in the window
+
+
+def test_link_window_slides_and_forgets():
+    s = armed(link_loss_max=0.5, link_window=10)
+    s.check_link(0, 5)                           # 4 lost
+    assert s.link_lost_window == 4
+    for k in range(1, 6):
+        s.check_link(k, 1)
+    assert s.link_lost_window == 4               # 10 periods: 4 lost + 6 received
+    s.check_link(6, 1)
+    assert s.link_lost_window == 3               # the oldest lost one slid out
+    for k in range(7, 20):
+        s.check_link(k, 1)
+    assert s.link_lost_window == 0 and s.link_lost_peak == 4 and s.state == ACTIVE
+    s.check_link(20, 1000)                       # a gap longer than the window: all of it lost
+    assert s.link_lost_window == 9 and s.state == FAILSAFE and s.reason == "link degraded"
+    assert s.link_summary() == {"samples": 21, "lost": 1003, "window_samples": 10, "loss_max": 0.5,
+                                "peak_lost_in_window": 9}
+
+
+def test_link_loss_trips_only_while_armed():
+    s = Supervisor(1e-3, link_loss_max=0.1, link_window=10)
+    for k in range(20):
+        s.check_link(k, 3)
+    assert s.state == DISARMED and s.link_lost_window == 6     # 2 lost in 3, counted while disarmed
+    assert s.arm(20) == ""
+    s.check_link(21, 2)
+    assert s.state == FAILSAFE and s.reason == "link degraded"   # a degraded link is not armed into

@@ -117,6 +117,7 @@ class BridgeBackend(Backend):
         # an answer to it may come this late (a repeated request answered twice) and is no boot HELLO
         self._hello_late_ns = int((self.hello_timeout + 1.0) * 1e9)
         self._boot_cleared = False     # BOOT seen clear since the handshake
+        self._boot_now = -1            # BOOT in the newest sample (-1: no sample yet)
         self.failures = 0
         self.calib_ack: dict | None = None
         self.calib_acks = 0
@@ -126,6 +127,7 @@ class BridgeBackend(Backend):
     # ------------------------------------------------------------------ real-time side
     def _sample(self, flags: int, seq: int, t_us: int, pc: int, yc: int, arrival: int) -> None:
         """One sample from the MCU into the queue. Real-time side."""
+        self._boot_now = flags & _F_BOOT
         if flags & _F_BOOT:
             if self._boot_cleared:
                 self._boot_cleared = False
@@ -206,6 +208,28 @@ class BridgeBackend(Backend):
         self._have = False
         self._boot_cleared = False
         self._fail(f"the MCU on {self.where} rebooted: {why}", McuResetError)
+
+    def _arming_edge(self, recv) -> None:
+        """After a good HELLO: zero commands (disarmed) until a sample shows BOOT clear, so that the
+        MCU has had its arming edge before the run can arm, even when a command is lost on the way.
+        ``recv(timeout_s)`` receives and decodes. An MCU that sends no sample within 0.1 s is left to
+        the run's own checks (stale sample); one whose BOOT stays set for ``bridge.hello_timeout`` is
+        refused. Lifecycle side."""
+        self._boot_now = -1
+        t0 = time.monotonic()
+        while True:
+            self.write(self.zero_command())
+            recv(0.005)
+            if self.error:
+                raise BackendError(self.error)
+            if self._boot_now == 0:
+                return
+            waited = time.monotonic() - t0
+            if self._boot_now == -1 and waited >= 0.1:
+                return
+            if waited >= self.hello_timeout:
+                raise BackendError(f"the MCU on {self.where} still refuses to arm (BOOT flag set) after "
+                                   f"{waited:.1f} s of zero commands; refusing to arm")
 
     def _handshake_done(self) -> None:
         """The HELLO matched and the zero command went out: from now on a HELLO nobody asked for,

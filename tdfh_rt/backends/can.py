@@ -100,7 +100,7 @@ class CanBackend(BridgeBackend):
             self._recv(min(deadline, next_req) - now)
         if not self.hello_ok:
             raise BackendError(self.hello_error)
-        self.write(self.zero_command())
+        self._arming_edge(self._recv)
         self.drop_queue()
         self._handshake_done()
 

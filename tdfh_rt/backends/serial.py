@@ -10,7 +10,8 @@ kernel's low-latency mode where the driver supports it (a pty does not: pyserial
 ``bridge.hello_timeout`` with this daemon's protocol version, the config's counts per revolution and
 a watchdog of at most ``bridge.watchdog_max_ms``; otherwise ``open`` raises a BackendError that names
 the device and the mismatch (the daemon exits 2 and never arms). A missing device names the path.
-After the handshake one zero command goes out, which also clears the MCU's latches of an earlier run.
+After the handshake zero commands go out until the MCU's samples show BOOT clear (its arming edge),
+which also clears the MCU's latches of an earlier run.
 
 Real-time side (``wait``, ``read``, ``write``): the file descriptor that pyserial opened, read with
 ``poll`` and ``os.read`` (non-blocking), and written with one ``os.write`` per command. pyserial's own
@@ -133,7 +134,7 @@ class SerialBackend(BridgeBackend):
                 raise BackendError(self.last_error)
         if not self.hello_ok:
             raise BackendError(self.hello_error)
-        self.write(self.zero_command())
+        self._arming_edge(self._pump)
         self.drop_queue()
         self._handshake_done()
 
