@@ -73,3 +73,49 @@ def test_reset_faults_are_checked_at_the_command_line(tmp_path):
     r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "x.pty"), "--fault",
                         "reset@2:5"], capture_output=True, text=True, timeout=60, env=env())
     assert r.returncode == 2 and "'reset' takes no argument" in r.stderr and "Traceback" not in r.stderr
+
+
+# ----------------------------------------------------------------------------- a lossy link
+
+@pytest.fixture(scope="module")
+def loss_runs(tmp_path_factory, tolerant):
+    tmp = tmp_path_factory.mktemp("loss")
+    return {p: fly(tmp, f"drop{p}", ["--drop", str(p), *TOLERANT_EMU],
+                   ["--arm", "--case", "3", "--duration", "6"], tolerant) for p in (0.1, 0.5)}
+
+
+def test_with_10_percent_loss_the_flight_keeps_the_mcus_time_and_logs_the_losses(loss_runs):
+    r = loss_runs[0.1]
+    assert r["rc"] == 0 and "Traceback" not in r["err"], r["err"]
+    out = r["out"]
+    assert out["completed"] and out["final_state"] == "DISARMED", out["events"]
+    # the run ends on the first sample at or after 6 s of MCU time (a late burst may overshoot,
+    # within the stale limit of this config, 250 ms)
+    assert 6.0 <= out["sim_seconds"] <= 6.25
+    assert 0.05 < out["link"]["lost"] / (out["link"]["samples"] + out["link"]["lost"]) < 0.2
+    assert out["held_ticks"] > 0
+    log = log_is_intact(r["log"])
+    act = [d for d in log["ticks"] if d["state_name"] == "ACTIVE"]
+    # the 6 s of scenario are 6 s of the MCU's clock (its sequence), not 6000 samples received
+    span = act[-1]["sample_seq"] - act[0]["sample_seq"]
+    assert 5999 <= span <= 6250 and act[-1]["t"] == pytest.approx(span * 1e-3)
+    assert len({d["sample_seq"] for d in act}) < 0.95 * span    # the samples received are fewer
+    # the losses are events with counts, rate-limited (about one a second), not one per frame
+    link = [e for e in log["events"] if e["kind"] == "link"]
+    assert 3 <= len(link) <= 12 and all("MCU sample(s) lost in the last" in e["detail"] for e in link)
+    assert sum(int(e["detail"].split()[0]) for e in link) >= out["link"]["lost"] * 0.9
+    assert log["verify"]["ok"], log["verify"]
+
+
+def test_with_50_percent_loss_the_link_is_degraded_and_the_failsafe_latches(loss_runs):
+    r = loss_runs[0.5]
+    assert r["rc"] == 3 and "Traceback" not in r["err"], r["err"]
+    out = r["out"]
+    assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == "link degraded", out["events"]
+    detail = [e["detail"] for e in out["events"] if e["kind"] == "failsafe"][0]
+    assert "of the last 1000 MCU samples lost (limit 0.2)" in detail
+    log = log_is_intact(r["log"])
+    last = log["ticks"][-1]
+    assert last["state_name"] == "FAILSAFE" and last["pulse_mr"] == 800 and last["pulse_tr"] == 800
+    assert any(e["kind"] == "failsafe" and e["detail"] == "link degraded" for e in log["events"])
+    assert r["emu"]["mcu"]["outputs"]["mr_us"] == 800
