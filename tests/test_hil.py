@@ -110,9 +110,11 @@ def test_hil_case3_tracks_like_the_lockstep_sim_and_replay_verifies(tmp_path, to
     for key in ("ise_theta", "ise_psi"):
         assert out[key] == pytest.approx(ref[key], rel=0.20), (key, out[key], ref[key])
     h = out["backend_health"]
-    # the 16-bit sequence wrapped 5 times and the 32-bit MCU clock once: nothing lost or doubled. (A
-    # queue overflow is the loop dropping samples that the pty delivered in a late burst, not the wraps.)
-    assert h["lost"] == 0 and h["duplicates"] == 0 and h["overflow"] <= 0.005 * h["samples"]
+    # the 16-bit sequence wrapped 5 times and the 32-bit MCU clock once: nothing lost or doubled but
+    # the ticks an emulator woken more than 100 ms late skipped (its sequence skips with its clock).
+    # (A queue overflow is the loop dropping samples that the pty delivered in a late burst.)
+    assert h["lost"] == summary["skipped_ticks"] and h["duplicates"] == 0
+    assert h["overflow"] <= 0.005 * h["samples"] and h["mcu_resets"] == 0
     assert h["samples"] >= 0.9 * out["ticks"] and h["hello_ok"] and h["decoder"]["bad"] == 0
     assert summary["watchdog_trips"] == 0 and summary["commands_seen"] >= out["ticks"]
     # the log of an HIL run replays bit for bit
