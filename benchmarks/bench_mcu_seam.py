@@ -33,18 +33,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-CONFIG = """\
-[esc]
-arm_time = 0.5
-
-[bridge]
-reconnect_s = 0.05
-watchdog_max_ms = 255
-rx_queue = 64
-
-[safety]
-stale_ms = 250
-"""
+# the slack of tests/test_hil.py's TOLERANT config: short arming, MCU watchdog and stale limit 250 ms
+CONFIG = ("esc = {arm_time = 0.5}\n"
+          "bridge = {reconnect_s = 0.05, watchdog_max_ms = 255, rx_queue = 64}\n"
+          "safety = {stale_ms = 250}\n")
 EMU_SLACK = ["--watchdog-ms", "250"]
 KINDS = ("reset", "reset-zero", "reset-silent")
 

@@ -148,3 +148,14 @@ def test_link_loss_trips_only_while_armed():
     assert s.arm(20) == ""
     s.check_link(21, 2)
     assert s.state == FAILSAFE and s.reason == "link degraded"   # a degraded link is not armed into
+
+
+def test_mcu_reset_and_link_degraded_have_their_own_reason_codes():
+    from tdfh_rt.backends.base import BackendError, McuResetError
+    from tdfh_rt.supervisor import LINK_DEGRADED, MCU_RESET, REASONS
+    assert REASONS[-2:] == (MCU_RESET, LINK_DEGRADED) == ("MCU reset", "link degraded")
+    assert len(REASONS) <= 64                      # bits 10-15 of the record's flags
+    assert McuResetError.reason == MCU_RESET and BackendError.reason == "backend error"
+    s = armed()
+    s.trip(3, McuResetError.reason, "boot HELLO")
+    assert s.reason_code == REASONS.index("MCU reset") and s.events[-1][2] == "MCU reset: boot HELLO"
