@@ -15,7 +15,8 @@
   The loss-rate limit in force (``bridge.link_loss_max`` over ``bridge.link_window_ms``) is printed.
 
 The runs use the slack of a loaded machine (MCU watchdog 250 ms, stale limit 250 ms, as
-tests/test_hil.py); the machine's load average is printed beside the figures.
+tests/test_hil.py) but the default loss limit, which is what they measure; the machine's load
+average is printed beside the figures.
 """
 
 from __future__ import annotations

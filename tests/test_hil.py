@@ -41,6 +41,7 @@ arm_time = 0.5
 reconnect_s = 0.05
 watchdog_max_ms = 255
 rx_queue = 64
+link_loss_max = 0.3    # a 250 ms pause (the stale limit below) plus random loss is not a degraded link
 
 [safety]
 stale_ms = 250

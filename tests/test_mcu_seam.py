@@ -113,7 +113,7 @@ def test_with_50_percent_loss_the_link_is_degraded_and_the_failsafe_latches(loss
     out = r["out"]
     assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == "link degraded", out["events"]
     detail = [e["detail"] for e in out["events"] if e["kind"] == "failsafe"][0]
-    assert "of the last 1000 MCU samples lost (limit 0.2)" in detail
+    assert "of the last 1000 MCU samples lost (limit 0.3)" in detail
     log = log_is_intact(r["log"])
     last = log["ticks"][-1]
     assert last["state_name"] == "FAILSAFE" and last["pulse_mr"] == 800 and last["pulse_tr"] == 800
