@@ -127,7 +127,9 @@ class McapLogger:
         self._f = open(self.path, "wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
-        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp)
+        from tdfh_rt.mcapscan import writer_crcs
+        # the data section's CRC lets ``log info`` see damage outside the chunks too
+        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
         self.w.start(profile="", library=f"tdfh-rt {__version__}")
         tick = self.w.register_schema("tdfh.Tick", "jsonschema", json.dumps(tick_schema()).encode())
         ev = self.w.register_schema("tdfh.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())

@@ -1,8 +1,10 @@
 """Reading run logs back: ``tdfh-rt log info|recover`` and ``tdfh-rt replay`` (lifecycle side).
 
-- ``log info FILE``: channels, message counts, time range, and the drops counted during the run.
-- ``log recover IN OUT``: rewrite a truncated or unfinished file into a valid one, keeping every
-  message of the complete chunks, and report how many were saved.
+- ``log info FILE``: channels, message counts, time range, the drops counted during the run, and a
+  check of every chunk's CRC (exit 1 on damage; ``--no-check`` reads only the summary).
+- ``log recover IN OUT``: rewrite a truncated, unfinished or damaged file into a valid one, keeping
+  every message of the intact chunks, and report how many ticks were lost and where; nothing is
+  written when nothing can be saved.
 - ``replay FILE --verify``: re-run the logged controller config on the logged measurements and
   references and check every logged command bit for bit; exit 0, or exit 1 naming the first tick that
   differs and its fields.
@@ -15,11 +17,12 @@ from __future__ import annotations
 
 import json
 import math
-import struct
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC
+from tdfh_rt.mcapscan import MAGIC
 from tdfh_rt.record import FLAG_OVERRUN
 
 
@@ -33,30 +36,45 @@ def _open(path: str | Path):
         raise LogError(f"{p}: no such file")
     if p.is_dir():
         raise LogError(f"{p}: is a folder, not an MCAP file")
-    with open(p, "rb") as f:
-        magic = f.read(8)
-    if magic != b"\x89MCAP0\r\n":
+    try:
+        with open(p, "rb") as f:
+            head = f.read(9)
+    except OSError as e:
+        raise LogError(f"{p}: cannot be read: {e.strerror or e}") from None
+    magic = head[:8]
+    if magic != MAGIC:
+        if len(magic) < 8 and MAGIC.startswith(magic):
+            raise LogError(f"{p}: cut to {len(magic)} byte(s), shorter than the MCAP magic; "
+                           "nothing in it can be recovered")
+        if len(head) == 9 and head[8] == 1 and sum(a != b for a, b in zip(magic, MAGIC)) <= 2:
+            # a Header record follows: an MCAP file whose first bytes are damaged
+            raise LogError(f"{p}: damaged MCAP magic; {_hint(p)}")
         raise LogError(f"{p}: not an MCAP file (bad magic)")
     return p
 
 
-def _reader_errors():
-    from mcap import exceptions as E
-    return (E.McapError, struct.error, EOFError, ValueError, KeyError)
+def _hint(p: Path) -> str:
+    return f"rewrite it with: tdfh-rt log recover {p} FIXED.mcap"
 
 
 def _summary_or_hint(p: Path):
     from mcap.reader import make_reader
+    from tdfh_rt.mcapscan import footer_of
     with open(p, "rb") as f:
+        if footer_of(f) is None:
+            raise LogError(f"{p}: unfinished or cut MCAP (no footer at its end); {_hint(p)}")
+        f.seek(0)
         try:
             reader = make_reader(f)
             summary = reader.get_summary()
-        except _reader_errors() as e:
-            raise LogError(f"{p}: unfinished or truncated MCAP ({type(e).__name__}); "
-                           f"rewrite it with: tdfh-rt log recover {p} FIXED.mcap") from None
+        # the library's parser raises many types on damaged bytes (OSError on a seek before the
+        # start of a tiny file, UnicodeDecodeError, its own McapError, struct.error...): all of them
+        # mean the file is cut or damaged here, not a fault of this program
+        except Exception as e:
+            raise LogError(f"{p}: unfinished, truncated or damaged MCAP ({type(e).__name__}); "
+                           f"{_hint(p)}") from None
     if summary is None:
-        raise LogError(f"{p}: no summary section (unfinished file); "
-                       f"rewrite it with: tdfh-rt log recover {p} FIXED.mcap")
+        raise LogError(f"{p}: no summary section (unfinished file); {_hint(p)}")
     return summary
 
 
@@ -64,8 +82,9 @@ def _metadata(reader) -> dict[str, dict]:
     return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
 
 
-def info(path) -> dict:
-    """Channels, counts, time range and the writer's drop counters."""
+def info(path, *, check: bool = False) -> dict:
+    """Channels, counts, time range and the writer's drop counters; with ``check``, every record of
+    the file is read and every chunk's CRC checked (``out["check"]``)."""
     from mcap.reader import make_reader
     p = _open(path)
     summary = _summary_or_hint(p)
@@ -78,73 +97,212 @@ def info(path) -> dict:
     with open(p, "rb") as f:
         try:
             meta = _metadata(make_reader(f))
-        except _reader_errors():
+        except Exception:  # damaged metadata records: the rest of the answer stands (see --check)
             meta = {}
     run = meta.get("tdfh-rt", {})
     end = meta.get("tdfh-rt-summary", {})
+    try:
+        drops = {k: int(end.get(k, 0)) for k in ("gaps", "missing", "skipped", "skipped_ticks",
+                                                  "nulls")} if end else None
+    except ValueError:
+        drops = None
     out = {"file": str(p), "bytes": p.stat().st_size, "channels": channels,
            "messages": st.message_count if st else None,
            "start_ns": st.message_start_time if st else None,
            "end_ns": st.message_end_time if st else None,
            "duration_s": ((st.message_end_time - st.message_start_time) / 1e9) if st else None,
-           "run": run,
-           "drops": {"gaps": int(end.get("gaps", 0)), "missing": int(end.get("missing", 0)),
-                     "skipped": int(end.get("skipped", 0)), "skipped_ticks": int(end.get("skipped_ticks", 0)),
-                     "nulls": int(end.get("nulls", 0))} if end else None}
+           "run": run, "drops": drops}
+    if "tdfh-rt-recovered" in meta:
+        out["recovered"] = meta["tdfh-rt-recovered"]
     if TICK_TOPIC not in channels:
         raise LogError(f"{p}: an MCAP file, but not a tdfh-rt run log (no {TICK_TOPIC} channel)")
+    if check:
+        out["check"] = check_file(p)
     return out
 
 
+def check_file(path) -> dict:
+    """Read every record of a file, decompress every chunk and check its CRC, the data section's
+    CRC and the summary's; ``ok`` is True when nothing is damaged."""
+    from tdfh_rt import mcapscan
+    p = Path(path)
+    s = mcapscan.read(p, messages=False)
+    damage = [{"offset": d.offset, "bytes": d.length, "what": d.what, "chunk": d.chunk}
+              for d in s.damage]
+    problems = [f"byte {d['offset']}: {d['what']}" for d in damage]
+    if not s.magic_ok:
+        problems.insert(0, "byte 0: bad magic")
+    if not s.finished:
+        problems.append("no valid footer and closing magic (unfinished or cut)")
+    if s.data_crc == "bad":
+        problems.append("the data section's CRC does not match (damage outside the chunks: "
+                        "the header, metadata or message indexes)")
+    if s.summary_crc == "bad":
+        problems.append("the summary section's CRC does not match (counts and indexes are damaged)")
+    return {"ok": s.intact, "chunks": s.chunks, "chunks_ok": s.chunks_ok,
+            "data_crc": s.data_crc, "summary_crc": s.summary_crc, "unchecked_chunks": s.unchecked,
+            "damage": damage, "problems": problems}
+
+
+def _t(ns, t0) -> str:
+    return "?" if ns is None or t0 is None else f"{(ns - t0) / 1e9:.3f}"
+
+
+def _losses(s, topics: dict, t0, rate_hz: float | None) -> list[dict]:
+    """Where the damage of a scan falls in the run: the ticks before and after each damaged stretch."""
+    ticks = [i for i, m in enumerate(s.messages) if topics.get(m[0]) == TICK_TOPIC]
+    import bisect
+    out = []
+    last_at = None
+    for d, at in zip(s.damage, s.before_damage):
+        if not d.chunk:          # a record between chunks: no message is in it
+            continue
+        if out and at == last_at:            # no message between two damaged records: one stretch
+            out[-1]["bytes"] += d.length
+            out[-1]["what"] += f"; byte {d.offset}: {d.what}"
+            if d.end_ns is not None:
+                out[-1]["end_ns"] = d.end_ns
+            continue
+        last_at = at
+        k = bisect.bisect_left(ticks, at)
+        prev = s.messages[ticks[k - 1]] if k > 0 else None
+        nxt = s.messages[ticks[k]] if k < len(ticks) else None
+        out.append({"offset": d.offset, "bytes": d.length, "what": f"byte {d.offset}: {d.what}",
+                    "after_seq": prev[1] if prev else None, "after_ns": prev[2] if prev else None,
+                    "before_seq": nxt[1] if nxt else None, "before_ns": nxt[2] if nxt else None,
+                    "end_ns": d.end_ns})
+    for o in out:
+        a, b = o["after_seq"], o["before_seq"]
+        o["lost_ticks"] = (b - a - 1) if a is not None and b is not None else None
+        if a is None and b is not None:
+            o["lost_ticks"] = b          # the ticks from seq 0 on
+        if b is None and a is not None and o["end_ns"] is not None and rate_hz and o["end_ns"] >= o["after_ns"]:
+            # the end of the run: the chunk's header gives the time of its last message
+            o["lost_ticks"] = round((o["end_ns"] - o["after_ns"]) / 1e9 * rate_hz)
+        o["t_from"] = _t(o["after_ns"], t0)
+        o["t_to"] = _t(o["before_ns"] if o["before_ns"] is not None else o["end_ns"], t0)
+    return out
+
+
+def _describe_loss(o: dict) -> str:
+    if o["before_seq"] is not None:
+        n = o["lost_ticks"]
+        if n == 0:
+            return f"no tick lost ({o['what']})"
+        first = 0 if o["after_seq"] is None else o["after_seq"] + 1
+        return (f"{n} tick(s) lost, seq {first}-{o['before_seq'] - 1}, between t = {o['t_from']} s and "
+                f"t = {o['t_to']} s; {o['what']}")
+    if o["after_seq"] is None:
+        return f"every tick lost; {o['what']}"
+    tail = f"the ticks after seq {o['after_seq']} (t = {o['t_from']} s) are lost"
+    if o["lost_ticks"] is not None:
+        tail += f", about {o['lost_ticks']} by the time span of the chunk (to t = {o['t_to']} s)"
+    return f"{tail}; {o['what']}"
+
+
 def recover(src, dst) -> dict:
-    """Copy every message that survives in ``src`` into a new, finished file ``dst``."""
-    from mcap.reader import NonSeekingReader
+    """Copy every message of the intact chunks of ``src`` into a new, finished file ``dst``; a
+    damaged chunk is skipped, and the result says how many ticks were lost and where. Nothing is
+    written when no tick and no config survive (LogError)."""
     from mcap.writer import CompressionType, Writer
-    p = _open(src)
+    from tdfh_rt import mcapscan
+    p = _open_for_recovery(src)
     out = Path(dst)
     if out.resolve() == p.resolve():
         raise LogError("log recover: OUT must differ from IN (nothing already written is overwritten)")
     if out.exists():
         raise LogError(f"log recover: {out} exists; choose a new file name")
+    try:
+        s = mcapscan.read(p)
+    except MemoryError:
+        raise LogError(f"{p}: too large to read into memory") from None
+    channels = dict(s.summary_channels)
+    channels.update(s.channels)
+    schemas = dict(s.summary_schemas)
+    schemas.update(s.schemas)
+    topics = {cid: ch[0] for cid, ch in channels.items()}
+    keep = []
+    unknown = undecodable = 0
+    for m in s.messages:
+        ch = channels.get(m[0])
+        if ch is None:
+            unknown += 1
+            continue
+        if s.unchecked and ch[1] == "json":
+            try:
+                json.loads(m[4])
+            except ValueError:   # UnicodeDecodeError and JSONDecodeError are ValueErrors
+                undecodable += 1
+                continue
+        keep.append(m)
+    ticks = sum(1 for m in keep if topics[m[0]] == TICK_TOPIC)
+    configs = [m for m in keep if topics[m[0]] == CONFIG_TOPIC]
+    if not ticks or not configs:
+        missing = " and ".join(x for x, n in (("no complete tick", ticks), ("no config", configs)) if not n)
+        raise LogError(f"log recover: {p} holds {missing} that can be read ({len(keep)} message(s) "
+                       f"intact); nothing to recover, no file written")
+    t0 = configs[0][2]
+    rate = None
+    try:
+        rate = float(json.loads(configs[0][4])["config"]["loop"]["rate_hz"])
+    except (ValueError, KeyError, TypeError):
+        pass
+    losses = _losses(s, topics, t0, rate)
     tmp = out.with_name(out.name + ".partial")
-    saved = 0
-    error = ""
     schema_map: dict[int, int] = {}
     chan_map: dict[int, int] = {}
-    meta: list = []
-    with open(p, "rb") as fin, open(tmp, "wb") as fout:
-        w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-        w.start(profile="", library="tdfh-rt recover")
-        reader = NonSeekingReader(fin, record_size_limit=1 << 28)
-        try:
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is not None and schema.id not in schema_map:
-                    schema_map[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-                if channel.id not in chan_map:
-                    chan_map[channel.id] = w.register_channel(
-                        channel.topic, channel.message_encoding,
-                        schema_map.get(channel.schema_id, 0), dict(channel.metadata))
-                w.add_message(chan_map[channel.id], log_time=message.log_time,
-                              publish_time=message.publish_time, sequence=message.sequence,
-                              data=message.data)
-                saved += 1
-        except _reader_errors() as e:
-            error = f"{type(e).__name__}"
-        # metadata of the original, when it is readable from the start of the file
-        try:
-            fin.seek(0)
-            from mcap.reader import NonSeekingReader as NR
-            for m in NR(fin, record_size_limit=1 << 28).iter_metadata():
-                meta.append((m.name, dict(m.metadata)))
-        except _reader_errors():
-            pass
-        for name, data in meta:
-            w.add_metadata(name, data)
-        w.add_metadata("tdfh-rt-recovered", {"from": p.name, "messages": str(saved),
-                                             "stopped_at": error or "end of file"})
-        w.finish()
-    tmp.replace(out)
-    return {"in": str(p), "out": str(out), "saved": saved, "stopped_at": error or "end of file"}
+    try:
+        with open(tmp, "wb") as fout:
+            w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD, **mcapscan.writer_crcs(Writer))
+            w.start(profile="", library="tdfh-rt recover")
+            for cid, seq, lt, pt, data in keep:
+                if cid not in chan_map:
+                    topic, enc, sid, meta = channels[cid]
+                    if sid and sid not in schema_map and sid in schemas:
+                        schema_map[sid] = w.register_schema(*schemas[sid])
+                    chan_map[cid] = w.register_channel(topic, enc, schema_map.get(sid, 0), dict(meta))
+                w.add_message(chan_map[cid], log_time=lt, publish_time=pt, sequence=seq, data=data)
+            for name, data in s.metadata:
+                if name != "tdfh-rt-recovered":
+                    w.add_metadata(name, data)
+            w.add_metadata("tdfh-rt-recovered", {
+                "from": p.name, "messages": str(len(keep)), "ticks": str(ticks),
+                "damaged": str(len(s.damage)),
+                "lost_ticks": str(sum(o["lost_ticks"] or 0 for o in losses)),
+                "losses": json.dumps([_describe_loss(o) for o in losses])})
+            w.finish()
+            fout.flush()
+            os.fsync(fout.fileno())
+        tmp.replace(out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    last = s.damage[-1] if s.damage else None
+    cut_chunk = last is not None and last.chunk and last.offset + last.length >= s.size
+    notes = [f"byte {d.offset}: {d.what} (a record between chunks: no message in it)"
+             for d in s.damage if not d.chunk and d.offset + d.length < s.size]
+    if not s.data_end and not cut_chunk:
+        tick = next((m for m in reversed(keep) if topics[m[0]] == TICK_TOPIC), None)
+        notes.append(f"the file ends at byte {s.size}, between chunks (cut or unfinished): the ticks "
+                     f"after seq {tick[1]} (t = {_t(tick[2], t0)} s), if the run wrote more, are lost")
+    elif s.data_end and not s.finished:
+        notes.append("the summary at the end of the file is cut or missing: every message was saved")
+    return {"in": str(p), "out": str(out), "saved": len(keep), "ticks": ticks, "notes": notes,
+            "chunks": s.chunks, "chunks_damaged": s.chunks - s.chunks_ok,
+            "dropped_unknown_channel": unknown, "dropped_undecodable": undecodable,
+            "losses": losses, "lost": [_describe_loss(o) for o in losses],
+            "finished": s.finished, "stopped_at": "end of file" if s.intact else
+            (losses[-1]["what"] if losses else "damage outside the chunks")}
+
+
+def _open_for_recovery(src) -> Path:
+    """``_open``, but a file whose magic alone is damaged is still worth a recovery."""
+    try:
+        return _open(src)
+    except LogError as e:
+        if "damaged MCAP magic" not in str(e):
+            raise
+        return Path(src)
 
 
 # ------------------------------------------------------------------------------------------ reading
@@ -159,31 +317,40 @@ class RunLog:
 
 
 def load(path) -> RunLog:
-    """Read a whole run log (ticks in sequence order)."""
-    from mcap.reader import make_reader
+    """Read a whole run log (ticks in sequence order). Every chunk is decompressed and its CRC
+    checked (``tdfh_rt.mcapscan``): an unfinished, cut or damaged file raises LogError with the
+    ``log recover`` hint instead of yielding wrong data."""
+    from tdfh_rt import mcapscan
     p = _open(path)
-    _summary_or_hint(p)
+    s = mcapscan.read(p)
+    if s.damage:
+        d = s.damage[0]
+        more = f" and {len(s.damage) - 1} more damaged record(s)" if len(s.damage) > 1 else ""
+        cut = "cut" if not s.finished else "damaged"
+        raise LogError(f"{p}: {cut} at byte {d.offset} ({d.what}){more}; {_hint(p)}")
+    if not s.finished:
+        raise LogError(f"{p}: no summary section (unfinished file); {_hint(p)}")
+    channels = dict(s.summary_channels)
+    channels.update(s.channels)
+    topics = {cid: ch[0] for cid, ch in channels.items()}
     ticks: list[dict] = []
     events: list[dict] = []
     config = None
-    meta = {}
-    with open(p, "rb") as f:
-        reader = make_reader(f)
-        try:
-            meta = _metadata(reader)
-            for _, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.topic == TICK_TOPIC:
-                    ticks.append(json.loads(message.data))
-                elif channel.topic == EVENT_TOPIC:
-                    events.append(json.loads(message.data))
-                elif channel.topic == CONFIG_TOPIC and config is None:
-                    config = json.loads(message.data)
-        except _reader_errors() as e:
-            raise LogError(f"{p}: cannot be read ({type(e).__name__}); try tdfh-rt log recover") from None
-    if config is None or not ticks:
-        raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
-    ticks.sort(key=lambda d: d["seq"])
-    return RunLog(p, config, ticks, events, meta)
+    try:
+        for cid, _, _, _, data in s.messages:
+            topic = topics.get(cid)
+            if topic == TICK_TOPIC:
+                ticks.append(json.loads(data))
+            elif topic == EVENT_TOPIC:
+                events.append(json.loads(data))
+            elif topic == CONFIG_TOPIC and config is None:
+                config = json.loads(data)
+        if config is None or not ticks:
+            raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
+        ticks.sort(key=lambda d: d["seq"])
+    except (ValueError, KeyError, TypeError) as e:    # JSON that does not decode, a tick without seq
+        raise LogError(f"{p}: a message does not decode ({type(e).__name__}); {_hint(p)}") from None
+    return RunLog(p, config, ticks, events, dict(s.metadata))
 
 
 def _config_of(log: RunLog):
@@ -232,13 +399,11 @@ def verify(path) -> dict:
     t = log.ticks
     gaps = [(a["seq"], b["seq"]) for a, b in zip(t, t[1:])
             if b["seq"] != a["seq"] + 1 and not (b["seq"] > a["seq"] and (b.get("flags") or 0) & FLAG_OVERRUN)]
-    if gaps:
-        a, b = gaps[0]
-        return {"ok": False, "ticks": 0, "first_difference": None,
-                "error": f"the log has {len(gaps)} gap(s) (first after tick {a}: {b - a - 1} missing); "
-                         "a bit-for-bit replay needs every tick"}
     ctrl = make_controller(name, cfg)
     n = 0
+    if gaps:   # check what comes before the first gap; past it the controller's history is gone
+        cut = next(i for i, d in enumerate(t) if d["seq"] == gaps[0][1])
+        log = RunLog(log.path, log.config, t[:cut], log.events, log.meta)
     for d, out in _run_open_loop(log, ctrl):
         n += 1
         logged = tuple(d[k] for k in _COMPARED)
@@ -247,6 +412,13 @@ def verify(path) -> dict:
                      zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
             return {"ok": False, "ticks": n, "first_difference": {"seq": d["seq"], "t": d["t"],
                                                                    "fields": diffs}}
+    if gaps:
+        a, b = gaps[0]
+        lost = " (ticks log recover could not save)" if "tdfh-rt-recovered" in log.meta else ""
+        return {"ok": False, "ticks": n, "first_difference": None,
+                "error": f"the log has {len(gaps)} gap(s) (first after tick {a}: {b - a - 1} missing"
+                         f"{lost}); the {n} ACTIVE ticks before it reproduced bit for bit, but a "
+                         "bit-for-bit replay past it needs every tick"}
     return {"ok": True, "ticks": n, "controller": name, "first_difference": None}
 
 
@@ -301,6 +473,9 @@ def register(sub) -> None:
     i = lsub.add_parser("info", help="channels, counts, time range, drops")
     i.add_argument("file", metavar="FILE")
     i.add_argument("--json", action="store_true")
+    i.add_argument("--no-check", dest="check", action="store_false",
+                   help="read only the summary at the end of the file; by default every chunk is "
+                   "also decompressed and its CRC checked, and damage exits 1")
     i.set_defaults(func=cmd_info)
     r = lsub.add_parser("recover", help="rewrite a truncated or unfinished log into a valid one")
     r.add_argument("src", metavar="IN")
@@ -332,12 +507,13 @@ def _guard(fn):
 
 
 def cmd_info(args) -> int:
-    out = _guard(lambda: info(args.file))
+    out = _guard(lambda: info(args.file, check=args.check))
+    chk = out.get("check")
     if args.json:
         print(json.dumps(out))
-        return 0
-    print(f"{out['file']}: {out['bytes'] / 1e6:.2f} MB, {out['messages']} messages, "
-          f"{out['duration_s']:.3f} s")
+        return 1 if chk and not chk["ok"] else 0
+    dur = "?" if out["duration_s"] is None else f"{out['duration_s']:.3f}"
+    print(f"{out['file']}: {out['bytes'] / 1e6:.2f} MB, {out['messages']} messages, {dur} s")
     for topic, c in out["channels"].items():
         print(f"  {topic:<14} {c['messages']:>9} messages  ({c['encoding']}, {c['schema']})")
     run = out["run"]
@@ -348,7 +524,21 @@ def cmd_info(args) -> int:
     print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s); "
           f"{d['skipped_ticks']} slot(s) skipped by the loop after late wakes" if d
           else "  drops: unknown (no end-of-run summary: the run did not finish cleanly)")
-    return 0
+    rec = out.get("recovered")
+    if rec:
+        print(f"  recovered from {rec.get('from')}: {rec.get('lost_ticks', '?')} tick(s) lost "
+              f"in {rec.get('damaged', '?')} damaged stretch(es)")
+    if chk is None:
+        return 0
+    if chk["ok"]:
+        print(f"  check: OK, {chk['chunks']} chunk(s) decompressed and their CRCs match; "
+              f"data CRC {chk['data_crc']}, summary CRC {chk['summary_crc']}")
+        return 0
+    print(f"  check: DAMAGED, {chk['chunks'] - chk['chunks_ok']} of {chk['chunks']} chunk(s) unreadable")
+    for line in chk["problems"]:
+        print(f"    {line}")
+    print(f"  {_hint(Path(out['file']))}")
+    return 1
 
 
 def cmd_recover(args) -> int:
@@ -359,7 +549,18 @@ def cmd_recover(args) -> int:
         raise UsageError(str(e)) from None
     except OSError as e:
         raise UsageError(f"log recover: {e.strerror}: {e.filename}") from None
-    print(f"recovered {out['saved']} messages into {out['out']} (input ended: {out['stopped_at']})")
+    print(f"recovered {out['saved']} messages ({out['ticks']} ticks) into {out['out']}")
+    if not out["lost"] and not out["notes"]:
+        print("  no damage found: every chunk was intact")
+    for line in out["lost"] + out["notes"]:
+        print(f"  {line}")
+    dropped = out["dropped_unknown_channel"] + out["dropped_undecodable"]
+    if dropped:
+        print(f"  {dropped} message(s) of intact chunks left out (a channel defined only in a lost "
+              f"chunk, or data that does not decode)")
+    if any(o["before_seq"] is not None and o["lost_ticks"] for o in out["losses"]):
+        print("  replay --verify checks the ticks up to the first lost one: the controller's state "
+              "cannot be rebuilt across a gap")
     return 0
 
 

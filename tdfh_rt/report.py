@@ -250,10 +250,11 @@ figure{{margin:1em 0}}</style></head><body>
     return path
 
 
-def report(path, out_dir) -> dict:
-    """Write the figures and index.html for one log; returns the summary. Raises LogError."""
+def report(path, out_dir, log=None) -> dict:
+    """Write the figures and index.html for one log (``log``: it already loaded); returns the
+    summary. Raises LogError."""
     from tdfh_rt.replay import load
-    log = load(path)
+    log = log if log is not None else load(path)
     out = Path(out_dir)
     s = series(log)
     summary = summarize(log, s)
@@ -276,16 +277,13 @@ def register(sub) -> None:
 
 def cmd_report(args) -> int:
     from tdfh_rt.cli import UsageError, _writable_dir
-    from tdfh_rt.replay import LogError, _open
+    from tdfh_rt.replay import LogError, load
     try:
-        _open(args.file)   # a clear message before any folder is created
+        log = load(args.file)   # a clear message before any folder is created
     except LogError as e:
         raise UsageError(str(e)) from None
     out = _writable_dir(args.out, "--out")
-    try:
-        summary = report(args.file, out)
-    except LogError as e:
-        raise UsageError(str(e)) from None
+    summary = report(args.file, out, log=log)
     if args.json:
         json.dump(summary, sys.stdout, allow_nan=False, default=str)
         sys.stdout.write("\n")
