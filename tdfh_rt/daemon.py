@@ -47,6 +47,7 @@ def register(sub) -> None:
     r.add_argument("--quiet", action="store_true", help="no live status line")
     r.add_argument("--log", metavar="PATH", help="MCAP file of this run (default: a timestamped file "
                    "in daemon.log_dir)")
+    r.add_argument("--force", action="store_true", help="--log FILE may overwrite an existing file")
     r.add_argument("--no-log", action="store_true", help="write no MCAP file")
     r.add_argument("--mavlink", metavar="ENDPOINT", help="MAVLink 2 telemetry and signed commands, "
                    "e.g. udpout:127.0.0.1:14550 (default: the [telemetry] config; docs/telemetry.md)")
@@ -123,21 +124,29 @@ def cmd_run(args) -> int:
         raise UsageError("--lockstep needs a finite --duration (or the scenario mode)")
     sock = args.ctl_socket or default_socket(cfg)
     log_path = None
+    if args.force and not args.log:
+        raise UsageError("--force applies to --log FILE (auto-named logs never replace a file)")
     if not args.no_log:
-        log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case))
+        log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case),
+                               force=args.force)
     from tdfh_rt import telemetry as TM
     telemetry = TM.prepare(args, cfg)
     return _run(args, cfg, scen, backend, auto_arm=auto_arm, service=service, duration=duration,
                 socket_path=sock, stats_path=stats_path, log_path=log_path, telemetry=telemetry)
 
 
-def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int) -> Path:
-    """Resolve and check the log path, and rotate the log folder. Lifecycle side."""
+def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int, *,
+                force: bool = False) -> Path:
+    """Resolve and check the log path, and rotate the log folder. An existing ``--log`` file is
+    refused unless ``force``. Lifecycle side."""
     from tdfh_rt.mcaplog import default_log_path, rotate
     if path:
         p = _writable_file(path, "--log")
         if p.suffix != ".mcap":
             raise UsageError(f"--log: '{path}' should end in .mcap")
+        if os.path.lexists(p) and not force:
+            raise UsageError(f"--log: '{path}' exists (the log of an earlier run); choose another "
+                             "name, or add --force to overwrite it")
         return p
     d = _writable_dir(cfg.daemon.log_dir, "daemon.log_dir")
     rotate(d, cfg.daemon.log_keep_files - 1, cfg.daemon.log_max_mb)
@@ -145,8 +154,9 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
 
 
 def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
-                excitation=None) -> tuple:
-    """The sidecar consumer spec of the MCAP logger. Lifecycle side."""
+                excitation=None, replace=True, unique=False) -> tuple:
+    """The sidecar consumer spec of the MCAP logger (``replace``/``unique``: see
+    ``tdfh_rt.mcaplog.create_log_file``). Lifecycle side."""
     from tdfh_rt.mcaplog import run_metadata
     from tdfh_rt.supervisor import REASONS
     meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
@@ -157,7 +167,8 @@ def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
               "lockstep": bool(lockstep), "excitation": excitation}
     return ("tdfh_rt.mcaplog:McapLogger",
             {"path": str(path), "config": config, "metadata": meta,
-             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS)})
+             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS),
+             "replace": bool(replace), "unique": bool(unique)})
 
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,
@@ -174,6 +185,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     from tdfh_rt.timing import RealClock, SimClock
 
     controller = make_controller(args.controller, cfg)
+    refused = False
     stop = StopFlag()
     ring = mailbox = sidecar = None
     loop = None
@@ -189,16 +201,17 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         consumers = ["counting"]
         if not args.quiet and not args.json:
             consumers.append(("tdfh_rt.consumers:StatusLine", {"period": cfg.daemon.status_period}))
-        if log_path is not None:
-            consumers.append(logger_spec(log_path, cfg, scen, controller=args.controller,
-                                         case=int(args.case), backend=backend.url, seed=args.seed,
-                                         lockstep=args.lockstep, excitation=args.excitation))
         choices = None
         if telemetry is not None:
             from tdfh_rt import telemetry as TM
             choices = TM.selectable(args, cfg, scen)
             consumers.append(TM.consumer_spec(cfg, telemetry, controller=controller, choices=choices,
                                               case=int(args.case)))
+        if log_path is not None:   # the last consumer built: a refused start creates no log
+            consumers.append(logger_spec(log_path, cfg, scen, controller=args.controller,
+                                         case=int(args.case), backend=backend.url, seed=args.seed,
+                                         lockstep=args.lockstep, excitation=args.excitation,
+                                         replace=bool(args.force), unique=not args.log))
         try:
             Path(socket_path).parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -208,7 +221,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         try:
             sidecar.start()
         except SidecarError as e:
-            raise UsageError(str(e) if str(e).startswith("--mavlink") else f"--ctl-socket: {e}") from None
+            raise UsageError(str(e) if str(e).startswith(("--mavlink", "--log")) else
+                             f"--ctl-socket: {e}") from None
 
         def on_signal(signum, frame):
             stop.set = True
@@ -257,6 +271,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         summary["loop"]["realtime"] = rt_report
         notifier.stopping()
     except UsageError:
+        refused = True
         raise
     except Exception as e:  # an unexpected failure after the backend opened: zero command, then report
         out_err = f"{type(e).__name__}: {e}"
@@ -279,6 +294,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
                 side = sidecar.stop(timeout=120.0)
             except Exception as e:  # the run's own figures still get printed
                 side = {"error": str(e)}
+            if refused:   # a refused start: remove the log this run created, if no tick is in it
+                _remove_log(side, log_path)
         for obj in (mailbox, ring):
             if obj is not None:
                 try:
@@ -319,6 +336,18 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     else:
         print(format_summary(summary), file=sys.stderr)
     return EXIT_FAILSAFE if summary["final_state"] == "FAILSAFE" else EXIT_OK
+
+
+def _remove_log(side: dict, log_path) -> None:
+    """Remove the log file the sidecar wrote for a run refused before its first tick."""
+    log = (side.get("consumers") or {}).get("mcap") or {}
+    path = log.get("path")
+    if log_path is None or not path or log.get("messages"):
+        return
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
 
 
 def _zero(backend) -> None:

@@ -39,6 +39,7 @@ from pathlib import Path
 
 from tdfh_rt import __version__
 from tdfh_rt import record as R
+from tdfh_rt.sidecar import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"
 EVENT_TOPIC = "/tdfh/events"
@@ -113,18 +114,43 @@ def rotate(log_dir: str | Path, keep_files: int, max_total_mb: float, protect: P
     return deleted
 
 
+class LogFileExists(SidecarError):
+    """The run's log file exists and may not be replaced."""
+
+
+def create_log_file(path, *, replace: bool, unique: bool):
+    """Open the run's log file for writing; returns (file, path). Lifecycle side.
+
+    ``replace`` truncates an existing file (``--force``). Otherwise the file must be new: with
+    ``unique`` (auto-named logs) the name gets ``-2``, ``-3``... until it is, else LogFileExists.
+    The file is created exclusively, so two daemons started at once never share a file."""
+    p = Path(path)
+    if replace:
+        return open(p, "wb"), p
+    for k in range(1, 10000 if unique else 2):
+        cand = p if k == 1 else p.with_name(f"{p.stem}-{k}{p.suffix}")
+        try:
+            return open(cand, "xb"), cand
+        except FileExistsError:
+            continue
+    raise LogFileExists(f"--log: '{p}' exists (the log of an earlier run); choose another name, "
+                        "or add --force to overwrite it")
+
+
 class McapLogger:
     """Sidecar consumer writing the run's MCAP file. ``consume`` and ``close`` run in the sidecar."""
 
     name = "mcap"
 
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
-                 compression: str = "zstd", flush_interval: float = 1.0, reasons=()) -> None:
+                 compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
+                 replace: bool = True, unique: bool = False) -> None:
         from mcap.writer import CompressionType, Writer
 
-        self.path = str(path)
         self.reasons = tuple(reasons)
-        self._f = open(self.path, "wb")
+        self._f, p = create_log_file(path, replace=replace, unique=unique)
+        self.path = str(p)
+        self._created = not replace
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
         from tdfh_rt.mcapscan import writer_crcs
@@ -245,6 +271,20 @@ class McapLogger:
         if now >= self._next_flush:
             self.w.flush()
             self._next_flush = now + self._flush_every
+
+    def discard(self) -> None:
+        """The run was refused before its first tick: close the file and remove it if this logger
+        created it (a refused start writes nothing). Sidecar side."""
+        try:
+            self._f.close()
+        except OSError:
+            pass
+        if self._created:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        self.stopped = "discarded: the run was refused"
 
     def close(self) -> dict:
         out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,

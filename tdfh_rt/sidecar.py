@@ -317,7 +317,8 @@ class ControlServer:
             self._sock.close()
         except OSError:
             pass
-        self._thread.join(timeout=2.0)
+        if self._thread.ident is not None:   # started
+            self._thread.join(timeout=2.0)
         try:  # remove the socket file only if it is still ours
             if os.stat(self.path).st_ino == self._ino:
                 os.unlink(self.path)
@@ -366,16 +367,25 @@ class _SidecarCore:
         self.mailbox = R.Mailbox.attach(cfg["mailbox"]) if cfg["mailbox"] else None
         self.consumers: list[tuple[str, object]] = []
         self.errors: dict[str, str] = {}
+        self.server = None
+        # the control socket first: a start refused because another daemon answers there must not
+        # have created anything (a consumer may create a file, the MCAP log)
+        if cfg["socket"]:
+            self.server = ControlServer(cfg["socket"], self.handle_line)
         names: set[str] = set()
-        for spec in cfg["consumers"]:
-            c = build_consumer(spec)
-            name = str(getattr(c, "name", None) or type(c).__name__)
-            base, k = name, 2
-            while name in names:
-                name = f"{base}#{k}"
-                k += 1
-            names.add(name)
-            self.consumers.append((name, c))
+        try:
+            for spec in cfg["consumers"]:
+                c = build_consumer(spec)
+                name = str(getattr(c, "name", None) or type(c).__name__)
+                base, k = name, 2
+                while name in names:
+                    name = f"{base}#{k}"
+                    k += 1
+                names.add(name)
+                self.consumers.append((name, c))
+        except BaseException:
+            self.discard()
+            raise
         self.latest: tuple | None = None
         self.latest_at = 0.0
         self.received = 0
@@ -383,13 +393,27 @@ class _SidecarCore:
         self.started = time.monotonic()
         self.closing = False
         self._notes: collections.deque = collections.deque(maxlen=10000)
-        self.server = None
-        if cfg["socket"]:
-            self.server = ControlServer(cfg["socket"], self.handle_line)
-        for name, c in self.consumers:
-            attach = getattr(c, "attach", None)
-            if callable(attach):
-                attach(ConsumerLink(self, name))
+        try:
+            for name, c in self.consumers:
+                attach = getattr(c, "attach", None)
+                if callable(attach):
+                    attach(ConsumerLink(self, name))
+        except BaseException:
+            self.discard()
+            raise
+
+    def discard(self) -> None:
+        """The start failed: close the socket and let each consumer built so far remove what it
+        created (``discard()``, when it has one)."""
+        if self.server:
+            self.server.close()
+        for _, c in self.consumers:
+            discard = getattr(c, "discard", None)
+            if callable(discard):
+                try:
+                    discard()
+                except Exception:
+                    pass
 
     # ---------------------------------------------------------------- draining
 

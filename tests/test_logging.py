@@ -242,7 +242,7 @@ def test_full_disk_stops_logging_not_the_loop(tmp_path):
         pytest.skip("no /dev/full")
     link = tmp_path / "full.mcap"
     link.symlink_to("/dev/full")
-    r = tdfh("run", "--lockstep", "--duration", "5", "--log", str(link), "--json",
+    r = tdfh("run", "--lockstep", "--duration", "5", "--log", str(link), "--force", "--json",
              "--ctl-socket", str(tmp_path / "c.sock"), env=clean_env())
     assert r.returncode == 0, r.stderr     # the run itself completed
     out = json.loads(r.stdout)
