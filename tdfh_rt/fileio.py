@@ -5,16 +5,15 @@ Lifecycle side only: it does I/O and is never called from the 1 kHz loop.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 
-def write_atomic(path, text: str, *, mode: int | None = None) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder, flushed to disk, then
-    renamed over it. The permissions are ``mode`` if given, else those of the file being replaced,
-    else the default (0666 less the umask). On any error the temporary file is removed and the old
-    file is left as it was."""
-    p = Path(path)
+def _temp_beside(p: Path, mode: int | None) -> tuple[int, Path, int | None]:
+    """Create the temporary file beside ``p``; returns (fd, its path, the mode to set). The mode is
+    ``mode`` if given, else that of the file being replaced, else the default (0666 less the
+    umask, as for any new file)."""
     tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     if mode is None:
         try:
@@ -27,12 +26,48 @@ def write_atomic(path, text: str, *, mode: int | None = None) -> None:
         pass
     # O_EXCL | O_NOFOLLOW: never through a file or symlink someone else put at the temporary name
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666 if mode is None else mode)
+    if mode is not None:
+        try:
+            os.fchmod(fd, mode)
+        except BaseException:
+            os.close(fd)
+            os.unlink(tmp)
+            raise
+    return fd, tmp, mode
+
+
+def write_atomic(path, text: str, *, mode: int | None = None) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder, flushed to disk, then
+    renamed over it. The permissions are ``mode`` if given, else those of the file being replaced,
+    else the default (0666 less the umask). On any error the temporary file is removed and the old
+    file is left as it was."""
+    p = Path(path)
+    fd, tmp, _ = _temp_beside(p, mode)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            if mode is not None:
-                os.fchmod(f.fileno(), mode)
             f.write(text)
             f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+@contextlib.contextmanager
+def atomic_path(path, *, mode: int | None = None):
+    """For writers that want a file name (matplotlib's ``savefig``): yields a temporary path beside
+    ``path``, created with the permissions of ``write_atomic``; when the block ends without an
+    error it is flushed to disk and renamed over ``path``, else removed."""
+    p = Path(path)
+    fd, tmp, _ = _temp_beside(p, mode)
+    os.close(fd)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, p)
     except BaseException:
