@@ -36,18 +36,14 @@ def _temp_beside(p: Path, mode: int | None) -> tuple[int, Path, int | None]:
     return fd, tmp, mode
 
 
-def write_atomic(path, text: str, *, mode: int | None = None) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder, flushed to disk, then
-    renamed over it. The permissions are ``mode`` if given, else those of the file being replaced,
-    else the default (0666 less the umask). On any error the temporary file is removed and the old
-    file is left as it was."""
+@contextlib.contextmanager
+def _replacing(path, mode: int | None):
+    """Yields (fd, path) of the temporary file; renames it over ``path`` when the block ends
+    without an error, else removes it."""
     p = Path(path)
     fd, tmp, _ = _temp_beside(p, mode)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        yield fd, tmp
         os.replace(tmp, p)
     except BaseException:
         try:
@@ -55,6 +51,18 @@ def write_atomic(path, text: str, *, mode: int | None = None) -> None:
         except OSError:
             pass
         raise
+
+
+def write_atomic(path, text: str, *, mode: int | None = None) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder, flushed to disk, then
+    renamed over it. The permissions are ``mode`` if given, else those of the file being replaced,
+    else the default (0666 less the umask). On any error the temporary file is removed and the old
+    file is left as it was."""
+    with _replacing(path, mode) as (fd, _):
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 @contextlib.contextmanager
@@ -62,17 +70,8 @@ def atomic_path(path, *, mode: int | None = None):
     """For writers that want a file name (matplotlib's ``savefig``): yields a temporary path beside
     ``path``, created with the permissions of ``write_atomic``; when the block ends without an
     error it is flushed to disk and renamed over ``path``, else removed."""
-    p = Path(path)
-    fd, tmp, _ = _temp_beside(p, mode)
-    os.close(fd)
-    try:
+    with _replacing(path, mode) as (fd, tmp):
+        os.close(fd)
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

@@ -55,7 +55,7 @@ class Damage:
 @dataclass
 class Scan:
     """What a walk through a file found. ``messages`` are (channel_id, sequence, log_time,
-    publish_time, data) of the intact chunks, in file order; ``after_damage[i]`` is how many of
+    publish_time, data) of the intact chunks, in file order; ``before_damage[i]`` is how many of
     them came before ``damage[i]``."""
 
     size: int
@@ -84,17 +84,8 @@ class Scan:
 
 # ------------------------------------------------------------------------------- record content
 
-def _str(b, o: int, end: int) -> tuple[str, int]:
-    if o + 4 > end:
-        raise ValueError("string length past the record")
-    (n,) = struct.unpack_from("<I", b, o)
-    o += 4
-    if o + n > end:
-        raise ValueError("string past the record")
-    return bytes(b[o:o + n]).decode("utf-8"), o + n
-
-
 def _bytes4(b, o: int, end: int) -> tuple[bytes, int]:
+    """A uint32-length-prefixed field at ``o`` of a record ending at ``end``; (bytes, next offset)."""
     if o + 4 > end:
         raise ValueError("length past the record")
     (n,) = struct.unpack_from("<I", b, o)
@@ -102,6 +93,11 @@ def _bytes4(b, o: int, end: int) -> tuple[bytes, int]:
     if o + n > end:
         raise ValueError("data past the record")
     return bytes(b[o:o + n]), o + n
+
+
+def _str(b, o: int, end: int) -> tuple[str, int]:
+    raw, o = _bytes4(b, o, end)
+    return raw.decode("utf-8"), o    # UnicodeDecodeError is a ValueError
 
 
 def _map(b, o: int, end: int) -> tuple[dict, int]:
@@ -187,8 +183,6 @@ def _chunk(b, o: int, end: int, records: bool = True):
         raise ValueError(f"uncompressed size {usize} is not plausible")
     try:
         raw = _decompress(comp, bytes(b[q:e]), usize)
-    except ValueError:
-        raise
     except Exception as ex:  # zstandard.ZstdError, lz4's RuntimeError: the compressed bytes are damaged
         raise ValueError(f"{comp} data does not decompress ({type(ex).__name__})") from None
     if len(raw) != usize:

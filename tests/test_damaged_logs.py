@@ -143,6 +143,9 @@ def test_truncation_at_every_offset_class(log, tmp_path):
         assert "log recover" in r[2]
         r = run("identify", p, "--mass", "1.0", "--length", "0.2")
         clean(r, (2,))
+        r = run("report", p, "--out", d / "rep")
+        clean(r, (2,))
+        assert "log recover" in r[2] and not (d / "rep").exists()
         out = d / "fixed.mcap"
         r = run("log", "recover", p, out)
         # every tick of the chunks that end before the cut survives, and nothing else is made up
@@ -321,7 +324,8 @@ def test_a_start_refused_by_a_live_socket_writes_no_log(tmp_path):
         r = tdfh("run", "--lockstep", "--duration", "1", "--quiet", "--ctl-socket", sock_path,
                  cwd=tmp_path)
         assert r.returncode == 2 and "another daemon answers" in r.stderr, r.stderr
-        assert not list((tmp_path / "logs").glob("*")) if (tmp_path / "logs").exists() else True
+        logs = tmp_path / "logs"
+        assert not logs.exists() or not any(logs.iterdir()), list(logs.iterdir())
         r = tdfh("run", "--lockstep", "--duration", "1", "--quiet", "--ctl-socket", sock_path,
                  "--log", tmp_path / "mine.mcap", cwd=tmp_path)
         assert r.returncode == 2 and "another daemon answers" in r.stderr
