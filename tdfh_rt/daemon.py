@@ -137,9 +137,10 @@ def cmd_run(args) -> int:
 
 def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int, *,
                 force: bool = False) -> Path:
-    """Resolve and check the log path, and rotate the log folder. An existing ``--log`` file is
-    refused unless ``force``. Lifecycle side."""
-    from tdfh_rt.mcaplog import default_log_path, rotate
+    """Resolve and check the log path. An existing ``--log`` file is refused unless ``force``. The
+    log folder is rotated once the run has started (``_run``), so a refused start deletes nothing
+    either. Lifecycle side."""
+    from tdfh_rt.mcaplog import default_log_path
     if path:
         p = _writable_file(path, "--log")
         if p.suffix != ".mcap":
@@ -149,7 +150,6 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
                              "name, or add --force to overwrite it")
         return p
     d = _writable_dir(cfg.daemon.log_dir, "daemon.log_dir")
-    rotate(d, cfg.daemon.log_keep_files - 1, cfg.daemon.log_max_mb)
     return default_log_path(str(d), scenario, controller, case)
 
 
@@ -223,6 +223,11 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         except SidecarError as e:
             raise UsageError(str(e) if str(e).startswith(("--mavlink", "--log")) else
                              f"--ctl-socket: {e}") from None
+        if log_path is not None and not args.log:
+            # after the start succeeded (a refused start deletes nothing); the run's own log is kept
+            from tdfh_rt.mcaplog import rotate
+            rotate(log_path.parent, cfg.daemon.log_keep_files - 1, cfg.daemon.log_max_mb,
+                   protect=log_path)
 
         def on_signal(signum, frame):
             stop.set = True

@@ -97,7 +97,7 @@ def default_log_path(log_dir: str, scenario: str, controller: str, case: int) ->
 
 def rotate(log_dir: str | Path, keep_files: int, max_total_mb: float, protect: Path | None = None) -> list[Path]:
     """Delete the oldest ``*.mcap`` in ``log_dir`` beyond ``keep_files`` or ``max_total_mb``.
-    Returns what was deleted. Lifecycle side (before a run starts)."""
+    Returns what was deleted. Lifecycle side (before the loop starts)."""
     d = Path(log_dir)
     files = sorted((p for p in d.glob("*.mcap") if p.is_file() and p != protect),
                    key=lambda p: p.stat().st_mtime)

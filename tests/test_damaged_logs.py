@@ -334,6 +334,36 @@ def test_a_start_refused_by_a_live_socket_writes_no_log(tmp_path):
         srv.close()
 
 
+def test_a_refused_start_rotates_nothing_away(tmp_path):
+    """Rotation happens once the run has started: a refused start leaves the old logs alone."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    old = []
+    for i in range(3):
+        q = logs / f"old{i}.mcap"
+        q.write_bytes(b"x")
+        os.utime(q, (1000 + i, 1000 + i))
+        old.append(q)
+    cfg = tmp_path / "keep2.toml"
+    cfg.write_text("[daemon]\nlog_keep_files = 2\n")
+    sock_path = tmp_path / "live.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(sock_path))
+    srv.listen(4)
+    try:
+        r = tdfh("run", "--config", cfg, "--lockstep", "--duration", "0.5", "--quiet", "--ctl-socket",
+                 sock_path, cwd=tmp_path)
+        assert r.returncode == 2 and "another daemon answers" in r.stderr, r.stderr
+        assert sorted(logs.iterdir()) == old
+    finally:
+        srv.close()
+    r = tdfh("run", "--config", cfg, "--lockstep", "--duration", "0.5", "--quiet", "--ctl-socket",
+             tmp_path / "c.sock", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    left = sorted(q.name for q in logs.iterdir())
+    assert len(left) == 2 and left[0] == "old2.mcap" and left[1].startswith("tdfh-"), left
+
+
 # -------------------------------------------------------------------------------- permissions
 
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
