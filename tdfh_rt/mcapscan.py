@@ -65,6 +65,7 @@ class Scan:
     metadata: list = field(default_factory=list)    # (name, dict)
     damage: list = field(default_factory=list)
     before_damage: list = field(default_factory=list)
+    n_messages: int = 0         # messages of the intact chunks (also when a sink took them)
     chunks: int = 0
     chunks_ok: int = 0
     finished: bool = False      # a valid Footer and the closing magic
@@ -73,6 +74,7 @@ class Scan:
     summary_channels: dict = field(default_factory=dict)
     summary_schemas: dict = field(default_factory=dict)
     magic_ok: bool = True
+    sink: object = None
     data_end: bool = False      # the walk reached the DataEnd record: the data section is whole
     unchecked: int = 0          # intact-looking chunks that carry no CRC (their messages are unverified)
 
@@ -271,12 +273,16 @@ def _resync(b, pos: int, limit: int) -> int:
     return limit
 
 
-def scan(data: bytes, messages: bool = True) -> Scan:
-    """Walk ``data`` (a whole MCAP file) and return what is intact and what is damaged. With
-    ``messages=False`` (a check only) the messages of chunks whose CRC matches are not collected."""
+def scan(data, messages: bool = True, sink=None) -> Scan:
+    """Walk ``data`` (a whole MCAP file: bytes or an mmap) and return what is intact and what is
+    damaged. With ``messages=False`` (a check only) the messages of chunks whose CRC matches are not
+    collected. With ``sink``, ``sink(scan, messages)`` takes the messages of each intact chunk as it
+    is read, in file order, instead of ``scan.messages`` (a long file is never all in memory); the
+    schemas and channels of that chunk are in ``scan`` by then."""
     b = memoryview(data)
     n = len(data)
     s = Scan(size=n)
+    s.sink = sink
     if n < 8 or bytes(b[:8]) != MAGIC:
         s.magic_ok = False
     foot = _footer(data, n)
@@ -339,7 +345,7 @@ def scan(data: bytes, messages: bool = True) -> Scan:
                 if ln < _MSG_HEAD.size:
                     raise ValueError("a message record is too short")
                 cid, seq, lt, pt = _MSG_HEAD.unpack_from(b, body)
-                s.messages.append((cid, seq, lt, pt, bytes(b[body + _MSG_HEAD.size:end])))
+                _take(s, [(MESSAGE, (cid, seq, lt, pt, bytes(b[body + _MSG_HEAD.size:end])))])
             elif op == DATA_END:
                 if ln != 4:
                     raise ValueError("DataEnd length")
@@ -382,17 +388,24 @@ def _cut_chunk(s: Scan, b, pos: int, limit: int) -> None:
 
 def _damaged(s: Scan, pos: int, length: int, what: str, **kw) -> None:
     s.damage.append(Damage(pos, length, what, **kw))
-    s.before_damage.append(len(s.messages))
+    s.before_damage.append(s.n_messages)
 
 
 def _take(s: Scan, records) -> None:
+    msgs = []
     for op, val in records:
         if op == MESSAGE:
-            s.messages.append(val)
+            msgs.append(val)
         elif op == SCHEMA:
             s.schemas.setdefault(val[0], val[1])
         else:
             s.channels.setdefault(val[0], val[1])
+    s.n_messages += len(msgs)
+    if s.sink is not None:
+        if msgs:
+            s.sink(s, msgs)
+    else:
+        s.messages.extend(msgs)
 
 
 def _read_summary(s: Scan, b, start: int, stop: int) -> None:
@@ -432,7 +445,18 @@ def writer_crcs(writer_cls) -> dict:
     return {"enable_data_crcs": True} if ok else {}
 
 
-def read(path, messages: bool = True) -> Scan:
-    """Scan the file at ``path``."""
+def read(path, messages: bool = True, sink=None) -> Scan:
+    """Scan the file at ``path`` (mapped into memory, not read into it)."""
+    import mmap
     with open(path, "rb") as f:
-        return scan(f.read(), messages)
+        try:
+            m = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except ValueError:        # an empty file cannot be mapped
+            return scan(b"", messages, sink)
+        try:
+            return scan(m, messages, sink)
+        finally:
+            try:
+                m.close()
+            except BufferError:   # a view of it is still alive: the collector closes it
+                pass

@@ -148,40 +148,102 @@ def _t(ns, t0) -> str:
     return "?" if ns is None or t0 is None else f"{(ns - t0) / 1e9:.3f}"
 
 
-def _losses(s, topics: dict, t0, rate_hz: float | None) -> list[dict]:
-    """Where the damage of a scan falls in the run: the ticks before and after each damaged stretch."""
-    ticks = [i for i, m in enumerate(s.messages) if topics.get(m[0]) == TICK_TOPIC]
-    import bisect
-    out = []
-    last_at = None
-    for d, at in zip(s.damage, s.before_damage):
-        if not d.chunk:          # a record between chunks: no message is in it
-            continue
-        if out and at == last_at:            # no message between two damaged records: one stretch
-            out[-1]["bytes"] += d.length
-            out[-1]["what"] += f"; byte {d.offset}: {d.what}"
-            if d.end_ns is not None:
-                out[-1]["end_ns"] = d.end_ns
-            continue
-        last_at = at
-        k = bisect.bisect_left(ticks, at)
-        prev = s.messages[ticks[k - 1]] if k > 0 else None
-        nxt = s.messages[ticks[k]] if k < len(ticks) else None
-        out.append({"offset": d.offset, "bytes": d.length, "what": f"byte {d.offset}: {d.what}",
-                    "after_seq": prev[1] if prev else None, "after_ns": prev[2] if prev else None,
-                    "before_seq": nxt[1] if nxt else None, "before_ns": nxt[2] if nxt else None,
-                    "end_ns": d.end_ns})
-    for o in out:
-        a, b = o["after_seq"], o["before_seq"]
-        o["lost_ticks"] = (b - a - 1) if a is not None and b is not None else None
-        if a is None and b is not None:
-            o["lost_ticks"] = b          # the ticks from seq 0 on
-        if b is None and a is not None and o["end_ns"] is not None and rate_hz and o["end_ns"] >= o["after_ns"]:
-            # the end of the run: the chunk's header gives the time of its last message
-            o["lost_ticks"] = round((o["end_ns"] - o["after_ns"]) / 1e9 * rate_hz)
-        o["t_from"] = _t(o["after_ns"], t0)
-        o["t_to"] = _t(o["before_ns"] if o["before_ns"] is not None else o["end_ns"], t0)
-    return out
+class _Copy:
+    """The ``mcapscan.scan`` sink of ``recover``: writes the messages of each intact chunk as they
+    are read, and notes the last tick before and the first tick after each damaged stretch."""
+
+    def __init__(self, writer) -> None:
+        self.w = writer
+        self.schema_map: dict[int, int] = {}
+        self.chan_map: dict[int, int] = {}
+        self.saved = self.ticks = self.unknown = self.undecodable = 0
+        self.config = None            # (log_time, data) of the first config message
+        self.last_tick = None         # (seq, log_time)
+        self.last_saved_tick = None
+        self.losses: list[dict] = []
+        self._open: list[dict] = []   # losses still waiting for the tick after them
+        self._seen = 0                # damage records of the scan taken into account
+        self._since = 0               # messages since the last damaged chunk
+
+    def _channel(self, s, cid: int):
+        ch = s.channels.get(cid) or s.summary_channels.get(cid)
+        if ch is None:
+            return None
+        if cid not in self.chan_map:
+            topic, enc, sid, meta = ch
+            sch = s.schemas.get(sid) or s.summary_schemas.get(sid)
+            if sid and sid not in self.schema_map and sch is not None:
+                self.schema_map[sid] = self.w.register_schema(*sch)
+            self.chan_map[cid] = self.w.register_channel(topic, enc, self.schema_map.get(sid, 0),
+                                                         dict(meta))
+        return ch
+
+    def damage(self, s) -> None:
+        for d in s.damage[self._seen:]:
+            if not d.chunk:            # a record between chunks: no message is in it
+                continue
+            if self.losses and self._since == 0:     # no message between: one stretch
+                o = self.losses[-1]
+                o["bytes"] += d.length
+                o["what"] += f"; byte {d.offset}: {d.what}"
+                o["end_ns"] = d.end_ns if d.end_ns is not None else o["end_ns"]
+                continue
+            o = {"offset": d.offset, "bytes": d.length, "what": f"byte {d.offset}: {d.what}",
+                 "after_seq": self.last_tick[0] if self.last_tick else None,
+                 "after_ns": self.last_tick[1] if self.last_tick else None,
+                 "before_seq": None, "before_ns": None, "end_ns": d.end_ns}
+            self.losses.append(o)
+            self._open.append(o)
+            self._since = 0
+        self._seen = len(s.damage)
+
+    def __call__(self, s, msgs) -> None:
+        self.damage(s)
+        check = s.unchecked > 0      # a chunk without CRC: make sure its JSON decodes
+        for cid, seq, lt, pt, data in msgs:
+            ch = self._channel(s, cid)
+            if ch is None:
+                self.unknown += 1
+                continue
+            if check and ch[1] == "json":
+                try:
+                    json.loads(data)
+                except ValueError:   # UnicodeDecodeError and JSONDecodeError are ValueErrors
+                    self.undecodable += 1
+                    continue
+            self.w.add_message(self.chan_map[cid], log_time=lt, publish_time=pt, sequence=seq, data=data)
+            self.saved += 1
+            self._since += 1
+            if ch[0] == TICK_TOPIC:
+                self.ticks += 1
+                self.last_tick = (seq, lt)
+                for o in self._open:
+                    o["before_seq"], o["before_ns"] = seq, lt
+                self._open = []
+            elif ch[0] == CONFIG_TOPIC and self.config is None:
+                self.config = (lt, data)
+
+    def finish(self, s) -> list[dict]:
+        """The losses, with their tick counts and run times."""
+        self.damage(s)
+        t0 = self.config[0] if self.config else None
+        rate = None
+        try:
+            rate = float(json.loads(self.config[1])["config"]["loop"]["rate_hz"])
+        except (ValueError, KeyError, TypeError):
+            pass
+        for o in self.losses:
+            a, b = o["after_seq"], o["before_seq"]
+            o["lost_ticks"] = (b - a - 1) if a is not None and b is not None else None
+            if a is None and b is not None:
+                o["lost_ticks"] = b          # the ticks from seq 0 on
+            if (b is None and a is not None and o["end_ns"] is not None and rate
+                    and o["end_ns"] >= o["after_ns"]):
+                # the end of the run: the chunk's header gives the time of its last message
+                o["lost_ticks"] = round((o["end_ns"] - o["after_ns"]) / 1e9 * rate)
+            o["t_from"] = _t(o["after_ns"], t0)
+            o["t_to"] = _t(o["before_ns"] if o["before_ns"] is not None else o["end_ns"], t0)
+        return self.losses
 
 
 def _describe_loss(o: dict) -> str:
@@ -212,64 +274,29 @@ def recover(src, dst) -> dict:
         raise LogError("log recover: OUT must differ from IN (nothing already written is overwritten)")
     if out.exists():
         raise LogError(f"log recover: {out} exists; choose a new file name")
-    try:
-        s = mcapscan.read(p)
-    except MemoryError:
-        raise LogError(f"{p}: too large to read into memory") from None
-    channels = dict(s.summary_channels)
-    channels.update(s.channels)
-    schemas = dict(s.summary_schemas)
-    schemas.update(s.schemas)
-    topics = {cid: ch[0] for cid, ch in channels.items()}
-    keep = []
-    unknown = undecodable = 0
-    for m in s.messages:
-        ch = channels.get(m[0])
-        if ch is None:
-            unknown += 1
-            continue
-        if s.unchecked and ch[1] == "json":
-            try:
-                json.loads(m[4])
-            except ValueError:   # UnicodeDecodeError and JSONDecodeError are ValueErrors
-                undecodable += 1
-                continue
-        keep.append(m)
-    ticks = sum(1 for m in keep if topics[m[0]] == TICK_TOPIC)
-    configs = [m for m in keep if topics[m[0]] == CONFIG_TOPIC]
-    if not ticks or not configs:
-        missing = " and ".join(x for x, n in (("no complete tick", ticks), ("no config", configs)) if not n)
-        raise LogError(f"log recover: {p} holds {missing} that can be read ({len(keep)} message(s) "
-                       f"intact); nothing to recover, no file written")
-    t0 = configs[0][2]
-    rate = None
-    try:
-        rate = float(json.loads(configs[0][4])["config"]["loop"]["rate_hz"])
-    except (ValueError, KeyError, TypeError):
-        pass
-    losses = _losses(s, topics, t0, rate)
     tmp = out.with_name(out.name + ".partial")
-    schema_map: dict[int, int] = {}
-    chan_map: dict[int, int] = {}
     try:
         with open(tmp, "wb") as fout:
-            w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD, **mcapscan.writer_crcs(Writer))
+            w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD,
+                       **mcapscan.writer_crcs(Writer))
             w.start(profile="", library="tdfh-rt recover")
-            for cid, seq, lt, pt, data in keep:
-                if cid not in chan_map:
-                    topic, enc, sid, meta = channels[cid]
-                    if sid and sid not in schema_map and sid in schemas:
-                        schema_map[sid] = w.register_schema(*schemas[sid])
-                    chan_map[cid] = w.register_channel(topic, enc, schema_map.get(sid, 0), dict(meta))
-                w.add_message(chan_map[cid], log_time=lt, publish_time=pt, sequence=seq, data=data)
+            copy = _Copy(w)
+            s = mcapscan.read(p, sink=copy)
+            losses = copy.finish(s)
+            if not copy.ticks or copy.config is None:
+                missing = " and ".join(x for x, n in (("no complete tick", copy.ticks),
+                                                      ("no config", copy.config)) if not n)
+                raise LogError(f"log recover: {p} holds {missing} that can be read ({copy.saved} "
+                               f"message(s) intact); nothing to recover, no file written")
+            lost = [_describe_loss(o) for o in losses]
             for name, data in s.metadata:
                 if name != "tdfh-rt-recovered":
                     w.add_metadata(name, data)
             w.add_metadata("tdfh-rt-recovered", {
-                "from": p.name, "messages": str(len(keep)), "ticks": str(ticks),
-                "damaged": str(len(s.damage)),
+                "from": p.name, "messages": str(copy.saved), "ticks": str(copy.ticks),
+                "damaged": str(len(losses)),
                 "lost_ticks": str(sum(o["lost_ticks"] or 0 for o in losses)),
-                "losses": json.dumps([_describe_loss(o) for o in losses])})
+                "losses": json.dumps(lost)})
             w.finish()
             fout.flush()
             os.fsync(fout.fileno())
@@ -282,15 +309,15 @@ def recover(src, dst) -> dict:
     notes = [f"byte {d.offset}: {d.what} (a record between chunks: no message in it)"
              for d in s.damage if not d.chunk and d.offset + d.length < s.size]
     if not s.data_end and not cut_chunk:
-        tick = next((m for m in reversed(keep) if topics[m[0]] == TICK_TOPIC), None)
+        seq, lt = copy.last_tick
         notes.append(f"the file ends at byte {s.size}, between chunks (cut or unfinished): the ticks "
-                     f"after seq {tick[1]} (t = {_t(tick[2], t0)} s), if the run wrote more, are lost")
+                     f"after seq {seq} (t = {_t(lt, copy.config[0])} s), if the run wrote more, are lost")
     elif s.data_end and not s.finished:
         notes.append("the summary at the end of the file is cut or missing: every message was saved")
-    return {"in": str(p), "out": str(out), "saved": len(keep), "ticks": ticks, "notes": notes,
+    return {"in": str(p), "out": str(out), "saved": copy.saved, "ticks": copy.ticks, "notes": notes,
             "chunks": s.chunks, "chunks_damaged": s.chunks - s.chunks_ok,
-            "dropped_unknown_channel": unknown, "dropped_undecodable": undecodable,
-            "losses": losses, "lost": [_describe_loss(o) for o in losses],
+            "dropped_unknown_channel": copy.unknown, "dropped_undecodable": copy.undecodable,
+            "losses": losses, "lost": lost,
             "finished": s.finished, "stopped_at": "end of file" if s.intact else
             (losses[-1]["what"] if losses else "damage outside the chunks")}
 
