@@ -41,6 +41,7 @@ from pathlib import Path
 
 from tdfh_rt import __version__
 from tdfh_rt import record as R
+from tdfh_rt.sidecar import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"
 EVENT_TOPIC = "/tdfh/events"
@@ -99,7 +100,7 @@ def default_log_path(log_dir: str, scenario: str, controller: str, case: int) ->
 
 def rotate(log_dir: str | Path, keep_files: int, max_total_mb: float, protect: Path | None = None) -> list[Path]:
     """Delete the oldest ``*.mcap`` in ``log_dir`` beyond ``keep_files`` or ``max_total_mb``.
-    Returns what was deleted. Lifecycle side (before a run starts)."""
+    Returns what was deleted. Lifecycle side (before the loop starts)."""
     d = Path(log_dir)
     files = sorted((p for p in d.glob("*.mcap") if p.is_file() and p != protect),
                    key=lambda p: p.stat().st_mtime)
@@ -116,21 +117,48 @@ def rotate(log_dir: str | Path, keep_files: int, max_total_mb: float, protect: P
     return deleted
 
 
+class LogFileExists(SidecarError):
+    """The run's log file exists and may not be replaced."""
+
+
+def create_log_file(path, *, replace: bool, unique: bool):
+    """Open the run's log file for writing; returns (file, path). Lifecycle side.
+
+    ``replace`` truncates an existing file (``--force``). Otherwise the file must be new: with
+    ``unique`` (auto-named logs) the name gets ``-2``, ``-3``... until it is, else LogFileExists.
+    The file is created exclusively, so two daemons started at once never share a file."""
+    p = Path(path)
+    if replace:
+        return open(p, "wb"), p
+    for k in range(1, 10000 if unique else 2):
+        cand = p if k == 1 else p.with_name(f"{p.stem}-{k}{p.suffix}")
+        try:
+            return open(cand, "xb"), cand
+        except FileExistsError:
+            continue
+    raise LogFileExists(f"--log: '{p}' exists (the log of an earlier run); choose another name, "
+                        "or add --force to overwrite it")
+
+
 class McapLogger:
     """Sidecar consumer writing the run's MCAP file. ``consume`` and ``close`` run in the sidecar."""
 
     name = "mcap"
 
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
-                 compression: str = "zstd", flush_interval: float = 1.0, reasons=()) -> None:
+                 compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
+                 replace: bool = True, unique: bool = False) -> None:
         from mcap.writer import CompressionType, Writer
 
-        self.path = str(path)
         self.reasons = tuple(reasons)
-        self._f = open(self.path, "wb")
+        self._f, p = create_log_file(path, replace=replace, unique=unique)
+        self.path = str(p)
+        self._created = not replace
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
-        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp)
+        from tdfh_rt.mcapscan import writer_crcs
+        # the data section's CRC lets ``log info`` see damage outside the chunks too
+        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
         self.w.start(profile="", library=f"tdfh-rt {__version__}")
         tick = self.w.register_schema("tdfh.Tick", "jsonschema", json.dumps(tick_schema()).encode())
         ev = self.w.register_schema("tdfh.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
@@ -267,6 +295,20 @@ class McapLogger:
                     f"{t_loop - self._lost_since:.1f} s ({self.samples_lost} in the run)")
         self._lost_pending = 0
         self._lost_since = t_loop
+
+    def discard(self) -> None:
+        """The run was refused before its first tick: close the file and remove it if this logger
+        created it (a refused start writes nothing). Sidecar side."""
+        try:
+            self._f.close()
+        except OSError:
+            pass
+        if self._created:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        self.stopped = "discarded: the run was refused"
 
     def close(self) -> dict:
         out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,
