@@ -2,8 +2,9 @@
 
     tdfh-rt ctl arm | disarm | stop | status | mode scenario | mode hold | mode setpoint THETA PSI
 
-The socket is ``--socket PATH``, else ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock``. The
-protocol is one JSON object per line each way (see ``tdfh_rt.sidecar``). ``status`` prints the status
+The socket is ``--socket PATH``, else the default that ``tdfh-rt run`` uses too
+(``tdfh_rt.sidecar.default_socket``: ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock`` when that
+folder exists, else a private per-user folder). The protocol is one JSON object per line each way (see ``tdfh_rt.sidecar``). ``status`` prints the status
 JSON on stdout. Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad input
 or no daemon answering at the socket.
 """
@@ -12,14 +13,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import sys
 
 from tdfh_rt.cli import EXIT_OK, UsageError
-from tdfh_rt.sidecar import DEFAULT_SOCKET
-
-ENV_SOCKET = "TDFH_CTL_SOCKET"
+from tdfh_rt.sidecar import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
 EXIT_REFUSED = 1
 ACTIONS = ("arm", "disarm", "stop", "status", "mode")
 MODES = ("scenario", "hold", "setpoint")
@@ -108,7 +106,13 @@ def build_request(action: str, args: list[str]) -> dict:
 
 
 def socket_path(arg: str | None) -> str:
-    return arg or os.environ.get(ENV_SOCKET) or DEFAULT_SOCKET
+    """``--socket``, else the daemon's own default (one rule, ``sidecar.default_socket``)."""
+    if arg:
+        return arg
+    try:
+        return default_socket()
+    except SocketPathError as e:
+        raise UsageError(f"ctl: {e}") from None
 
 
 def cmd_ctl(args) -> int:
@@ -140,7 +144,7 @@ def register(subparsers) -> None:
     p.add_argument("args", nargs="*", metavar="ARG",
                    help="for mode: scenario, hold, or setpoint THETA PSI (rad)")
     p.add_argument("--socket", metavar="PATH", default=None,
-                   help=f"control socket (default: ${ENV_SOCKET} or {DEFAULT_SOCKET})")
+                   help=f"control socket (default: {SOCKET_RULE}; as tdfh-rt run)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="seconds to wait for the daemon's reply (default 5)")
     p.set_defaults(func=cmd_ctl)

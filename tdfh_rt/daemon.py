@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from tdfh_rt.cli import EXIT_OK, UsageError, _writable_dir, _writable_file
+from tdfh_rt.sidecar import ENV_SOCKET, SOCKET_RULE
 
 EXIT_FAILSAFE = 3
 
@@ -40,8 +41,8 @@ def register(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help="noise seed of the simulated plant")
     r.add_argument("--arm", action="store_true", help="arm at start (hardware backends, by hand)")
     r.add_argument("--no-auto-arm", action="store_true", help="sim:// and lockstep: wait for ctl arm")
-    r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: config or "
-                   "/run/tdfh-rt/ctl.sock, or a per-user path)")
+    r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: "
+                   f"{SOCKET_RULE}; a config daemon.ctl_socket comes after ${ENV_SOCKET})")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON document")
     r.add_argument("--stats-json", metavar="FILE", help="write the loop figures as JSON")
     r.add_argument("--quiet", action="store_true", help="no live status line")
@@ -51,15 +52,6 @@ def register(sub) -> None:
     r.add_argument("--mavlink", metavar="ENDPOINT", help="MAVLink 2 telemetry and signed commands, "
                    "e.g. udpout:127.0.0.1:14550 (default: the [telemetry] config; docs/telemetry.md)")
     r.set_defaults(func=cmd_run)
-
-
-def default_socket(cfg) -> str:
-    if cfg.daemon.ctl_socket:
-        return cfg.daemon.ctl_socket
-    if os.path.isdir("/run/tdfh-rt") and os.access("/run/tdfh-rt", os.W_OK):
-        return "/run/tdfh-rt/ctl.sock"
-    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/tdfh-rt-{os.getuid()}"
-    return str(Path(base) / "tdfh-rt.sock")
 
 
 def _validate(args, cfg, scen):
@@ -121,7 +113,11 @@ def cmd_run(args) -> int:
         duration = 60.0 if args.excitation else scen.duration
     if args.lockstep and duration is None:
         raise UsageError("--lockstep needs a finite --duration (or the scenario mode)")
-    sock = args.ctl_socket or default_socket(cfg)
+    from tdfh_rt.sidecar import SocketPathError, default_socket
+    try:
+        sock = args.ctl_socket or default_socket(cfg.daemon.ctl_socket, create=True)
+    except SocketPathError as e:
+        raise UsageError(f"--ctl-socket: {e}") from None
     log_path = None
     if not args.no_log:
         log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case))

@@ -57,7 +57,15 @@ from pathlib import Path
 
 from tdfh_rt import record as R
 
-DEFAULT_SOCKET = "/run/tdfh-rt/ctl.sock"
+#: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
+SERVICE_DIR = "/run/tdfh-rt"
+DEFAULT_SOCKET = SERVICE_DIR + "/ctl.sock"
+#: overrides the default control socket of both ``run`` and ``ctl``
+ENV_SOCKET = "TDFH_CTL_SOCKET"
+#: the default, in words, for the ``--help`` of ``run`` and ``ctl`` (docs/daemon.md says the same)
+SOCKET_RULE = (f"${ENV_SOCKET}, else {DEFAULT_SOCKET} if {SERVICE_DIR} exists, else "
+               "$XDG_RUNTIME_DIR/tdfh-rt/ctl.sock, else ${TMPDIR:-/tmp}/tdfh-rt-UID/ctl.sock "
+               "(a private folder)")
 #: longest request line accepted on the control socket
 MAX_LINE = 4096
 #: control connections served at once
@@ -68,6 +76,75 @@ CLIENT_IDLE_S = 60.0
 
 class SidecarError(Exception):
     """The sidecar could not start (bad consumer, socket in use, ring missing) or did not answer."""
+
+
+class SocketPathError(Exception):
+    """The default control-socket folder is missing a safety property (owner, mode, symlink)."""
+
+
+def _check_private(path: str, uid: int) -> None:
+    """``path`` is a real folder (not a symlink), owned by ``uid``, writable by nobody else."""
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode):
+        raise SocketPathError(f"control socket folder '{path}' is a symlink: refused (remove it)")
+    if not stat.S_ISDIR(st.st_mode):
+        raise SocketPathError(f"control socket folder '{path}' is not a folder: refused (remove it)")
+    if st.st_uid != uid:
+        raise SocketPathError(f"control socket folder '{path}' belongs to uid {st.st_uid}, not to you "
+                              f"(uid {uid}): refused (someone else may answer on it; remove it)")
+    if st.st_mode & 0o022:
+        raise SocketPathError(f"control socket folder '{path}' is group or world writable "
+                              f"({stat.S_IMODE(st.st_mode):04o}): refused (chmod 700 it)")
+
+
+def _check_parent(path: str, uid: int) -> None:
+    """The folder holding the private folder: ours or root's, and sticky if others may write it."""
+    st = os.stat(path)
+    if st.st_uid not in (uid, 0):
+        raise SocketPathError(f"'{path}' belongs to uid {st.st_uid}: refused as the home of the "
+                              "control socket folder")
+    if st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:
+        raise SocketPathError(f"'{path}' is writable by others and not sticky: refused as the home "
+                              "of the control socket folder")
+
+
+def default_socket(configured: str = "", *, create: bool = False) -> str:
+    """The control socket when none is given on the command line: the one rule of ``run`` and
+    ``ctl`` (``SOCKET_RULE``).
+
+    ``$TDFH_CTL_SOCKET``, else ``configured`` (``daemon.ctl_socket``; only the daemon has a
+    config), else ``/run/tdfh-rt/ctl.sock`` when ``/run/tdfh-rt`` exists (the service), else a
+    private folder: ``$XDG_RUNTIME_DIR/tdfh-rt`` or ``${TMPDIR:-/tmp}/tdfh-rt-<uid>``. That folder
+    is created 0700 (``create``, the daemon) and is refused with ``SocketPathError`` when it is a
+    symlink, is not owned by this user, or is group or world writable, so that no other local user
+    can sit on the path. Lifecycle side.
+    """
+    env = os.environ.get(ENV_SOCKET)
+    if env:
+        return env
+    if configured:
+        return configured
+    if os.path.isdir(SERVICE_DIR):
+        return DEFAULT_SOCKET
+    uid = os.geteuid()
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg):
+        base, folder = xdg, os.path.join(xdg, "tdfh-rt")
+    else:
+        base = os.environ.get("TMPDIR") or "/tmp"
+        folder = os.path.join(base, f"tdfh-rt-{uid}")
+    _check_parent(base, uid)
+    if create:
+        try:
+            os.mkdir(folder, 0o700)
+        except FileExistsError:
+            pass
+        except OSError as e:
+            raise SocketPathError(f"cannot create the control socket folder '{folder}': "
+                                  f"{e.strerror}") from None
+    if os.path.lexists(folder):
+        _check_private(folder, uid)
+    return os.path.join(folder, "ctl.sock")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -190,18 +267,9 @@ def _dump_reply(reply: dict) -> str:
         return json.dumps({"ok": False, "error": f"internal error: reply not serializable: {e}"})
 
 
-def bind_control_socket(path: str) -> socket.socket:
-    """Bind and listen on a Unix stream socket with permissions 0660.
-
-    A stale socket file (nobody answers) is removed. A live one (another daemon answers) or a
-    non-socket file at ``path`` is refused with SidecarError.
-    """
-    p = Path(path)
-    if not p.parent.is_dir():
-        try:
-            p.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
-        except OSError as e:
-            raise SidecarError(f"control socket: cannot create folder '{p.parent}': {e.strerror}") from None
+def clear_stale_socket(path: str) -> None:
+    """Remove a stale socket file at ``path`` (nobody answers). A live one (another daemon answers)
+    or a non-socket file is refused with SidecarError. Lifecycle side."""
     if os.path.lexists(path):
         if not stat.S_ISSOCK(os.lstat(path).st_mode):
             raise SidecarError(f"control socket: '{path}' exists and is not a socket")
@@ -223,9 +291,27 @@ def bind_control_socket(path: str) -> socket.socket:
             raise SidecarError(f"control socket: another daemon answers on '{path}'")
         finally:
             probe.close()
+
+
+def bind_control_socket(path: str) -> socket.socket:
+    """Bind and listen on a Unix stream socket with permissions 0660.
+
+    A stale socket file (nobody answers) is removed. A live one (another daemon answers) or a
+    non-socket file at ``path`` is refused with SidecarError. The mode is set on the socket before
+    ``bind`` (Linux gives the new file the socket's mode less the umask), never through the path,
+    which could lead elsewhere by then.
+    """
+    p = Path(path)
+    if not p.parent.is_dir():
+        try:
+            p.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
+        except OSError as e:
+            raise SidecarError(f"control socket: cannot create folder '{p.parent}': {e.strerror}") from None
+    clear_stale_socket(path)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o117)  # the file is born 0660 at most ...
     try:
+        os.fchmod(sock.fileno(), 0o660)  # ... and exactly 0660, before anyone can connect
         sock.bind(path)
     except OSError as e:
         sock.close()
@@ -233,8 +319,7 @@ def bind_control_socket(path: str) -> socket.socket:
     finally:
         os.umask(old)
     try:
-        os.chmod(path, 0o660)  # ... and exactly 0660 before anyone can connect
-        sock.listen(8)
+        sock.listen(64)
     except OSError as e:
         sock.close()
         raise SidecarError(f"control socket: '{path}': {e.strerror or e}") from None
