@@ -166,7 +166,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     from tdfh_rt.disturbance import phi_case
     from tdfh_rt.loop import Loop, StopFlag
     from tdfh_rt.sidecar import Sidecar, SidecarError
-    from tdfh_rt.supervisor import supervisor_from_config
+    from tdfh_rt.supervisor import SidecarWatch, supervisor_from_config
     from tdfh_rt.timing import RealClock, SimClock
 
     controller = make_controller(args.controller, cfg)
@@ -240,7 +240,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
                     mailbox=mailbox, notifier=notifier, duration=duration, mode=args.mode,
                     setpoint=tuple(args.setpoint) if args.setpoint else None, auto_arm=auto_arm,
                     service=service, stop=stop, references=refs, case=int(args.case),
-                    choices=choices)
+                    choices=choices,
+                    watch=SidecarWatch(sidecar.pid, ring, stall_ms=cfg.safety.sidecar_stall_ms))
         notifier.ready(f"{backend.url} {args.controller} case {args.case}")
         if not args.json:
             arm_note = ("arming now" if auto_arm else f"waiting for 'tdfh-rt ctl --socket {socket_path} arm'")
@@ -270,11 +271,15 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             pass
         rtsetup.restore() if not args.lockstep else None
         side = {}
+        lost = loop.sidecar_lost if loop is not None else ""
+        counts = (ring.written, ring.read, ring.dropped) if ring is not None else (None, None, None)
         if sidecar is not None:
             try:
-                side = sidecar.stop(timeout=120.0)
+                side = sidecar.kill(lost) if lost else sidecar.stop(timeout=120.0)
             except Exception as e:  # the run's own figures still get printed
                 side = {"error": str(e)}
+            if lost:
+                remove_stale_socket(socket_path)
         for obj in (mailbox, ring):
             if obj is not None:
                 try:
@@ -288,14 +293,26 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     summary["records"] = {"written": side.get("written"), "received": side.get("received"),
                           "dropped": side.get("dropped"),
                           "gaps": (side.get("consumers") or {}).get("counting", {}).get("gaps")}
+    t_end = round(summary["ticks"] * cfg.loop.period, 6)
+    if lost:
+        # the sidecar took its counters with it: the ring's own counters say what reached it
+        written, popped, dropped = counts
+        summary["records"] = {"written": written, "received": popped, "dropped": dropped,
+                              "lost": None if written is None else written - popped, "gaps": None}
+        summary["sidecar"] = {"lost": lost, "detected_ns": loop.sidecar_lost_ns,
+                              "zero_command_ns": loop.sidecar_zero_ns}
+        failsafe_t = [e["t"] for e in summary["events"] if e["kind"] in ("failsafe", "sidecar")]
+        t_end = failsafe_t[-1] if failsafe_t else t_end
     log = (side.get("consumers") or {}).get("mcap")
     if log_path is not None:
+        if lost:
+            log = {"path": str(log_path), "stopped": f"sidecar lost ({lost}): the file is unfinished; "
+                   f"read it with: tdfh-rt log recover {log_path} FIXED.mcap"}
         summary["log"] = dict(log) if log else {"path": str(log_path), "stopped": "not written"}
         err = summary["log"].get("error") or summary["log"].get("stopped")
         if err:
             summary["log"]["stopped"] = err
-            summary["events"].append({"t": round(summary["ticks"] * cfg.loop.period, 6), "kind": "log",
-                                      "detail": err})
+            summary["events"].append({"t": t_end, "kind": "log", "detail": err})
     summary["scenario"] = loop.scenario.name if loop is not None else scen.name
     summary["case"] = loop.case if loop is not None else int(args.case)
     if (side.get("consumers") or {}).get("mavlink") is not None:
@@ -315,6 +332,15 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     else:
         print(format_summary(summary), file=sys.stderr)
     return EXIT_FAILSAFE if summary["final_state"] == "FAILSAFE" else EXIT_OK
+
+
+def remove_stale_socket(path: str) -> None:
+    """Remove the control socket a lost sidecar left behind, if nobody answers on it. Lifecycle side."""
+    from tdfh_rt.sidecar import SidecarError, clear_stale_socket
+    try:
+        clear_stale_socket(path)
+    except (SidecarError, OSError):
+        pass
 
 
 def _zero(backend) -> None:

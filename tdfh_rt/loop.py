@@ -19,7 +19,8 @@ import math
 from tdfh_rt.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.reference import Move, Reference
-from tdfh_rt.supervisor import ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, STATE_NAMES
+from tdfh_rt.supervisor import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, SIDECAR,
+                                 STATE_NAMES)
 from tdfh_rt.timing import LatencyHist
 
 from tdfh_rt.record import (ARM, DISARM, FLAG_ESTOP, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
@@ -48,7 +49,7 @@ class Loop:
                  duration: float | None = None, mode: str = "scenario",
                  setpoint: tuple[float, float] | None = None, auto_arm: bool = False,
                  service: bool = False, stop: StopFlag | None = None, references=None,
-                 case: int = 1, choices=None) -> None:
+                 case: int = 1, choices=None, watch=None) -> None:
         self.cfg = cfg
         self.T = cfg.loop.period
         self.period_ns = int(round(self.T * 1e9))
@@ -75,6 +76,11 @@ class Loop:
         self.auto_arm = auto_arm
         self.service = service
         self.stop = stop or StopFlag()
+        #: ``supervisor.SidecarWatch`` (or None): a lost sidecar latches FAILSAFE and ends the run
+        self.watch = watch
+        self.sidecar_lost = ""
+        self.sidecar_lost_ns = 0      # perf_counter_ns of the tick that noticed the loss
+        self.sidecar_zero_ns = 0      # perf_counter_ns when that tick's zero command was written
         self.linger_ticks = int(round(cfg.safety.failsafe_linger / self.T))
         self.stale_wait_ns = self.period_ns + int(cfg.realtime.stale_margin_us * 1000)
         if references is None:
@@ -207,6 +213,10 @@ class Loop:
         if getattr(backend, "clock", 1) is None:
             backend.clock = clock   # self-paced backends stamp samples with the loop's clock
 
+        watch = self.watch
+        watch_every = watch.every if watch is not None else 0
+        watch_left = watch_every
+        zero_mark = False     # the next write is the first zero command after a sidecar loss
         if self.auto_arm:
             sup.arm(0)
         last_state = -1
@@ -252,6 +262,15 @@ class Loop:
                     sup.trip(k, OPERATOR, stop.why)   # this tick writes the zero command
                 else:
                     break
+            if watch is not None:
+                watch_left -= 1
+                if watch_left <= 0:
+                    watch_left = watch_every
+                    why = watch.check(real_now())
+                    if why:
+                        self._lose_sidecar(k, why)    # this tick writes the zero command
+                        watch = None
+                        zero_mark = True
             activating = sup.advance_arming(k)
             state = sup.state
             if state != last_state:
@@ -316,6 +335,9 @@ class Loop:
                 sup.trip(k, BACKEND, str(e))
                 self.error = str(e)
             t_done = real_now()
+            if zero_mark:
+                self.sidecar_zero_ns = t_done
+                zero_mark = False
             compute_ns = t_comp - t_real0
             completion_ns = t_done - t_real0 + lateness
             age_at_write = age + (t_done - t_real0)      # the sample's age when its command went out
@@ -397,8 +419,13 @@ class Loop:
                     flags |= sup.reason_code << 10   # the reason travels with the record
                 rec.flags = flags
                 if backpressure:
-                    while pending() >= room:
+                    while pending() >= room and watch is not None:
                         sleep(0.0005)
+                        why = watch.check(real_now())
+                        if why:     # nobody drains the ring any more: the next tick writes zero
+                            self._lose_sidecar(k, why)
+                            watch = None
+                            zero_mark = True
                 push(rec)
 
             # ---- progress, end conditions
@@ -417,7 +444,8 @@ class Loop:
                 break
             if sup.state == FAILSAFE:
                 failsafe_ticks += 1
-                if not service and failsafe_ticks > linger:
+                # without its sidecar no command can reach the daemon: even a service exits
+                if (not service or self.sidecar_lost) and failsafe_ticks > linger:
                     break
             else:
                 failsafe_ticks = 0
@@ -426,6 +454,15 @@ class Loop:
         if rec is not None:
             self._final_record(k)
         return self.summary()
+
+    def _lose_sidecar(self, k: int, why: str) -> None:
+        """The sidecar is dead, stopped or stalled (rare path): latch FAILSAFE with its reason."""
+        from time import perf_counter_ns
+        self.sidecar_lost = why
+        self.sidecar_lost_ns = perf_counter_ns()
+        self.sup.trip(k, SIDECAR, why)
+        if self.sup.state != FAILSAFE or self.sup.reason != SIDECAR:
+            self.sup._event(k, "sidecar", f"{SIDECAR}: {why}")
 
     def _final_record(self, k: int) -> None:
         """One last record after the loop: the final state and the zero command. Lifecycle side."""
@@ -442,7 +479,8 @@ class Loop:
         rec.pulse_servo = self.servo.pulse
         rec.wake_ns = rec.compute_ns = rec.completion_ns = rec.sample_age_ns = 0
         rec.flags = (self.sup.reason_code << 10) if self.sup.state == FAILSAFE else 0
-        for _ in range(2000):      # lockstep may have filled the ring; give the consumer 1 s
+        for _ in range(0 if self.sidecar_lost else 2000):  # lockstep may have filled the ring;
+            # give the consumer 1 s (a lost sidecar drains nothing: the record is counted as lost)
             if self.ring.pending() < self.ring.capacity - 1:
                 break
             import time

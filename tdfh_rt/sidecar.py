@@ -72,6 +72,8 @@ MAX_LINE = 4096
 MAX_CLIENTS = 16
 #: a control connection with no request for this long is closed
 CLIENT_IDLE_S = 60.0
+#: records handed to the consumers per batch: the ring's read count moves at least this often
+DRAIN_BATCH = 256
 
 
 class SidecarError(Exception):
@@ -497,7 +499,7 @@ class _SidecarCore:
     def drain(self) -> int:
         if self._notes:
             self._deliver_notes()
-        batch = self.ring.pop_into(self.ring.capacity)
+        batch = self.ring.pop_into(DRAIN_BATCH)
         if not batch:
             return 0
         self.latest = batch[-1]
@@ -517,7 +519,8 @@ class _SidecarCore:
         interval = self.cfg["drain_interval"]
         ppid = self.cfg["parent_pid"]
         while True:
-            self.drain()
+            while self.drain() == DRAIN_BATCH:   # bounded batches: the read count keeps moving
+                pass
             try:
                 if conn.poll(interval):
                     if conn.recv() == "stop":
@@ -537,7 +540,8 @@ class _SidecarCore:
         self.closing = True
         if self.server:
             self.server.close()
-        for _ in range(64):  # the producer has stopped: what is pending is all there is
+        for _ in range(64 + self.ring.capacity // DRAIN_BATCH):  # the producer has stopped: what is
+            # pending is all there is
             if not self.drain():
                 break
         self._deliver_notes()
@@ -814,6 +818,21 @@ class Sidecar:
             self.summary = msg["summary"]
         else:
             self.summary = {"exit": f"no summary from the sidecar (exit code {self._proc.exitcode})"}
+        return self.summary
+
+    def kill(self, why: str = "") -> dict:
+        """The sidecar is lost (dead, stopped or stalled): SIGKILL it and reap it, without waiting
+        for a summary it cannot give. Returns ``{"exit": ...}``. Lifecycle side."""
+        if self.summary is not None or self._proc is None:
+            return self.summary or {}
+        try:
+            self._proc.kill()
+        except OSError:
+            pass
+        self._proc.join(timeout=10.0)
+        self._conn.close()
+        self.summary = {"exit": f"lost: {why}" if why else "killed",
+                        "exitcode": self._proc.exitcode}
         return self.summary
 
     def __enter__(self) -> "Sidecar":

@@ -4,7 +4,8 @@
   becomes ACTIVE. ``disarm`` returns to DISARMED from any state. It is the only way out of FAILSAFE.
 - Every trigger latches FAILSAFE with a reason: stale sample, invalid or non-finite sample, theta
   outside the safety window, excessive rates, non-finite controller output, a streak of overruns, a
-  backend error, the MCU's e-stop or watchdog, and an operator stop.
+  backend error, the MCU's e-stop or watchdog, an operator stop, and the loss of the sidecar process
+  (``SidecarWatch``: dead, stopped, or no longer draining the record ring).
 - In every state except ACTIVE, the zero command goes out on every channel.
 
 ``check`` and the transition methods are real-time side: scalar comparisons, no allocation except
@@ -31,9 +32,10 @@ BACKEND = "backend error"
 ESTOP = "MCU e-stop"
 WATCHDOG = "MCU watchdog"
 OPERATOR = "operator stop"
+SIDECAR = "sidecar lost"
 #: reason index -> text; the index travels in the per-tick record's flags (bits 10-15)
 REASONS = ("", STALE, INVALID, NONFINITE, THETA_RANGE, THETA_RATE, PSI_RATE, OUTPUT, OVERRUNS, BACKEND,
-           ESTOP, WATCHDOG, OPERATOR)
+           ESTOP, WATCHDOG, OPERATOR, SIDECAR)
 _REASON_CODE = {r: i for i, r in enumerate(REASONS)}
 
 
@@ -159,6 +161,68 @@ class Supervisor:
                 self.trip(tick, OVERRUNS, f"{self._streak} in a row")
         else:
             self._streak = 0
+
+
+class SidecarWatch:
+    """Liveness of the sidecar process (which logs and serves the control socket), checked by the
+    loop every ``every`` ticks with ``check``.
+
+    - Dead (exited, killed) or stopped (SIGSTOP): one ``waitid(WEXITED | WSTOPPED | WNOHANG |
+      WNOWAIT)`` system call on its pid. It does not block, it allocates nothing while the child runs,
+      and ``WNOWAIT`` leaves the child for ``Sidecar`` to reap.
+    - Stalled (alive but not draining): the ring's read count has not moved for ``stall_ms`` while
+      records wait in the ring.
+    """
+
+    def __init__(self, pid: int, ring, *, every: int = 4, stall_ms: float = 1000.0) -> None:
+        import os
+        self.pid = pid
+        self.ring = ring
+        self.every = every
+        self.stall_ns = int(stall_ms * 1e6)
+        self._waitid = os.waitid
+        self._P_PID = os.P_PID
+        self._flags = os.WEXITED | os.WSTOPPED | os.WNOHANG | os.WNOWAIT
+        self._last_read = -1
+        self._last_ns = 0
+
+    def check(self, now_ns: int) -> str:
+        """'' while the sidecar lives and drains, else what happened to it. Real-time side: one
+        non-blocking system call and two shared-memory reads; the text is built only on a loss."""
+        try:
+            info = self._waitid(self._P_PID, self.pid, self._flags)
+        except ChildProcessError:
+            return "the process is gone"
+        if info is not None:
+            return _child_fate(info)
+        ring = self.ring
+        r = ring.read
+        if r != self._last_read:
+            self._last_read = r
+            self._last_ns = now_ns
+        elif now_ns - self._last_ns > self.stall_ns and ring.pending() > 0:
+            return f"stalled: no record drained for {(now_ns - self._last_ns) / 1e6:.0f} ms"
+        return ""
+
+
+def _child_fate(info) -> str:
+    """Text of a ``waitid`` result (rare path)."""
+    import os
+    import signal as S
+
+    def name(n):
+        try:
+            return S.Signals(n).name
+        except ValueError:
+            return f"signal {n}"
+    code = info.si_code
+    if code == os.CLD_EXITED:
+        return f"exited with code {info.si_status}"
+    if code in (os.CLD_KILLED, os.CLD_DUMPED):
+        return f"killed by {name(info.si_status)}"
+    if code in (os.CLD_STOPPED, os.CLD_TRAPPED):
+        return f"stopped by {name(info.si_status)}"
+    return f"state change {code}"
 
 
 def supervisor_from_config(cfg) -> Supervisor:
