@@ -68,10 +68,10 @@ SOCKET_RULE = (f"${ENV_SOCKET}, else {DEFAULT_SOCKET} if {SERVICE_DIR} exists, e
                "(a private folder)")
 #: longest request line accepted on the control socket
 MAX_LINE = 4096
-#: control connections served at once
+#: control connections served at once; when all are taken, the longest idle one is closed
 MAX_CLIENTS = 16
 #: a control connection with no request for this long is closed
-CLIENT_IDLE_S = 60.0
+CLIENT_IDLE_S = 10.0
 #: records handed to the consumers per batch: the ring's read count moves at least this often
 DRAIN_BATCH = 256
 
@@ -329,7 +329,14 @@ def bind_control_socket(path: str) -> socket.socket:
 
 
 class ControlServer:
-    """Accepts control connections in a thread of the sidecar; one thread per connection."""
+    """Accepts control connections in a thread of the sidecar; one thread per connection.
+
+    At most ``MAX_CLIENTS`` connections are served. When a new one arrives and all are taken, the
+    connection idle the longest (no request in progress) is closed to make room, so idle or slow
+    clients can never lock the operator's ``stop`` out; only ``MAX_CLIENTS`` requests in progress at
+    once (each answered within the mailbox timeout) can refuse one. A connection idle for
+    ``CLIENT_IDLE_S`` is closed as well.
+    """
 
     def __init__(self, path: str, handle_line) -> None:
         self.path = path
@@ -337,7 +344,10 @@ class ControlServer:
         self._sock = bind_control_socket(path)
         self._ino = os.stat(path).st_ino
         self._stop = threading.Event()
-        self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._lock = threading.Lock()
+        #: connection -> [monotonic time of its last activity, a request in progress]
+        self._conns: dict = {}
+        self.evicted = 0
         self._thread = threading.Thread(target=self._serve, name="ctl-accept", daemon=True)
 
     def start(self) -> None:
@@ -355,11 +365,44 @@ class ControlServer:
                     break
                 time.sleep(0.05)
                 continue
-            if not self._clients.acquire(blocking=False):
-                self._reply_and_close(conn, {"ok": False, "error": f"too many control connections "
-                                                                   f"(at most {MAX_CLIENTS})"})
+            if not self._admit(conn):
+                self._reply_and_close(conn, {"ok": False, "error": f"too many control requests in "
+                                                                   f"progress (at most {MAX_CLIENTS})"})
                 continue
             threading.Thread(target=self._client, args=(conn,), name="ctl-client", daemon=True).start()
+
+    def _admit(self, conn) -> bool:
+        """Take a slot for ``conn``, closing the longest idle connection if all are taken."""
+        with self._lock:
+            if len(self._conns) >= MAX_CLIENTS:
+                idle = [(v[0], c) for c, v in self._conns.items() if not v[1]]
+                if not idle:
+                    return False
+                _, victim = min(idle, key=lambda x: x[0])
+                del self._conns[victim]
+                self.evicted += 1
+                try:
+                    victim.send(b'{"ok": false, "error": "closed: the longest idle of '
+                                + str(MAX_CLIENTS).encode() + b' connections, to make room"}\n',
+                                socket.MSG_DONTWAIT)
+                except OSError:
+                    pass
+                try:
+                    victim.shutdown(socket.SHUT_RDWR)   # its thread sees the end and closes it
+                except OSError:
+                    pass
+            self._conns[conn] = [time.monotonic(), False]
+            return True
+
+    def _mark(self, conn, busy: bool) -> bool:
+        """Note activity on ``conn``; False once it was closed to make room."""
+        with self._lock:
+            v = self._conns.get(conn)
+            if v is None:
+                return False
+            v[0] = time.monotonic()
+            v[1] = busy
+            return True
 
     @staticmethod
     def _reply_and_close(conn, obj) -> None:
@@ -383,11 +426,16 @@ class ControlServer:
                 if not chunk:
                     break
                 buf += chunk
+                if not self._mark(conn, False):
+                    break
                 while b"\n" in buf:
                     line, buf = buf.split(b"\n", 1)
                     if not line.strip():
                         continue
+                    if not self._mark(conn, True):
+                        break
                     conn.sendall((_dump_reply(self._handle_line(line)) + "\n").encode())
+                    self._mark(conn, False)
                 if len(buf) > MAX_LINE:
                     conn.sendall((json.dumps({"ok": False, "error": f"request longer than {MAX_LINE} "
                                               "bytes without a newline"}) + "\n").encode())
@@ -395,8 +443,9 @@ class ControlServer:
         except OSError:
             pass
         finally:
+            with self._lock:
+                self._conns.pop(conn, None)
             conn.close()
-            self._clients.release()
 
     def close(self) -> None:
         self._stop.set()
