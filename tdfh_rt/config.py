@@ -498,11 +498,57 @@ SECTIONS = ("plant", "ffc", "lqr", "saturation", "loop", "actuation", "servo", "
             "realtime", "daemon", "encoder", "bridge")
 
 
+#: deepest nesting of arrays and tables a config or scenario file may have (the schema needs 4)
+MAX_TOML_DEPTH = 16
+
+
+def _too_deep(data: dict) -> str | None:
+    """The key path of the first value nested deeper than MAX_TOML_DEPTH, else None (iterative)."""
+    todo = [(data, "", 1)]
+    while todo:
+        obj, where, depth = todo.pop()
+        if depth > MAX_TOML_DEPTH:
+            return where or "(top level)"
+        items = obj.items() if isinstance(obj, dict) else enumerate(obj)
+        for k, v in items:
+            if isinstance(v, (dict, list)):
+                key = f"{where}.{k}" if isinstance(k, str) and where else (k if isinstance(k, str)
+                                                                           else f"{where}[{k}]")
+                todo.append((v, key, depth + 1))
+    return None
+
+
+def _deep_line(text: str) -> str:
+    """Where a file too deep for the parser first nests past MAX_TOML_DEPTH: 'line N (key)'."""
+    table = ""
+    for n, line in enumerate(text.splitlines(), 1):
+        stripped = line.strip()
+        if stripped.startswith("[") and "=" not in stripped and stripped.count("[") <= 2:
+            table = stripped.strip("[]").strip()
+            continue
+        key, eq, value = line.partition("=")
+        depth = 0
+        for ch in value if eq else "":
+            depth += ch in "[{"
+            depth -= ch in "]}"
+            if depth > MAX_TOML_DEPTH:
+                key = key.strip()
+                return f"line {n} ({table + '.' + key if table else key})"
+    return "somewhere"
+
+
 def read_toml(path: str | Path) -> dict:
     p = Path(path)
     try:
         with open(p, "rb") as f:
-            return tomllib.load(f)
+            data = tomllib.load(f)
+    except RecursionError:
+        try:
+            where = _deep_line(p.read_text(errors="replace"))
+        except OSError:
+            where = "somewhere"
+        raise ConfigError([f"{p}: {where}: arrays or inline tables nested too deeply "
+                           f"(allowed: {MAX_TOML_DEPTH} levels)"]) from None
     except FileNotFoundError:
         raise ConfigError([f"{p}: no such file"]) from None
     except IsADirectoryError:
@@ -513,6 +559,11 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError([f"{p}: not UTF-8 text ({e.reason})"]) from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError([f"{p}: TOML syntax error: {e}"]) from None
+    where = _too_deep(data)
+    if where is not None:
+        raise ConfigError([f"{p}: {where}: arrays or tables nested too deeply "
+                           f"(allowed: {MAX_TOML_DEPTH} levels)"])
+    return data
 
 
 def deep_merge(base: dict, over: dict) -> dict:

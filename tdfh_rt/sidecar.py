@@ -262,11 +262,30 @@ def _json_safe(v):
     return v
 
 
+def _show(v, limit: int = 80) -> str:
+    """A request value for an error message: JSON, shortened; never raises (deep nesting)."""
+    try:
+        text = json.dumps(v)
+    except (RecursionError, ValueError, TypeError):
+        text = f"<{type(v).__name__} nested too deep>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _finite_number(v) -> bool:
+    """A JSON number that is a finite float (an int too large for a float is not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _dump_reply(reply: dict) -> str:
     try:
         return json.dumps(reply, allow_nan=False)
     except (TypeError, ValueError) as e:
-        return json.dumps({"ok": False, "error": f"internal error: reply not serializable: {e}"})
+        return json.dumps({"ok": False, "error": f"reply not serializable: {e}"})
 
 
 def clear_stale_socket(path: str) -> None:
@@ -650,6 +669,8 @@ class _SidecarCore:
                 req = json.loads(line)
             except (ValueError, UnicodeDecodeError) as e:
                 return {"ok": False, "error": f"bad JSON: {e}"}
+            except RecursionError:
+                return {"ok": False, "error": "bad JSON: nested too deep"}
             return self.handle(req)
         except Exception as e:  # keep serving whatever a request does
             return {"ok": False, "error": f"internal error: {type(e).__name__}: {e}"}
@@ -661,7 +682,7 @@ class _SidecarCore:
         if cmd is None:
             return {"ok": False, "error": f"missing 'cmd' (allowed: {', '.join(_COMMANDS)})"}
         if not isinstance(cmd, str) or cmd not in _COMMANDS:
-            return {"ok": False, "error": f"unknown command {json.dumps(cmd)} (allowed: {', '.join(_COMMANDS)})"}
+            return {"ok": False, "error": f"unknown command {_show(cmd)} (allowed: {', '.join(_COMMANDS)})"}
         allowed = {"cmd"} | ({"mode", "theta", "psi"} if cmd == "mode" else set())
         extra = sorted(set(req) - allowed)
         if extra:
@@ -672,7 +693,7 @@ class _SidecarCore:
             return self.forward(cmd, _SIMPLE[cmd])
         mode = req.get("mode")
         if mode not in R.MODE_NAMES:
-            return {"ok": False, "error": f"mode: {json.dumps(mode)} is not a mode "
+            return {"ok": False, "error": f"mode: {_show(mode)} is not a mode "
                                           f"(allowed: {', '.join(R.MODE_NAMES)})"}
         code = R.MODE_NAMES.index(mode)
         if code != R.MODE_SETPOINT:
@@ -682,9 +703,9 @@ class _SidecarCore:
         args = []
         for key in ("theta", "psi"):
             v = req.get(key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not _finite_number(v):
                 return {"ok": False, "error": f"mode setpoint: '{key}' must be a finite number in rad, "
-                                              f"got {json.dumps(v)}"}
+                                              f"got {_show(v)}"}
             args.append(float(v))
         return self.forward(cmd, R.MODE, code, args[0], args[1])
 
