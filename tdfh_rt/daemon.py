@@ -180,6 +180,10 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             backend.open()
         except BackendError as e:
             raise UsageError(f"--backend: {e}") from None
+        stale = R.clean_stale_blocks()      # left by a daemon killed with its whole group
+        if stale and not args.json:
+            print(f"run: removed {len(stale)} stale shared-memory block(s) of dead daemons: "
+                  f"{', '.join(stale)}", file=sys.stderr)
         ring = R.RecordRing.create()
         mailbox = R.Mailbox.create()
         consumers = ["counting"]

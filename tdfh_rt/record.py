@@ -46,7 +46,9 @@ from __future__ import annotations
 
 import math
 import operator
+import os
 import secrets
+import stat
 import struct
 import sys
 import threading
@@ -203,8 +205,57 @@ def _attach_untracked(name: str) -> shared_memory.SharedMemory:
             resource_tracker.register = original
 
 
+#: every block this project creates is named PREFIX_<creator pid>_<12 hex digits>
+BLOCK_PREFIXES = ("tdfh_ring", "tdfh_mbox")
+_SHM_DIR = "/dev/shm"
+
+
 def _new_name(prefix: str) -> str:
-    return f"{prefix}_{secrets.token_hex(6)}"
+    return f"{prefix}_{os.getpid()}_{secrets.token_hex(6)}"
+
+
+def clean_stale_blocks(shm_dir: str = _SHM_DIR) -> list[str]:
+    """Remove the shared-memory blocks a killed daemon left behind (lifecycle side).
+
+    Python's resource tracker unlinks a block when its creator dies, unless the tracker is killed
+    too (SIGKILL of the whole process group). Only blocks that are ours are removed: named like
+    ours (``BLOCK_PREFIXES``), regular files owned by this user, whose creator pid no longer exists.
+    A block whose pid is alive (its daemon, or a recycled pid) is left alone. Returns the names
+    removed.
+    """
+    removed = []
+    try:
+        names = os.listdir(shm_dir)
+    except OSError:
+        return removed
+    uid = os.geteuid()
+    import re
+    pattern = re.compile(rf"^(?:{'|'.join(BLOCK_PREFIXES)})_([0-9]{{1,10}})_[0-9a-f]{{12}}$")
+    for name in names:
+        m = pattern.match(name)
+        if m is None:
+            continue
+        pid_text = m.group(1)
+        path = os.path.join(shm_dir, name)
+        try:
+            st = os.lstat(path)
+        except OSError:
+            continue
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != uid:
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+            continue                    # the creator (or whoever has its pid) is alive
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError, ValueError):
+            continue
+        try:
+            os.unlink(path)
+            removed.append(name)
+        except OSError:
+            pass
+    return removed
 
 
 class RingError(Exception):
