@@ -316,7 +316,9 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         err = summary["log"].get("error") or summary["log"].get("stopped")
         if err:
             summary["log"]["stopped"] = err
-            summary["events"].append({"t": t_end, "kind": "log", "detail": err})
+            t_fail = summary["log"].get("stopped_t")    # the time of the write that failed
+            summary["events"].append({"t": t_end if t_fail is None else t_fail, "kind": "log",
+                                      "detail": err})
     summary["scenario"] = loop.scenario.name if loop is not None else scen.name
     summary["case"] = loop.case if loop is not None else int(args.case)
     if (side.get("consumers") or {}).get("mavlink") is not None:

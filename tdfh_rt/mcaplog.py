@@ -43,6 +43,8 @@ from tdfh_rt import record as R
 TICK_TOPIC = "/tdfh/tick"
 EVENT_TOPIC = "/tdfh/events"
 CONFIG_TOPIC = "/tdfh/config"
+#: metadata record written when a run's log is finished; without it the run did not end cleanly
+SUMMARY_META = "tdfh-rt-summary"
 FLAG_NULLS = 256
 #: the loop puts the index of the failsafe reason (tdfh_rt.supervisor.REASONS) in flags bits 10-15
 REASON_SHIFT = 10
@@ -160,6 +162,7 @@ class McapLogger:
         self._encode = json.JSONEncoder(separators=(",", ":"), check_circular=False,
                                         allow_nan=False).encode
         self.stopped = ""
+        self.stopped_t: float | None = None   # t_loop of the tick whose write failed
         self._event(0, 0.0, "log", f"logging to {os.path.basename(self.path)}")
 
     # ------------------------------------------------------------------ sidecar side
@@ -178,6 +181,7 @@ class McapLogger:
             self._event(self._last_seq or 0, self._last_tloop, kind, detail)
         except OSError as e:
             self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
+            self.stopped_t = self._last_tloop
             raise LogStopped(self.stopped) from None
 
     def consume(self, records) -> None:
@@ -187,6 +191,7 @@ class McapLogger:
             self._consume(records)
         except OSError as e:
             self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
+            self.stopped_t = self._last_tloop
             try:
                 self._f.close()
             except OSError:
@@ -247,18 +252,19 @@ class McapLogger:
     def close(self) -> dict:
         out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,
                "missing": self.missing, "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
-               "nulls": self.nulls, "stopped": self.stopped}
+               "nulls": self.nulls, "stopped": self.stopped, "stopped_t": self.stopped_t}
         if self.stopped:
             return out
         try:
             self._event(self._last_seq or 0, self._last_tloop, "log", "logging finished")
-            self.w.add_metadata("tdfh-rt-summary", {k: str(v) for k, v in out.items()})
+            self.w.add_metadata(SUMMARY_META, {k: str(v) for k, v in out.items()})
             self.w.finish()
             self._f.flush()
             os.fsync(self._f.fileno())
             self._f.close()
         except OSError as e:
             out["stopped"] = f"logging stopped at finish: {e.strerror or e}"
+            out["stopped_t"] = self._last_tloop
         try:
             out["bytes"] = os.path.getsize(self.path)
         except OSError:

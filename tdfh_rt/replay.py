@@ -1,8 +1,10 @@
 """Reading run logs back: ``tdfh-rt log info|recover`` and ``tdfh-rt replay`` (lifecycle side).
 
-- ``log info FILE``: channels, message counts, time range, and the drops counted during the run.
+- ``log info FILE``: channels, message counts, time range, the drops counted during the run, and
+  whether the run ended cleanly (its end-of-run summary is in the file).
 - ``log recover IN OUT``: rewrite a truncated or unfinished file into a valid one, keeping every
-  message of the complete chunks, and report how many were saved.
+  message of the complete chunks, and report how many were saved. A run that did not end cleanly
+  gets a last ``end`` event saying so, at the time of the last tick that survived.
 - ``replay FILE --verify``: re-run the logged controller config on the logged measurements and
   references and check every logged command bit for bit; exit 0, or exit 1 naming the first tick that
   differs and its fields.
@@ -19,7 +21,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC
+from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
 from tdfh_rt.record import FLAG_OVERRUN
 
 
@@ -64,6 +66,15 @@ def _metadata(reader) -> dict[str, dict]:
     return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
 
 
+NO_CLEAN_END = "no clean end: the log stops without its end-of-run summary (the daemon or its sidecar " \
+               "was killed)"
+
+
+def clean_end(meta: dict) -> bool:
+    """Whether the run's log was finished by the daemon (metadata of ``load`` or ``info``)."""
+    return SUMMARY_META in meta
+
+
 def info(path) -> dict:
     """Channels, counts, time range and the writer's drop counters."""
     from mcap.reader import make_reader
@@ -81,13 +92,13 @@ def info(path) -> dict:
         except _reader_errors():
             meta = {}
     run = meta.get("tdfh-rt", {})
-    end = meta.get("tdfh-rt-summary", {})
+    end = meta.get(SUMMARY_META, {})
     out = {"file": str(p), "bytes": p.stat().st_size, "channels": channels,
            "messages": st.message_count if st else None,
            "start_ns": st.message_start_time if st else None,
            "end_ns": st.message_end_time if st else None,
            "duration_s": ((st.message_end_time - st.message_start_time) / 1e9) if st else None,
-           "run": run,
+           "run": run, "clean_end": clean_end(meta),
            "drops": {"gaps": int(end.get("gaps", 0)), "missing": int(end.get("missing", 0)),
                      "skipped": int(end.get("skipped", 0)), "skipped_ticks": int(end.get("skipped_ticks", 0)),
                      "nulls": int(end.get("nulls", 0))} if end else None}
@@ -112,6 +123,8 @@ def recover(src, dst) -> dict:
     schema_map: dict[int, int] = {}
     chan_map: dict[int, int] = {}
     meta: list = []
+    last_tick = None
+    event_ch = None
     with open(p, "rb") as fin, open(tmp, "wb") as fout:
         w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         w.start(profile="", library="tdfh-rt recover")
@@ -128,6 +141,10 @@ def recover(src, dst) -> dict:
                               publish_time=message.publish_time, sequence=message.sequence,
                               data=message.data)
                 saved += 1
+                if channel.topic == TICK_TOPIC:
+                    last_tick = message
+                elif channel.topic == EVENT_TOPIC:
+                    event_ch = chan_map[channel.id]
         except _reader_errors() as e:
             error = f"{type(e).__name__}"
         # metadata of the original, when it is readable from the start of the file
@@ -140,11 +157,23 @@ def recover(src, dst) -> dict:
             pass
         for name, data in meta:
             w.add_metadata(name, data)
+        clean = any(name == SUMMARY_META for name, _ in meta)
+        if not clean and last_tick is not None and event_ch is not None:
+            try:
+                d = json.loads(last_tick.data)
+                where = f" at tick {d['seq']} (t_loop {d['t_loop']:.3f} s, {d.get('state_name')})"
+                ev = {"t": d["t_loop"], "seq": d["seq"], "kind": "end", "detail": NO_CLEAN_END + where}
+            except (ValueError, KeyError, TypeError):
+                ev = {"t": None, "seq": None, "kind": "end", "detail": NO_CLEAN_END}
+            w.add_message(event_ch, log_time=last_tick.log_time, publish_time=last_tick.log_time,
+                          sequence=0xFFFFFFFF, data=json.dumps(ev).encode())
         w.add_metadata("tdfh-rt-recovered", {"from": p.name, "messages": str(saved),
-                                             "stopped_at": error or "end of file"})
+                                             "stopped_at": error or "end of file",
+                                             "clean_end": str(clean).lower()})
         w.finish()
     tmp.replace(out)
-    return {"in": str(p), "out": str(out), "saved": saved, "stopped_at": error or "end of file"}
+    return {"in": str(p), "out": str(out), "saved": saved, "stopped_at": error or "end of file",
+            "clean_end": clean}
 
 
 # ------------------------------------------------------------------------------------------ reading
@@ -247,7 +276,8 @@ def verify(path) -> dict:
                      zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
             return {"ok": False, "ticks": n, "first_difference": {"seq": d["seq"], "t": d["t"],
                                                                    "fields": diffs}}
-    return {"ok": True, "ticks": n, "controller": name, "first_difference": None}
+    return {"ok": True, "ticks": n, "controller": name, "first_difference": None,
+            "clean_end": clean_end(log.meta)}
 
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
@@ -348,6 +378,8 @@ def cmd_info(args) -> int:
     print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s); "
           f"{d['skipped_ticks']} slot(s) skipped by the loop after late wakes" if d
           else "  drops: unknown (no end-of-run summary: the run did not finish cleanly)")
+    if not out["clean_end"]:
+        print(f"  end: {NO_CLEAN_END}")
     return 0
 
 
@@ -359,7 +391,8 @@ def cmd_recover(args) -> int:
         raise UsageError(str(e)) from None
     except OSError as e:
         raise UsageError(f"log recover: {e.strerror}: {e.filename}") from None
-    print(f"recovered {out['saved']} messages into {out['out']} (input ended: {out['stopped_at']})")
+    print(f"recovered {out['saved']} messages into {out['out']} (input ended: {out['stopped_at']})"
+          + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
     return 0
 
 
@@ -379,7 +412,8 @@ def cmd_replay(args) -> int:
         if args.json:
             print(json.dumps(out))
         elif out["ok"]:
-            print(f"OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit")
+            print(f"OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit"
+                  + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
         elif out.get("error"):
             print(f"FAILED: {out['error']}")
         else:
