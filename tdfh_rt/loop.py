@@ -141,7 +141,8 @@ class Loop:
         """Apply a mode request; returns 0 or a REFUSED_* code. Rare path.
 
         While ACTIVE, hold and setpoint take over bumplessly from the current reference; the scenario
-        mode restarts from t = 0 and so is accepted only while not armed.
+        mode restarts from t = 0 and so is refused while armed (ARMING or ACTIVE), even when it is
+        already the mode.
         """
         if code not in (MODE_SCENARIO, MODE_HOLD, MODE_SETPOINT):
             return REFUSED_BAD_MODE
@@ -149,9 +150,9 @@ class Loop:
             lo, hi = self.cfg.plant.theta_min, self.cfg.plant.theta_max
             if not (a1 == a1 and a2 == a2 and lo <= a1 <= hi and abs(a2) < 1e3):
                 return REFUSED_BAD_SETPOINT
+        if code == MODE_SCENARIO and (self.sup.state == ACTIVE or self.sup.state == ARMING):
+            return REFUSED_ARMED
         if self.sup.state == ACTIVE:
-            if code == MODE_SCENARIO and self.mode != MODE_SCENARIO:
-                return REFUSED_ARMED
             self._set_mode(code, theta, psi, (a1, a2), at_activation=False)
         else:
             self.mode = code
