@@ -248,7 +248,10 @@ def test_full_disk_stops_logging_not_the_loop(tmp_path):
     out = json.loads(r.stdout)
     assert out["completed"] and out["final_state"] == "DISARMED"
     assert "No space left on device" in out["log"]["stopped"]
-    assert any(e["kind"] == "log" and "No space" in e["detail"] for e in out["events"])
+    ev = [e for e in out["events"] if e["kind"] == "log" and "No space" in e["detail"]]
+    assert len(ev) == 1
+    # dated when the write failed (the first chunk), not when the run ended
+    assert ev[0]["t"] == out["log"]["stopped_t"] < out["ticks"] * 0.001 - 1.0
 
 
 def test_rotation_by_count_and_size(tmp_path):
