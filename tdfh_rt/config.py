@@ -236,7 +236,7 @@ class SafetyConfig(_Model):
     overrun_streak: int = Field(10, ge=1, le=10000, description="consecutive overruns")
     failsafe_linger: float = Field(0.5, ge=0.0, le=60.0, allow_inf_nan=False,
                                    description="s of zero command before a non-service run exits")
-    sidecar_stall_ms: float = Field(1000.0, ge=20.0, le=60000.0, allow_inf_nan=False,
+    sidecar_stall_ms: float = Field(5000.0, ge=20.0, le=60000.0, allow_inf_nan=False,
                                     description="a sidecar that drains no record for this long is "
                                     "lost (dead or stopped: within 5 ms)")
 

@@ -2,7 +2,8 @@
 
     tdfh-rt ctl arm | disarm | stop | status | mode scenario | mode hold | mode setpoint THETA PSI
 
-The socket is ``--socket PATH``, else the default that ``tdfh-rt run`` uses too
+If the socket does not exist yet, ``ctl`` waits up to ``--timeout`` (15 s) for a daemon that is
+starting. The socket is ``--socket PATH``, else the default that ``tdfh-rt run`` uses too
 (``tdfh_rt.sidecar.default_socket``: ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock`` when that
 folder exists, else a private per-user folder). The protocol is one JSON object per line each way (see ``tdfh_rt.sidecar``). ``status`` prints the status
 JSON on stdout. Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad input
@@ -15,11 +16,15 @@ import json
 import math
 import socket
 import sys
+import time
 
 from tdfh_rt.cli import EXIT_OK, UsageError
 from tdfh_rt.sidecar import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
 EXIT_REFUSED = 1
 ACTIONS = ("arm", "disarm", "stop", "status", "mode")
+#: default --timeout: how long ctl waits for a daemon that is starting (its socket does not exist
+#: yet), so that ``tdfh-rt run ... & tdfh-rt ctl arm`` works on a loaded machine, and for a reply
+TIMEOUT_S = 15.0
 MODES = ("scenario", "hold", "setpoint")
 
 
@@ -27,13 +32,23 @@ class CtlError(Exception):
     """No daemon answers at the socket, or it answered something that is not a reply."""
 
 
-def request(path: str, obj: dict, timeout: float = 5.0) -> dict:
-    """Send one request object and return the reply object. Raises CtlError."""
+def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0) -> dict:
+    """Send one request object and return the reply object. Raises CtlError.
+
+    ``wait_start``: while the socket does not exist, retry for this long (a daemon starting)."""
+    give_up = time.monotonic() + wait_start
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:
         try:
-            s.connect(path)
+            while True:
+                try:
+                    s.connect(path)
+                    break
+                except FileNotFoundError:
+                    if time.monotonic() >= give_up:
+                        raise
+                    time.sleep(0.05)
         except FileNotFoundError:
             raise CtlError(f"no daemon at '{path}': the socket does not exist "
                            f"(is tdfh-rt running? see --socket or ${ENV_SOCKET})") from None
@@ -121,7 +136,7 @@ def cmd_ctl(args) -> int:
         raise UsageError(f"--timeout: {args.timeout} (allowed: > 0 s)")
     path = socket_path(args.socket)
     try:
-        reply = request(path, req, timeout=args.timeout)
+        reply = request(path, req, timeout=args.timeout, wait_start=args.timeout)
     except CtlError as e:
         raise UsageError(str(e)) from None
     if not reply["ok"]:
@@ -145,6 +160,7 @@ def register(subparsers) -> None:
                    help="for mode: scenario, hold, or setpoint THETA PSI (rad)")
     p.add_argument("--socket", metavar="PATH", default=None,
                    help=f"control socket (default: {SOCKET_RULE}; as tdfh-rt run)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="seconds to wait for the daemon's reply (default 5)")
+    p.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
+                   help="seconds to wait for a daemon that is starting (its socket does not exist "
+                   f"yet), and for its reply (default {TIMEOUT_S:g})")
     p.set_defaults(func=cmd_ctl)

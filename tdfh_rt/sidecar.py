@@ -72,6 +72,8 @@ MAX_LINE = 4096
 MAX_CLIENTS = 16
 #: a control connection with no request for this long is closed
 CLIENT_IDLE_S = 10.0
+#: a command sent before the loop's first tick waits this long for the loop to start
+LOOP_START_WAIT_S = 4.0
 #: records handed to the consumers per batch: the ring's read count moves at least this often
 DRAIN_BATCH = 256
 
@@ -715,6 +717,11 @@ class _SidecarCore:
             return {"ok": False, "error": f"{cmd}: this daemon takes no commands"}
         if self.closing:
             return {"ok": False, "error": R.REASONS[R.REFUSED_SHUTTING_DOWN]}
+        # the socket is up before the loop's first tick (real-time setup, mlockall): a command that
+        # comes that early waits for the loop to run instead of timing out in the mailbox
+        give_up = time.monotonic() + LOOP_START_WAIT_S
+        while self.ring.written == 0 and time.monotonic() < give_up and not self.closing:
+            time.sleep(0.01)
         ok, reason = self.mailbox.send(code, mode, a1, a2, timeout=self.cfg["mailbox_timeout"])
         if not detail and code == R.MODE and mode < len(R.MODE_NAMES):
             detail = R.MODE_NAMES[mode] + (f" {a1:g} {a2:g}" if mode == R.MODE_SETPOINT else "")

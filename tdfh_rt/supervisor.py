@@ -174,7 +174,7 @@ class SidecarWatch:
       records wait in the ring.
     """
 
-    def __init__(self, pid: int, ring, *, every: int = 4, stall_ms: float = 1000.0) -> None:
+    def __init__(self, pid: int, ring, *, every: int = 4, stall_ms: float = 5000.0) -> None:
         import os
         self.pid = pid
         self.ring = ring

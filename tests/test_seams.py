@@ -66,7 +66,8 @@ def wait_for(pred, timeout=30.0, what="condition"):
 
 
 def status(sock=None, env_=None):
-    r = tdfh("ctl", *(["--socket", str(sock)] if sock else []), "status", env_=env_, timeout=30)
+    r = tdfh("ctl", *(["--socket", str(sock)] if sock else []), "--timeout", "2", "status", env_=env_,
+             timeout=60)
     return json.loads(r.stdout) if r.returncode == 0 else None
 
 
@@ -132,7 +133,7 @@ def test_sigkill_of_the_sidecar_latches_failsafe_and_the_log_recovers(tmp_path):
     out, err = finish(p)
     _check_lost_run(out, p, "killed by SIGKILL")
     # the control socket went with the sidecar: ctl says so (exit 2) and the stale file is removed
-    r = tdfh("ctl", "--socket", str(sock), "status")
+    r = tdfh("ctl", "--socket", str(sock), "--timeout", "1", "status")
     assert r.returncode == 2 and "no daemon" in r.stderr
     assert not sock.exists()
     # what was logged is readable, and says that the run did not end cleanly
@@ -604,3 +605,22 @@ def test_blocks_left_by_a_sigkill_of_the_whole_group_are_cleaned_at_the_next_sta
     finally:
         mine.close()
         mine.unlink()
+
+
+def test_the_readme_line_runs_as_written(shared_tmp, tmp_path):
+    """The README's ``tdfh-rt run --no-auto-arm --duration 0 & tdfh-rt ctl arm``, verbatim, in a
+    shell: ctl waits for the daemon that is starting."""
+    _no_service()
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    line = next(x for x in readme.splitlines() if "& tdfh-rt ctl arm" in x).split("#")[0].strip()
+    assert line == "tdfh-rt run --no-auto-arm --duration 0 & tdfh-rt ctl arm"
+    e = env(TMPDIR=str(shared_tmp), PATH=f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}")
+    script = f"{line}; sleep 3; tdfh-rt ctl status; tdfh-rt ctl stop; wait"
+    r = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=120, env=e,
+                       cwd=tmp_path)
+    out = r.stdout.splitlines()
+    assert out and out[0] == "arm: ok", r.stderr
+    assert json.loads(out[1])["state"] in ("ARMING", "ACTIVE")
+    assert out[2] == "stop: ok"
+    assert "final state FAILSAFE (operator stop)" in r.stderr and "Traceback" not in r.stderr
+    assert list((tmp_path / "logs").glob("*.mcap"))        # the run's log, in daemon.log_dir
