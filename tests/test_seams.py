@@ -28,6 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from support import PY, Emu
+from test_daemon import wait_for
 from tdfh_rt import config as C
 from tdfh_rt import record as R
 from tdfh_rt.ctl import request
@@ -53,16 +54,6 @@ def tdfh(*args, env_=None, timeout=120):
 def start(*args, env_=None):
     return subprocess.Popen([PY, "-m", "tdfh_rt", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env_ if env_ is not None else env())
-
-
-def wait_for(pred, timeout=30.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def status(sock=None, env_=None):
