@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from tdfh_rt.cli import EXIT_OK, UsageError, _writable_dir, _writable_file
+from tdfh_rt.sidecar import ENV_SOCKET, SOCKET_RULE
 
 EXIT_FAILSAFE = 3
 
@@ -40,8 +41,8 @@ def register(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help="noise seed of the simulated plant")
     r.add_argument("--arm", action="store_true", help="arm at start (hardware backends, by hand)")
     r.add_argument("--no-auto-arm", action="store_true", help="sim:// and lockstep: wait for ctl arm")
-    r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: config or "
-                   "/run/tdfh-rt/ctl.sock, or a per-user path)")
+    r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: "
+                   f"{SOCKET_RULE}; a config daemon.ctl_socket comes after ${ENV_SOCKET})")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON document")
     r.add_argument("--stats-json", metavar="FILE", help="write the loop figures as JSON")
     r.add_argument("--quiet", action="store_true", help="no live status line")
@@ -52,15 +53,6 @@ def register(sub) -> None:
     r.add_argument("--mavlink", metavar="ENDPOINT", help="MAVLink 2 telemetry and signed commands, "
                    "e.g. udpout:127.0.0.1:14550 (default: the [telemetry] config; docs/telemetry.md)")
     r.set_defaults(func=cmd_run)
-
-
-def default_socket(cfg) -> str:
-    if cfg.daemon.ctl_socket:
-        return cfg.daemon.ctl_socket
-    if os.path.isdir("/run/tdfh-rt") and os.access("/run/tdfh-rt", os.W_OK):
-        return "/run/tdfh-rt/ctl.sock"
-    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/tdfh-rt-{os.getuid()}"
-    return str(Path(base) / "tdfh-rt.sock")
 
 
 def _validate(args, cfg, scen):
@@ -122,7 +114,11 @@ def cmd_run(args) -> int:
         duration = 60.0 if args.excitation else scen.duration
     if args.lockstep and duration is None:
         raise UsageError("--lockstep needs a finite --duration (or the scenario mode)")
-    sock = args.ctl_socket or default_socket(cfg)
+    from tdfh_rt.sidecar import SocketPathError, default_socket
+    try:
+        sock = args.ctl_socket or default_socket(cfg.daemon.ctl_socket, create=True)
+    except SocketPathError as e:
+        raise UsageError(f"--ctl-socket: {e}") from None
     log_path = None
     if args.force and not args.log:
         raise UsageError("--force applies to --log FILE (auto-named logs never replace a file)")
@@ -181,7 +177,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     from tdfh_rt.disturbance import phi_case
     from tdfh_rt.loop import Loop, StopFlag
     from tdfh_rt.sidecar import Sidecar, SidecarError
-    from tdfh_rt.supervisor import supervisor_from_config
+    from tdfh_rt.supervisor import SidecarWatch, supervisor_from_config
     from tdfh_rt.timing import RealClock, SimClock
 
     controller = make_controller(args.controller, cfg)
@@ -196,6 +192,10 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             backend.open()
         except BackendError as e:
             raise UsageError(f"--backend: {e}") from None
+        stale = R.clean_stale_blocks()      # left by a daemon killed with its whole group
+        if stale and not args.json:
+            print(f"run: removed {len(stale)} stale shared-memory block(s) of dead daemons: "
+                  f"{', '.join(stale)}", file=sys.stderr)
         ring = R.RecordRing.create()
         mailbox = R.Mailbox.create()
         consumers = ["counting"]
@@ -263,7 +263,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
                     mailbox=mailbox, notifier=notifier, duration=duration, mode=args.mode,
                     setpoint=tuple(args.setpoint) if args.setpoint else None, auto_arm=auto_arm,
                     service=service, stop=stop, references=refs, case=int(args.case),
-                    choices=choices)
+                    choices=choices,
+                    watch=SidecarWatch(sidecar.pid, ring, stall_ms=cfg.safety.sidecar_stall_ms))
         notifier.ready(f"{backend.url} {args.controller} case {args.case}")
         if not args.json:
             arm_note = ("arming now" if auto_arm else f"waiting for 'tdfh-rt ctl --socket {socket_path} arm'")
@@ -294,13 +295,17 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             pass
         rtsetup.restore() if not args.lockstep else None
         side = {}
+        lost = loop.sidecar_lost if loop is not None else ""
+        counts = (ring.written, ring.read, ring.dropped) if ring is not None else (None, None, None)
         if sidecar is not None:
             try:
-                side = sidecar.stop(timeout=120.0)
+                side = sidecar.kill(lost) if lost else sidecar.stop(timeout=120.0)
             except Exception as e:  # the run's own figures still get printed
                 side = {"error": str(e)}
             if refused:   # a refused start: remove the log this run created, if no tick is in it
                 _remove_log(side, log_path)
+            if lost:
+                remove_stale_socket(socket_path)
         for obj in (mailbox, ring):
             if obj is not None:
                 try:
@@ -314,13 +319,27 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     summary["records"] = {"written": side.get("written"), "received": side.get("received"),
                           "dropped": side.get("dropped"),
                           "gaps": (side.get("consumers") or {}).get("counting", {}).get("gaps")}
+    t_end = round(summary["ticks"] * cfg.loop.period, 6)
+    if lost:
+        # the sidecar took its counters with it: the ring's own counters say what reached it
+        written, popped, dropped = counts
+        summary["records"] = {"written": written, "received": popped, "dropped": dropped,
+                              "lost": None if written is None else written - popped, "gaps": None}
+        summary["sidecar"] = {"lost": lost, "detected_ns": loop.sidecar_lost_ns,
+                              "zero_command_ns": loop.sidecar_zero_ns}
+        failsafe_t = [e["t"] for e in summary["events"] if e["kind"] in ("failsafe", "sidecar")]
+        t_end = failsafe_t[-1] if failsafe_t else t_end
     log = (side.get("consumers") or {}).get("mcap")
     if log_path is not None:
+        if lost:
+            log = {"path": str(log_path), "stopped": f"sidecar lost ({lost}): the file is unfinished; "
+                   f"read it with: tdfh-rt log recover {log_path} FIXED.mcap"}
         summary["log"] = dict(log) if log else {"path": str(log_path), "stopped": "not written"}
         err = summary["log"].get("error") or summary["log"].get("stopped")
         if err:
             summary["log"]["stopped"] = err
-            summary["events"].append({"t": round(summary["ticks"] * cfg.loop.period, 6), "kind": "log",
+            t_fail = summary["log"].get("stopped_t")    # the time of the write that failed
+            summary["events"].append({"t": t_end if t_fail is None else t_fail, "kind": "log",
                                       "detail": err})
     summary["scenario"] = loop.scenario.name if loop is not None else scen.name
     summary["case"] = loop.case if loop is not None else int(args.case)
@@ -352,6 +371,15 @@ def _remove_log(side: dict, log_path) -> None:
     try:
         os.unlink(path)
     except OSError:
+        pass
+
+
+def remove_stale_socket(path: str) -> None:
+    """Remove the control socket a lost sidecar left behind, if nobody answers on it. Lifecycle side."""
+    from tdfh_rt.sidecar import SidecarError, clear_stale_socket
+    try:
+        clear_stale_socket(path)
+    except (SidecarError, OSError):
         pass
 
 

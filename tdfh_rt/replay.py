@@ -1,10 +1,12 @@
 """Reading run logs back: ``tdfh-rt log info|recover`` and ``tdfh-rt replay`` (lifecycle side).
 
-- ``log info FILE``: channels, message counts, time range, the drops counted during the run, and a
-  check of every chunk's CRC (exit 1 on damage; ``--no-check`` reads only the summary).
+- ``log info FILE``: channels, message counts, time range, the drops counted during the run, whether
+  the run ended cleanly (its end-of-run summary is in the file), and a check of every chunk's CRC
+  (exit 1 on damage; ``--no-check`` reads only the summary).
 - ``log recover IN OUT``: rewrite a truncated, unfinished or damaged file into a valid one, keeping
   every message of the intact chunks, and report how many ticks were lost and where; nothing is
-  written when nothing can be saved.
+  written when nothing can be saved. A run that did not end cleanly gets a last ``end`` event saying
+  so, at the time of the last tick that survived.
 - ``replay FILE --verify``: re-run the logged controller config on the logged measurements and
   references and check every logged command bit for bit; exit 0, or exit 1 naming the first tick that
   differs and its fields.
@@ -21,7 +23,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC
+from tdfh_rt.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
 from tdfh_rt.mcapscan import MAGIC
 from tdfh_rt.record import FLAG_HELD, FLAG_OVERRUN
 
@@ -82,6 +84,15 @@ def _metadata(reader) -> dict[str, dict]:
     return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
 
 
+NO_CLEAN_END = "no clean end: the log stops without its end-of-run summary (the daemon or its sidecar " \
+               "was killed)"
+
+
+def clean_end(meta: dict) -> bool:
+    """Whether the run's log was finished by the daemon (metadata of ``load`` or ``info``)."""
+    return SUMMARY_META in meta
+
+
 def info(path, *, check: bool = False) -> dict:
     """Channels, counts, time range and the writer's drop counters; with ``check``, every record of
     the file is read and every chunk's CRC checked (``out["check"]``)."""
@@ -100,7 +111,7 @@ def info(path, *, check: bool = False) -> dict:
         except Exception:  # damaged metadata records: the rest of the answer stands (see --check)
             meta = {}
     run = meta.get("tdfh-rt", {})
-    end = meta.get("tdfh-rt-summary", {})
+    end = meta.get(SUMMARY_META, {})
     try:
         drops = {k: int(end.get(k, 0)) for k in ("gaps", "missing", "skipped", "skipped_ticks",
                                                   "nulls")} if end else None
@@ -111,7 +122,7 @@ def info(path, *, check: bool = False) -> dict:
            "start_ns": st.message_start_time if st else None,
            "end_ns": st.message_end_time if st else None,
            "duration_s": ((st.message_end_time - st.message_start_time) / 1e9) if st else None,
-           "run": run, "drops": drops}
+           "run": run, "clean_end": clean_end(meta), "drops": drops}
     if "tdfh-rt-recovered" in meta:
         out["recovered"] = meta["tdfh-rt-recovered"]
     if TICK_TOPIC not in channels:
@@ -159,6 +170,8 @@ class _Copy:
         self.saved = self.ticks = self.unknown = self.undecodable = 0
         self.config = None            # (log_time, data) of the first config message
         self.last_tick = None         # (seq, log_time)
+        self.last_tick_data = None    # the last tick's JSON, for the end marker of an unclean run
+        self.event_channel = None     # the output channel of the events, once one was copied
         self.last_saved_tick = None
         self.losses: list[dict] = []
         self._open: list[dict] = []   # losses still waiting for the tick after them
@@ -217,11 +230,28 @@ class _Copy:
             if ch[0] == TICK_TOPIC:
                 self.ticks += 1
                 self.last_tick = (seq, lt)
+                self.last_tick_data = data
                 for o in self._open:
                     o["before_seq"], o["before_ns"] = seq, lt
                 self._open = []
             elif ch[0] == CONFIG_TOPIC and self.config is None:
                 self.config = (lt, data)
+            elif ch[0] == EVENT_TOPIC:
+                self.event_channel = self.chan_map[cid]
+
+    def end_marker(self) -> None:
+        """A last ``end`` event at the last tick that survived: the run did not end cleanly."""
+        if self.last_tick is None or self.event_channel is None:
+            return
+        seq, lt = self.last_tick
+        try:
+            d = json.loads(self.last_tick_data)
+            where = f" at tick {d['seq']} (t_loop {d['t_loop']:.3f} s, {d.get('state_name')})"
+            ev = {"t": d["t_loop"], "seq": d["seq"], "kind": "end", "detail": NO_CLEAN_END + where}
+        except (ValueError, KeyError, TypeError):
+            ev = {"t": None, "seq": None, "kind": "end", "detail": NO_CLEAN_END}
+        self.w.add_message(self.event_channel, log_time=lt, publish_time=lt, sequence=0xFFFFFFFF,
+                           data=json.dumps(ev).encode())
 
     def finish(self, s) -> list[dict]:
         """The losses, with their tick counts and run times."""
@@ -289,6 +319,9 @@ def recover(src, dst) -> dict:
                 raise LogError(f"log recover: {p} holds {missing} that can be read ({copy.saved} "
                                f"message(s) intact); nothing to recover, no file written")
             lost = [_describe_loss(o) for o in losses]
+            clean = any(name == SUMMARY_META for name, _ in s.metadata)
+            if not clean:
+                copy.end_marker()
             for name, data in s.metadata:
                 if name != "tdfh-rt-recovered":
                     w.add_metadata(name, data)
@@ -296,7 +329,7 @@ def recover(src, dst) -> dict:
                 "from": p.name, "messages": str(copy.saved), "ticks": str(copy.ticks),
                 "damaged": str(len(losses)),
                 "lost_ticks": str(sum(o["lost_ticks"] or 0 for o in losses)),
-                "losses": json.dumps(lost)})
+                "losses": json.dumps(lost), "clean_end": str(clean).lower()})
             w.finish()
             fout.flush()
             os.fsync(fout.fileno())
@@ -317,7 +350,7 @@ def recover(src, dst) -> dict:
     return {"in": str(p), "out": str(out), "saved": copy.saved, "ticks": copy.ticks, "notes": notes,
             "chunks": s.chunks, "chunks_damaged": s.chunks - s.chunks_ok,
             "dropped_unknown_channel": copy.unknown, "dropped_undecodable": copy.undecodable,
-            "losses": losses, "lost": lost,
+            "losses": losses, "lost": lost, "clean_end": clean,
             "finished": s.finished, "stopped_at": "end of file" if s.intact else
             (losses[-1]["what"] if losses else "damage outside the chunks")}
 
@@ -450,7 +483,8 @@ def verify(path) -> dict:
                 "error": f"the log has {len(gaps)} gap(s) (first after tick {a}: {b - a - 1} missing"
                          f"{lost}); the {n} ACTIVE ticks before it reproduced bit for bit, but a "
                          "bit-for-bit replay past it needs every tick"}
-    return {"ok": True, "ticks": n, "controller": name, "first_difference": None}
+    return {"ok": True, "ticks": n, "controller": name, "first_difference": None,
+            "clean_end": clean_end(log.meta)}
 
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
@@ -555,6 +589,8 @@ def cmd_info(args) -> int:
     print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s); "
           f"{d['skipped_ticks']} slot(s) skipped by the loop after late wakes" if d
           else "  drops: unknown (no end-of-run summary: the run did not finish cleanly)")
+    if not out["clean_end"]:
+        print(f"  end: {NO_CLEAN_END}")
     rec = out.get("recovered")
     if rec:
         print(f"  recovered from {rec.get('from')}: {rec.get('lost_ticks', '?')} tick(s) lost "
@@ -580,7 +616,8 @@ def cmd_recover(args) -> int:
         raise UsageError(str(e)) from None
     except OSError as e:
         raise UsageError(f"log recover: {e.strerror}: {e.filename}") from None
-    print(f"recovered {out['saved']} messages ({out['ticks']} ticks) into {out['out']}")
+    print(f"recovered {out['saved']} messages ({out['ticks']} ticks) into {out['out']}"
+          + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
     if not out["lost"] and not out["notes"]:
         print("  no damage found: every chunk was intact")
     for line in out["lost"] + out["notes"]:
@@ -611,7 +648,8 @@ def cmd_replay(args) -> int:
         if args.json:
             print(json.dumps(out))
         elif out["ok"]:
-            print(f"OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit")
+            print(f"OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit"
+                  + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
         elif out.get("error"):
             print(f"FAILED: {out['error']}")
         else:

@@ -57,17 +57,98 @@ from pathlib import Path
 
 from tdfh_rt import record as R
 
-DEFAULT_SOCKET = "/run/tdfh-rt/ctl.sock"
+#: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
+SERVICE_DIR = "/run/tdfh-rt"
+DEFAULT_SOCKET = SERVICE_DIR + "/ctl.sock"
+#: overrides the default control socket of both ``run`` and ``ctl``
+ENV_SOCKET = "TDFH_CTL_SOCKET"
+#: the default, in words, for the ``--help`` of ``run`` and ``ctl`` (docs/daemon.md says the same)
+SOCKET_RULE = (f"${ENV_SOCKET}, else {DEFAULT_SOCKET} if {SERVICE_DIR} exists, else "
+               "$XDG_RUNTIME_DIR/tdfh-rt/ctl.sock, else ${TMPDIR:-/tmp}/tdfh-rt-UID/ctl.sock "
+               "(a private folder)")
 #: longest request line accepted on the control socket
 MAX_LINE = 4096
-#: control connections served at once
+#: control connections served at once; when all are taken, the longest idle one is closed
 MAX_CLIENTS = 16
 #: a control connection with no request for this long is closed
-CLIENT_IDLE_S = 60.0
+CLIENT_IDLE_S = 10.0
+#: a command sent before the loop's first tick waits this long for the loop to start
+LOOP_START_WAIT_S = 4.0
+#: records handed to the consumers per batch: the ring's read count moves at least this often
+DRAIN_BATCH = 256
 
 
 class SidecarError(Exception):
     """The sidecar could not start (bad consumer, socket in use, ring missing) or did not answer."""
+
+
+class SocketPathError(Exception):
+    """The default control-socket folder is missing a safety property (owner, mode, symlink)."""
+
+
+def _check_private(path: str, uid: int) -> None:
+    """``path`` is a real folder (not a symlink), owned by ``uid``, writable by nobody else."""
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode):
+        raise SocketPathError(f"control socket folder '{path}' is a symlink: refused (remove it)")
+    if not stat.S_ISDIR(st.st_mode):
+        raise SocketPathError(f"control socket folder '{path}' is not a folder: refused (remove it)")
+    if st.st_uid != uid:
+        raise SocketPathError(f"control socket folder '{path}' belongs to uid {st.st_uid}, not to you "
+                              f"(uid {uid}): refused (someone else may answer on it; remove it)")
+    if st.st_mode & 0o022:
+        raise SocketPathError(f"control socket folder '{path}' is group or world writable "
+                              f"({stat.S_IMODE(st.st_mode):04o}): refused (chmod 700 it)")
+
+
+def _check_parent(path: str, uid: int) -> None:
+    """The folder holding the private folder: ours or root's, and sticky if others may write it."""
+    st = os.stat(path)
+    if st.st_uid not in (uid, 0):
+        raise SocketPathError(f"'{path}' belongs to uid {st.st_uid}: refused as the home of the "
+                              "control socket folder")
+    if st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:
+        raise SocketPathError(f"'{path}' is writable by others and not sticky: refused as the home "
+                              "of the control socket folder")
+
+
+def default_socket(configured: str = "", *, create: bool = False) -> str:
+    """The control socket when none is given on the command line: the one rule of ``run`` and
+    ``ctl`` (``SOCKET_RULE``).
+
+    ``$TDFH_CTL_SOCKET``, else ``configured`` (``daemon.ctl_socket``; only the daemon has a
+    config), else ``/run/tdfh-rt/ctl.sock`` when ``/run/tdfh-rt`` exists (the service), else a
+    private folder: ``$XDG_RUNTIME_DIR/tdfh-rt`` or ``${TMPDIR:-/tmp}/tdfh-rt-<uid>``. That folder
+    is created 0700 (``create``, the daemon) and is refused with ``SocketPathError`` when it is a
+    symlink, is not owned by this user, or is group or world writable, so that no other local user
+    can sit on the path. Lifecycle side.
+    """
+    env = os.environ.get(ENV_SOCKET)
+    if env:
+        return env
+    if configured:
+        return configured
+    if os.path.isdir(SERVICE_DIR):
+        return DEFAULT_SOCKET
+    uid = os.geteuid()
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg):
+        base, folder = xdg, os.path.join(xdg, "tdfh-rt")
+    else:
+        base = os.environ.get("TMPDIR") or "/tmp"
+        folder = os.path.join(base, f"tdfh-rt-{uid}")
+    _check_parent(base, uid)
+    if create:
+        try:
+            os.mkdir(folder, 0o700)
+        except FileExistsError:
+            pass
+        except OSError as e:
+            raise SocketPathError(f"cannot create the control socket folder '{folder}': "
+                                  f"{e.strerror}") from None
+    if os.path.lexists(folder):
+        _check_private(folder, uid)
+    return os.path.join(folder, "ctl.sock")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -183,25 +264,35 @@ def _json_safe(v):
     return v
 
 
+def _show(v, limit: int = 80) -> str:
+    """A request value for an error message: JSON, shortened; never raises (deep nesting)."""
+    try:
+        text = json.dumps(v)
+    except (RecursionError, ValueError, TypeError):
+        text = f"<{type(v).__name__} nested too deep>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _finite_number(v) -> bool:
+    """A JSON number that is a finite float (an int too large for a float is not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _dump_reply(reply: dict) -> str:
     try:
         return json.dumps(reply, allow_nan=False)
     except (TypeError, ValueError) as e:
-        return json.dumps({"ok": False, "error": f"internal error: reply not serializable: {e}"})
+        return json.dumps({"ok": False, "error": f"reply not serializable: {e}"})
 
 
-def bind_control_socket(path: str) -> socket.socket:
-    """Bind and listen on a Unix stream socket with permissions 0660.
-
-    A stale socket file (nobody answers) is removed. A live one (another daemon answers) or a
-    non-socket file at ``path`` is refused with SidecarError.
-    """
-    p = Path(path)
-    if not p.parent.is_dir():
-        try:
-            p.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
-        except OSError as e:
-            raise SidecarError(f"control socket: cannot create folder '{p.parent}': {e.strerror}") from None
+def clear_stale_socket(path: str) -> None:
+    """Remove a stale socket file at ``path`` (nobody answers). A live one (another daemon answers)
+    or a non-socket file is refused with SidecarError. Lifecycle side."""
     if os.path.lexists(path):
         if not stat.S_ISSOCK(os.lstat(path).st_mode):
             raise SidecarError(f"control socket: '{path}' exists and is not a socket")
@@ -223,9 +314,27 @@ def bind_control_socket(path: str) -> socket.socket:
             raise SidecarError(f"control socket: another daemon answers on '{path}'")
         finally:
             probe.close()
+
+
+def bind_control_socket(path: str) -> socket.socket:
+    """Bind and listen on a Unix stream socket with permissions 0660.
+
+    A stale socket file (nobody answers) is removed. A live one (another daemon answers) or a
+    non-socket file at ``path`` is refused with SidecarError. The mode is set on the socket before
+    ``bind`` (Linux gives the new file the socket's mode less the umask), never through the path,
+    which could lead elsewhere by then.
+    """
+    p = Path(path)
+    if not p.parent.is_dir():
+        try:
+            p.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
+        except OSError as e:
+            raise SidecarError(f"control socket: cannot create folder '{p.parent}': {e.strerror}") from None
+    clear_stale_socket(path)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o117)  # the file is born 0660 at most ...
     try:
+        os.fchmod(sock.fileno(), 0o660)  # ... and exactly 0660, before anyone can connect
         sock.bind(path)
     except OSError as e:
         sock.close()
@@ -233,8 +342,7 @@ def bind_control_socket(path: str) -> socket.socket:
     finally:
         os.umask(old)
     try:
-        os.chmod(path, 0o660)  # ... and exactly 0660 before anyone can connect
-        sock.listen(8)
+        sock.listen(64)
     except OSError as e:
         sock.close()
         raise SidecarError(f"control socket: '{path}': {e.strerror or e}") from None
@@ -242,7 +350,14 @@ def bind_control_socket(path: str) -> socket.socket:
 
 
 class ControlServer:
-    """Accepts control connections in a thread of the sidecar; one thread per connection."""
+    """Accepts control connections in a thread of the sidecar; one thread per connection.
+
+    At most ``MAX_CLIENTS`` connections are served. When a new one arrives and all are taken, the
+    connection idle the longest (no request in progress) is closed to make room, so idle or slow
+    clients can never lock the operator's ``stop`` out; only ``MAX_CLIENTS`` requests in progress at
+    once (each answered within the mailbox timeout) can refuse one. A connection idle for
+    ``CLIENT_IDLE_S`` is closed as well.
+    """
 
     def __init__(self, path: str, handle_line) -> None:
         self.path = path
@@ -250,7 +365,10 @@ class ControlServer:
         self._sock = bind_control_socket(path)
         self._ino = os.stat(path).st_ino
         self._stop = threading.Event()
-        self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._lock = threading.Lock()
+        #: connection -> [monotonic time of its last activity, a request in progress]
+        self._conns: dict = {}
+        self.evicted = 0
         self._thread = threading.Thread(target=self._serve, name="ctl-accept", daemon=True)
 
     def start(self) -> None:
@@ -268,11 +386,44 @@ class ControlServer:
                     break
                 time.sleep(0.05)
                 continue
-            if not self._clients.acquire(blocking=False):
-                self._reply_and_close(conn, {"ok": False, "error": f"too many control connections "
-                                                                   f"(at most {MAX_CLIENTS})"})
+            if not self._admit(conn):
+                self._reply_and_close(conn, {"ok": False, "error": f"too many control requests in "
+                                                                   f"progress (at most {MAX_CLIENTS})"})
                 continue
             threading.Thread(target=self._client, args=(conn,), name="ctl-client", daemon=True).start()
+
+    def _admit(self, conn) -> bool:
+        """Take a slot for ``conn``, closing the longest idle connection if all are taken."""
+        with self._lock:
+            if len(self._conns) >= MAX_CLIENTS:
+                idle = [(v[0], c) for c, v in self._conns.items() if not v[1]]
+                if not idle:
+                    return False
+                _, victim = min(idle, key=lambda x: x[0])
+                del self._conns[victim]
+                self.evicted += 1
+                try:
+                    victim.send(b'{"ok": false, "error": "closed: the longest idle of '
+                                + str(MAX_CLIENTS).encode() + b' connections, to make room"}\n',
+                                socket.MSG_DONTWAIT)
+                except OSError:
+                    pass
+                try:
+                    victim.shutdown(socket.SHUT_RDWR)   # its thread sees the end and closes it
+                except OSError:
+                    pass
+            self._conns[conn] = [time.monotonic(), False]
+            return True
+
+    def _mark(self, conn, busy: bool) -> bool:
+        """Note activity on ``conn``; False once it was closed to make room."""
+        with self._lock:
+            v = self._conns.get(conn)
+            if v is None:
+                return False
+            v[0] = time.monotonic()
+            v[1] = busy
+            return True
 
     @staticmethod
     def _reply_and_close(conn, obj) -> None:
@@ -296,11 +447,16 @@ class ControlServer:
                 if not chunk:
                     break
                 buf += chunk
+                if not self._mark(conn, False):
+                    break
                 while b"\n" in buf:
                     line, buf = buf.split(b"\n", 1)
                     if not line.strip():
                         continue
+                    if not self._mark(conn, True):
+                        break
                     conn.sendall((_dump_reply(self._handle_line(line)) + "\n").encode())
+                    self._mark(conn, False)
                 if len(buf) > MAX_LINE:
                     conn.sendall((json.dumps({"ok": False, "error": f"request longer than {MAX_LINE} "
                                               "bytes without a newline"}) + "\n").encode())
@@ -308,8 +464,9 @@ class ControlServer:
         except OSError:
             pass
         finally:
+            with self._lock:
+                self._conns.pop(conn, None)
             conn.close()
-            self._clients.release()
 
     def close(self) -> None:
         self._stop.set()
@@ -436,7 +593,7 @@ class _SidecarCore:
     def drain(self) -> int:
         if self._notes:
             self._deliver_notes()
-        batch = self.ring.pop_into(self.ring.capacity)
+        batch = self.ring.pop_into(DRAIN_BATCH)
         if not batch:
             return 0
         self.latest = batch[-1]
@@ -456,7 +613,8 @@ class _SidecarCore:
         interval = self.cfg["drain_interval"]
         ppid = self.cfg["parent_pid"]
         while True:
-            self.drain()
+            while self.drain() == DRAIN_BATCH:   # bounded batches: the read count keeps moving
+                pass
             try:
                 if conn.poll(interval):
                     if conn.recv() == "stop":
@@ -476,7 +634,8 @@ class _SidecarCore:
         self.closing = True
         if self.server:
             self.server.close()
-        for _ in range(64):  # the producer has stopped: what is pending is all there is
+        for _ in range(64 + self.ring.capacity // DRAIN_BATCH):  # the producer has stopped: what is
+            # pending is all there is
             if not self.drain():
                 break
         self._deliver_notes()
@@ -536,6 +695,8 @@ class _SidecarCore:
                 req = json.loads(line)
             except (ValueError, UnicodeDecodeError) as e:
                 return {"ok": False, "error": f"bad JSON: {e}"}
+            except RecursionError:
+                return {"ok": False, "error": "bad JSON: nested too deep"}
             return self.handle(req)
         except Exception as e:  # keep serving whatever a request does
             return {"ok": False, "error": f"internal error: {type(e).__name__}: {e}"}
@@ -547,7 +708,7 @@ class _SidecarCore:
         if cmd is None:
             return {"ok": False, "error": f"missing 'cmd' (allowed: {', '.join(_COMMANDS)})"}
         if not isinstance(cmd, str) or cmd not in _COMMANDS:
-            return {"ok": False, "error": f"unknown command {json.dumps(cmd)} (allowed: {', '.join(_COMMANDS)})"}
+            return {"ok": False, "error": f"unknown command {_show(cmd)} (allowed: {', '.join(_COMMANDS)})"}
         allowed = {"cmd"} | ({"mode", "theta", "psi"} if cmd == "mode" else set())
         extra = sorted(set(req) - allowed)
         if extra:
@@ -558,7 +719,7 @@ class _SidecarCore:
             return self.forward(cmd, _SIMPLE[cmd])
         mode = req.get("mode")
         if mode not in R.MODE_NAMES:
-            return {"ok": False, "error": f"mode: {json.dumps(mode)} is not a mode "
+            return {"ok": False, "error": f"mode: {_show(mode)} is not a mode "
                                           f"(allowed: {', '.join(R.MODE_NAMES)})"}
         code = R.MODE_NAMES.index(mode)
         if code != R.MODE_SETPOINT:
@@ -568,9 +729,9 @@ class _SidecarCore:
         args = []
         for key in ("theta", "psi"):
             v = req.get(key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not _finite_number(v):
                 return {"ok": False, "error": f"mode setpoint: '{key}' must be a finite number in rad, "
-                                              f"got {json.dumps(v)}"}
+                                              f"got {_show(v)}"}
             args.append(float(v))
         return self.forward(cmd, R.MODE, code, args[0], args[1])
 
@@ -580,6 +741,11 @@ class _SidecarCore:
             return {"ok": False, "error": f"{cmd}: this daemon takes no commands"}
         if self.closing:
             return {"ok": False, "error": R.REASONS[R.REFUSED_SHUTTING_DOWN]}
+        # the socket is up before the loop's first tick (real-time setup, mlockall): a command that
+        # comes that early waits for the loop to run instead of timing out in the mailbox
+        give_up = time.monotonic() + LOOP_START_WAIT_S
+        while self.ring.written == 0 and time.monotonic() < give_up and not self.closing:
+            time.sleep(0.01)
         ok, reason = self.mailbox.send(code, mode, a1, a2, timeout=self.cfg["mailbox_timeout"])
         if not detail and code == R.MODE and mode < len(R.MODE_NAMES):
             detail = R.MODE_NAMES[mode] + (f" {a1:g} {a2:g}" if mode == R.MODE_SETPOINT else "")
@@ -753,6 +919,21 @@ class Sidecar:
             self.summary = msg["summary"]
         else:
             self.summary = {"exit": f"no summary from the sidecar (exit code {self._proc.exitcode})"}
+        return self.summary
+
+    def kill(self, why: str = "") -> dict:
+        """The sidecar is lost (dead, stopped or stalled): SIGKILL it and reap it, without waiting
+        for a summary it cannot give. Returns ``{"exit": ...}``. Lifecycle side."""
+        if self.summary is not None or self._proc is None:
+            return self.summary or {}
+        try:
+            self._proc.kill()
+        except OSError:
+            pass
+        self._proc.join(timeout=10.0)
+        self._conn.close()
+        self.summary = {"exit": f"lost: {why}" if why else "killed",
+                        "exitcode": self._proc.exitcode}
         return self.summary
 
     def __enter__(self) -> "Sidecar":

@@ -153,7 +153,8 @@ def test_link_loss_trips_only_while_armed():
 def test_mcu_reset_and_link_degraded_have_their_own_reason_codes():
     from tdfh_rt.backends.base import BackendError, McuResetError
     from tdfh_rt.supervisor import LINK_DEGRADED, MCU_RESET, REASONS
-    assert REASONS[-2:] == (MCU_RESET, LINK_DEGRADED) == ("MCU reset", "link degraded")
+    assert (MCU_RESET, LINK_DEGRADED) == ("MCU reset", "link degraded")
+    assert len(set(REASONS)) == len(REASONS) and {MCU_RESET, LINK_DEGRADED} <= set(REASONS)
     assert len(REASONS) <= 64                      # bits 10-15 of the record's flags
     assert McuResetError.reason == MCU_RESET and BackendError.reason == "backend error"
     s = armed()
