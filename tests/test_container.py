@@ -89,16 +89,49 @@ def rootfs() -> Path:
             return root
         build = Path(tempfile.mkdtemp(prefix=".build-", dir=CACHE))
         try:
-            p = subprocess.run(["debootstrap", "--variant=minbase", f"--include={INCLUDE}", SUITE,
-                                str(build / "root"), MIRROR],
-                               capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
+            p = subprocess.Popen(["debootstrap", "--variant=minbase", f"--include={INCLUDE}", SUITE,
+                                  str(build / "root"), MIRROR], stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                 start_new_session=True)
+            try:
+                out, _ = p.communicate(timeout=900)
+            finally:
+                _end_group(p)
             if p.returncode != 0:
                 pytest.skip(f"debootstrap of Debian {SUITE} from {MIRROR} failed (exit {p.returncode}), "
-                            f"so there is no root file system to boot:\n{_tail(p.stdout + p.stderr)}")
+                            f"so there is no root file system to boot:\n{_tail(out)}")
             os.rename(build / "root", root)
         finally:
-            shutil.rmtree(build, ignore_errors=True)
+            # debootstrap mounts /proc and /sys in the target; an interrupted one can leave them
+            if not _unmount_under(build):
+                shutil.rmtree(build, ignore_errors=True)
     return root
+
+
+def _end_group(p: subprocess.Popen) -> None:
+    """End ``p`` and its process group: SIGTERM (debootstrap's trap unmounts), then SIGKILL."""
+    for sig, wait in ((signal.SIGTERM, 30), (signal.SIGKILL, 10)):
+        if p.poll() is not None:
+            return
+        try:
+            os.killpg(p.pid, sig)
+            p.wait(timeout=wait)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+
+
+def mounts_under(path: Path) -> list[str]:
+    """Mount points at or below ``path`` (field 5 of /proc/self/mountinfo)."""
+    top = str(path)
+    points = [ln.split()[4] for ln in Path("/proc/self/mountinfo").read_text().splitlines()]
+    return [m for m in points if m == top or m.startswith(top + "/")]
+
+
+def _unmount_under(path: Path) -> list[str]:
+    """Lazily unmount everything below ``path``, deepest first; returns what is still mounted."""
+    for m in sorted(mounts_under(path), reverse=True):
+        subprocess.run(["umount", "-l", m], capture_output=True)
+    return mounts_under(path)
 
 
 # ----------------------------------------------------------------------------- the container
@@ -265,7 +298,7 @@ def ct(tmp_path_factory):
         yield c
     finally:
         c.shutdown()
-        left = [ln for ln in Path("/proc/self/mountinfo").read_text().splitlines() if str(c.root) in ln]
+        left = mounts_under(c.root)
         assert c.nspawn is None or c.nspawn.poll() is not None, "systemd-nspawn is still running"
         assert not left, f"mounts of the container left on the host: {left}"
 
