@@ -15,8 +15,8 @@ How it works (docs/service.md, "Tested under systemd"):
   first flags because the host has no systemd to register with; ``--volatile=overlay`` puts a tmpfs
   over the cached root, so the cache stays pristine and all mounts live and die in nspawn's own
   mount namespace. The source tree is bind-mounted read-only; the pip cache of
-  ``$TDFH_TEST_CACHE/pip`` is bind-mounted so that a second run downloads nothing, and so is the
-  host's CA bundle (pip trusts it: a host behind a TLS proxy works).
+  ``$TDFH_TEST_CACHE/pip`` is bind-mounted so that a second run downloads no package again, and
+  so is the host's CA bundle (pip trusts it: a host behind a TLS proxy works).
 - **Talking to it.** The container's PID 1 is a child of the nspawn process and visible on the host;
   every command runs through ``nsenter -t PID -a`` (all its namespaces) with a clean environment, as
   root or, through ``setpriv``, as a container user. Files in the container are read from the host
@@ -509,8 +509,8 @@ def test_systemctl_stop_sends_the_zero_command_and_leaves_a_log_that_replay_veri
     running(ct)
     ctl(ct, "arm")
     wait_for("ACTIVE", lambda: state(ct) == "ACTIVE", ARM_WAIT)
-    wait_for("the rotors to spin", lambda: json.loads(ctl(ct, "status").stdout)["pulse_mr"] > ESC_ZERO_US + 50,
-             10)
+    wait_for("the rotors to spin",
+             lambda: json.loads(ctl(ct, "status").stdout)["pulse_mr"] > ESC_ZERO_US + 50, 10)
     time.sleep(1.0)
     log = newest_log(ct)
     mark = cursor(ct)
