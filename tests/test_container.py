@@ -303,7 +303,7 @@ def ct(tmp_path_factory):
         assert not left, f"mounts of the container left on the host: {left}"
 
 
-# ----------------------------------------------------------------------------- helpers
+# ----------------------------------------------------------------------------- what the tests share
 
 def show(ct: Container, *props: str) -> dict:
     out = ct.sh(f"systemctl show -p {','.join(props)} {UNIT}").stdout
