@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -309,12 +310,14 @@ def register(sub) -> None:
     lg.set_defaults(func=lambda a: _missing(lg))
 
     rp = sub.add_parser("replay", help="re-run a logged run: --verify, or what-if with other gains")
-    rp.add_argument("file", metavar="FILE")
+    rp.add_argument("files", nargs="+", metavar="FILE",
+                    help="run log(s); --verify takes several and reports each")
     g = rp.add_mutually_exclusive_group()
     g.add_argument("--verify", action="store_true", help="check every logged command bit for bit")
     rp.add_argument("--controller", metavar="NAME", help="what-if: another controller")
     rp.add_argument("--config", metavar="FILE", help="what-if: config overrides (TOML)")
-    rp.add_argument("--json", action="store_true")
+    rp.add_argument("--json", action="store_true",
+                    help="the result as JSON (with --verify and several files: one line per file)")
     rp.set_defaults(func=cmd_replay)
 
 
@@ -363,6 +366,24 @@ def cmd_recover(args) -> int:
     return 0
 
 
+def _verify_one(path: str, as_json: bool, named: bool) -> bool:
+    """Verify one log and print its result (prefixed with its name when several are given)."""
+    out = _guard(lambda: verify(path))
+    head = f"{path}: " if named else ""
+    if as_json:
+        print(json.dumps({"file": path, **out} if named else out))
+    elif out["ok"]:
+        print(f"{head}OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit")
+    elif out.get("error"):
+        print(f"{head}FAILED: {out['error']}")
+    else:
+        fd = out["first_difference"]
+        fields = ", ".join(f"{k} logged {v['logged']!r} replayed {v['replayed']!r}"
+                           for k, v in fd["fields"].items())
+        print(f"{head}FAILED at tick {fd['seq']} (t = {fd['t']:.3f} s): {fields}")
+    return bool(out["ok"])
+
+
 def cmd_replay(args) -> int:
     from tdfh_rt.cli import UsageError
     if args.verify and (args.controller or args.config):
@@ -375,19 +396,23 @@ def cmd_replay(args) -> int:
             raise UsageError(f"--controller: unknown controller '{args.controller}' "
                              f"(allowed: {', '.join(ALL_NAMES)})")
     if args.verify:
-        out = _guard(lambda: verify(args.file))
-        if args.json:
-            print(json.dumps(out))
-        elif out["ok"]:
-            print(f"OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit")
-        elif out.get("error"):
-            print(f"FAILED: {out['error']}")
-        else:
-            fd = out["first_difference"]
-            fields = ", ".join(f"{k} logged {v['logged']!r} replayed {v['replayed']!r}"
-                               for k, v in fd["fields"].items())
-            print(f"FAILED at tick {fd['seq']} (t = {fd['t']:.3f} s): {fields}")
-        return 0 if out["ok"] else 1
+        if len(args.files) == 1:
+            return 0 if _verify_one(args.files[0], args.json, False) else 1
+        failed = unreadable = 0
+        for path in args.files:      # every file gets its answer, even after a bad one
+            try:
+                failed += not _verify_one(path, args.json, True)
+            except UsageError as e:
+                unreadable += 1
+                print(f"{path}: error: {e}", file=sys.stderr)
+        if not args.json:
+            print(f"{len(args.files) - failed - unreadable} of {len(args.files)} file(s) "
+                  "reproduced bit for bit")
+        return 2 if unreadable else 1 if failed else 0
+    if len(args.files) > 1:
+        raise UsageError(f"replay: a what-if takes one file ({len(args.files)} given); "
+                         "only --verify takes several")
+    args.file = args.files[0]
     out = _guard(lambda: what_if(args.file, args.controller, args.config))
     if args.json:
         print(json.dumps(out))

@@ -122,6 +122,20 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     r = tdfh("replay", str(bad), "--verify")
     assert r.returncode == 1
     assert "FAILED at tick 12345" in r.stdout and "u_theta" in r.stdout
+    # several files (the README's logs/tdfh-*.mcap): each gets its answer, any failure fails the lot
+    r = tdfh("replay", str(path), str(bad), "--verify")
+    assert r.returncode == 1, r.stderr
+    assert f"{path}: OK: 20000 ACTIVE ticks" in r.stdout and f"{bad}: FAILED at tick 12345" in r.stdout
+    assert "1 of 2 file(s) reproduced bit for bit" in r.stdout
+    r = tdfh("replay", str(path), str(path), "--verify", "--json")
+    assert r.returncode == 0 and [json.loads(line)["ok"] for line in r.stdout.splitlines()] == [True, True]
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    r = tdfh("replay", str(junk), str(path), "--verify")
+    assert r.returncode == 2 and f"{junk}: error:" in r.stderr and "Traceback" not in r.stderr
+    assert f"{path}: OK" in r.stdout and "1 of 2 file(s)" in r.stdout
+    r = tdfh("replay", str(path), str(path), "--controller", "lqr")
+    assert r.returncode == 2 and "only --verify takes several" in r.stderr
 
 
 def test_what_if(run20, tmp_path):
