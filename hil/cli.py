@@ -67,7 +67,11 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
                    help="T counts from the first armed command (default) or from the start")
     p.add_argument("--nice", type=int, default=-10, help="CFS nice value of the emulator's thread where "
                    "permitted (default -10; never a real-time policy)")
-    p.add_argument("--summary-json", metavar="FILE", help="write the summary here instead of stdout")
+    p.add_argument("--exit-when-host-leaves", nargs="?", type=float, const=2.0, default=None,
+                   metavar="S", help="exit once the host (the daemon) has sent commands and then none "
+                   "for S seconds (default 2), as when it exits")
+    p.add_argument("--summary-json", metavar="FILE", help="write the full JSON summary here instead of "
+                   "stdout (on a terminal, stdout gets a short summary; piped, the full JSON)")
 
 
 def register(sub) -> None:
@@ -113,6 +117,8 @@ def _check(args):
     if not 0 < args.esc_hz <= 1000 or args.servo_slew < 0 or args.rotor_lag < 0 or args.noise_counts < 0:
         raise UsageError("--esc-hz (0 < HZ <= 1000), --servo-slew, --rotor-lag and --noise-counts "
                          "(>= 0) are out of range")
+    if args.exit_when_host_leaves is not None and not 0 < args.exit_when_host_leaves <= 3600:
+        raise UsageError(f"--exit-when-host-leaves: {args.exit_when_host_leaves} (allowed: 0 < S <= 3600)")
     if not -20 <= args.nice <= 19:
         raise UsageError(f"--nice: {args.nice} (allowed: -20 to 19)")
     if not 0 <= args.transport_delay_ms <= 1000 or args.seed < 0:
@@ -143,8 +149,12 @@ def build(args, faults):
     if args.transport == "serial":
         link = args.link
         parent = os.path.dirname(os.path.abspath(link))
-        if not os.path.isdir(parent):
-            raise UsageError(f"--link: folder '{parent}' does not exist")
+        if os.path.exists(parent) and not os.path.isdir(parent):
+            raise UsageError(f"--link: '{parent}' exists and is not a folder")
+        try:
+            os.makedirs(parent, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f"--link: cannot create folder '{parent}': {e.strerror}") from None
         if os.path.exists(link) and not os.path.islink(link):
             raise UsageError(f"--link: '{link}' exists and is not a symlink (it is never overwritten)")
         try:
@@ -165,11 +175,30 @@ def build(args, faults):
         raise UsageError(f"hil can: cannot open {args.interface}/{args.channel}: {e}") from None
 
 
+def short_summary(s: dict) -> str:
+    """A few lines for a terminal: how the run ended, traffic, watchdog trips, faults, final state."""
+    lines = [f"hil: ended ({s.get('ended')}) after {s['duration_s']:.3f} s: {s['frames_sent']} frames "
+             f"sent, {s['frames_dropped']} dropped; {s['commands_seen']} commands, "
+             f"{s['commands_armed']} armed, {s['commands_refused']} refused; "
+             f"{s['watchdog_trips']} watchdog trip(s); {s['late_ticks']} late tick(s)"]
+    for f in s["faults"]:
+        lines.append("hil: fault " + ", ".join(f"{k} {v}" for k, v in f.items() if v is not None
+                                                and not isinstance(v, (dict, list))))
+    m = s["mcu"]["outputs"]
+    lines.append(f"hil: MCU armed {s['mcu']['armed']}, outputs main {m['mr_us']} us, tail {m['tr_us']} "
+                 f"us, servo {m['servo_us']} us; plant theta {s['plant']['theta']} psi "
+                 f"{s['plant']['psi']} rad (full JSON: --summary-json FILE, or pipe stdout)")
+    return "\n".join(lines)
+
+
 def _emit(args, summary: dict) -> None:
     text = json.dumps(summary, allow_nan=False, default=str)
     if args.summary_json:
         from tdfh_rt.fileio import write_atomic
         write_atomic(args.summary_json, text + "\n")
+    elif sys.stdout.isatty():
+        sys.stdout.write(short_summary(summary) + "\n")
+        sys.stdout.flush()
     else:
         sys.stdout.write(text + "\n")
         sys.stdout.flush()
@@ -201,7 +230,7 @@ def cmd_hil(args) -> int:
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
         try:
-            summary = emu.run(args.duration)
+            summary = emu.run(args.duration, host_gone_s=args.exit_when_host_leaves)
         finally:
             emu.close()
         _emit(args, summary)

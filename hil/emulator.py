@@ -305,8 +305,10 @@ class Emulator:
         self.k = k + 1
         self.ticks += 1
 
-    def run(self, duration: float | None = None, stop=None) -> dict:
-        """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``."""
+    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
+        """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``; with
+        ``host_gone_s``, also once the host has sent commands and then none for that long while
+        the link was up (the daemon exited)."""
         _timer_slack(1000)
         self.nice_applied = None
         if self.nice:
@@ -322,9 +324,17 @@ class Emulator:
         end = self.t_start_ns + int(duration * 1e9) if duration else None
         deadline = self.t_start_ns
         sleep = time.sleep
+        gone_ns = int(host_gone_s * 1e9) if host_gone_s else 0
+        self.ended = "stopped"
         while not self.stop_requested and not (stop is not None and stop()):
             t = now()
             if end is not None and t >= end:
+                self.ended = "duration"
+                break
+            if (gone_ns and self.last_cmd_ns and t - self.last_cmd_ns > gone_ns
+                    and t - self.disconnected_until > gone_ns):
+                self.ended = "host gone"
+                self.log(f"no command from the host for {host_gone_s:g} s: it has gone, exiting")
                 break
             if t < deadline:
                 sleep((deadline - t) * 1e-9)
@@ -348,6 +358,7 @@ class Emulator:
         p = self.plant.plant
         return {
             "transport": self.kind, **self.describe(), "nice": getattr(self, "nice_applied", None),
+            "ended": getattr(self, "ended", None),
             "duration_s": round(self.now_s(), 3), "ticks": self.ticks, "late_ticks": self.late_ticks,
             "max_late_ms": round(self.max_late_ns / 1e6, 3), "skipped_ticks": self.skipped_ticks,
             "frames_sent": self.frames_sent, "frames_dropped": self.frames_dropped,

@@ -293,10 +293,11 @@ def test_handshake_mismatch_exits_2_and_never_arms(tmp_path, args, needle):
 
 
 def test_emulator_bad_input_exits_2(tmp_path):
+    (tmp_path / "a-file").write_text("")
     for args, needle in (
             (["serial", "--link", str(tmp_path / "x.pty"), "--fault", "meteor@3"], "unknown fault 'meteor'"),
             (["serial", "--link", str(tmp_path / "x.pty"), "--fault", "stall@3"], "needs an argument"),
-            (["serial", "--link", str(tmp_path / "nodir" / "x.pty")], "does not exist"),
+            (["serial", "--link", str(tmp_path / "a-file" / "x.pty")], "is not a folder"),
             (["serial", "--link", str(tmp_path / "x.pty"), "--drop", "2"], "--drop"),
             (["serial", "--link", str(tmp_path / "x.pty"), "--schedule", str(tmp_path / "no.toml")],
              "no such file"),
@@ -364,3 +365,61 @@ def test_socketcan_end_to_end_across_processes(tmp_path, tolerant):
         emu.send_signal(signal.SIGINT)
         emu.communicate(timeout=30)
     assert r.returncode == 0, r.stderr
+
+
+def test_emulator_creates_the_link_folder_and_exits_when_the_host_leaves(tmp_path):
+    """The README's HIL lines from a fresh clone: ``run/`` does not exist yet, and with
+    --exit-when-host-leaves the emulator ends by itself once the daemon has gone."""
+    link = tmp_path / "run" / "tdfh.pty"
+    emu = subprocess.Popen([PY, "-m", "hil", "serial", "--link", str(link), "--exit-when-host-leaves", "0.5",
+                            "--summary-json", str(tmp_path / "s.json")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        deadline = time.monotonic() + 30
+        while not link.is_symlink() and emu.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert link.is_symlink(), emu.stderr.read() if emu.poll() is not None else "no link"
+        r = subprocess.run([PY, "-m", "tdfh_rt", "run", "--backend", f"serial://{link}", "--arm",
+                            "--duration", "1", "--quiet", "--no-log"],
+                           capture_output=True, text=True, timeout=60, env=env())
+        assert r.returncode == 0, r.stderr
+        emu.wait(timeout=30)       # without the option it would run until killed
+    finally:
+        if emu.poll() is None:
+            emu.kill()
+            emu.wait()
+    assert emu.returncode == 0, emu.stderr.read()
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["ended"] == "host gone" and s["commands_armed"] > 0
+    assert s["mcu"]["outputs"]["mr_us"] == 800 and s["mcu"]["outputs"]["tr_us"] == 800
+
+
+def test_emulator_summary_is_short_on_a_terminal_and_full_when_piped(tmp_path):
+    import os
+    import pty
+    master, slave = pty.openpty()
+    try:
+        r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "t.pty"), "--duration", "0.3"],
+                           stdout=slave, stderr=subprocess.PIPE, timeout=60, env=env())
+        os.close(slave)
+        slave = -1
+        out = b""
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:          # EIO: the terminal's other side is closed and drained
+                break
+            if not chunk:
+                break
+            out += chunk
+    finally:
+        if slave >= 0:
+            os.close(slave)
+        os.close(master)
+    text = out.decode()
+    assert r.returncode == 0, r.stderr
+    assert "hil: ended (duration)" in text and "--summary-json" in text and "{" not in text, text
+    assert len(text.splitlines()) <= 6
+    piped = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "p.pty"), "--duration", "0.3"],
+                           capture_output=True, text=True, timeout=60, env=env())
+    assert piped.returncode == 0 and json.loads(piped.stdout)["ended"] == "duration"
