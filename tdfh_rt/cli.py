@@ -179,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="built-in scenario (paper, paper-yaw-move) or a TOML file (default: paper)")
     s.add_argument("--case", default="1", metavar="N|all", help="disturbance case 1-5, list or all")
     s.add_argument("--controller", default="ffc", metavar="NAME[,NAME...]|all",
-                   help="ffc (ffc-paper), lqr-paper, lqr, or all")
+                   help="ffc (ffc-paper), lqr-paper, lqr, ffc-tuned, lqr-tuned, or all "
+                   "(= ffc,lqr-paper,lqr)")
     s.add_argument("--actuation", choices=("ideal", "realistic"), default=None,
                    help="actuation/sensing effects (default: as the scenario says)")
     s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -193,13 +194,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bode", help="disturbance attenuation (38)/(39), Fig. 3")
-    b.add_argument("--config", metavar="FILE")
+    b.add_argument("--config", metavar="FILE", help="config TOML whose [ffc] poles to analyse "
+                   "(default: Table 2)")
     b.add_argument("--plot", metavar="FILE", help="write a PNG")
-    b.add_argument("--json", action="store_true")
+    b.add_argument("--json", action="store_true", help="the curves and peaks as one JSON document")
     b.set_defaults(func=cmd_bode)
 
     c = sub.add_parser("check-config", help="validate a config or scenario file")
-    c.add_argument("file", metavar="FILE")
+    c.add_argument("file", metavar="FILE", help="config or scenario TOML to validate")
     c.set_defaults(func=cmd_check_config)
 
     import importlib

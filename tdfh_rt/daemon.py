@@ -23,13 +23,18 @@ def register(sub) -> None:
     r = sub.add_parser("run", help="run the 1 kHz control loop (the daemon)")
     r.add_argument("--config", metavar="FILE", help="config TOML")
     r.add_argument("--backend", default="sim://", metavar="URL",
-                   help="sim://[?actuation=ideal|realistic&seed=N&fault=KIND@S] (default sim://)")
-    r.add_argument("--scenario", default="paper", metavar="NAME|FILE")
+                   help="sim://[?actuation=ideal|realistic&seed=N&fault=KIND@S] (default), "
+                   "serial://DEVICE[?baud=N], can://INTERFACE/CHANNEL, replay://FILE.mcap")
+    r.add_argument("--scenario", default="paper", metavar="NAME|FILE",
+                   help="built-in scenario (paper, paper-yaw-move) or a TOML file (default: paper)")
     r.add_argument("--case", default="1", metavar="N", help="disturbance case 1-5 (phi schedule)")
-    r.add_argument("--controller", default="ffc", metavar="NAME")
+    r.add_argument("--controller", default="ffc", metavar="NAME",
+                   help="ffc (ffc-paper), lqr-paper, lqr, ffc-tuned or lqr-tuned (default: ffc)")
     r.add_argument("--duration", type=float, default=None, metavar="S",
                    help="ACTIVE time of the run (default: the scenario length; 0 = until stopped)")
-    r.add_argument("--mode", choices=("scenario", "hold", "setpoint"), default="scenario")
+    r.add_argument("--mode", choices=("scenario", "hold", "setpoint"), default="scenario",
+                   help="follow the scenario's references (default), hold the attitude measured at "
+                   "activation, or go to --setpoint")
     r.add_argument("--setpoint", nargs=2, type=float, metavar=("THETA", "PSI"),
                    help="target of --mode setpoint, rad")
     r.add_argument("--excitation", choices=("chirp", "steps"),

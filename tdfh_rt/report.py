@@ -268,7 +268,7 @@ def report(path, out_dir) -> dict:
 
 def register(sub) -> None:
     r = sub.add_parser("report", help="plots and an HTML summary of a run log (MCAP)")
-    r.add_argument("file", metavar="FILE.mcap")
+    r.add_argument("file", metavar="FILE.mcap", help="run log")
     r.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs and index.html")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.set_defaults(func=cmd_report)

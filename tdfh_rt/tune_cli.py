@@ -297,7 +297,7 @@ def register(sub) -> None:
     t.add_argument("--report", metavar="FILE", help="also write the full search record as JSON")
     t.set_defaults(func=cmd_tune)
 
-    s = sub.add_parser("study", help="studies of the controllers (robustness)")
+    s = sub.add_parser("study", help="studies of the controllers (robustness, effort)")
     ss = s.add_subparsers(dest="study", metavar="STUDY", parser_class=sub._parser_class)
     r = ss.add_parser("robustness", help="plant +-spread (Latin hypercube) x phi amplitude sweep")
     _common(r, actuation=True)

@@ -89,3 +89,46 @@ def test_version_and_help():
     assert tdfh("--version").stdout.startswith("tdfh-rt ")
     r = tdfh()
     assert r.returncode == 2 and "COMMAND" in r.stderr
+
+
+def _empty_helps(parser, path):
+    """Every argument and subcommand of ``parser`` (recursively) whose --help text is empty."""
+    import argparse
+    out = []
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            texts = {c.dest: c.help for c in a._choices_actions}
+            for name, sub in a.choices.items():
+                if not (texts.get(name) or "").strip():
+                    out.append(f"{path} {name}")
+                out += _empty_helps(sub, f"{path} {name}")
+        elif not isinstance(a, (argparse._HelpAction, argparse._VersionAction)):
+            if not (a.help or "").strip() or a.help == argparse.SUPPRESS:
+                out.append(f"{path} {'/'.join(a.option_strings) or a.dest}")
+    return out
+
+
+def test_every_option_of_every_command_has_help_text():
+    from hil.cli import _add_transports
+    from tdfh_rt.cli import _Parser, build_parser
+    main = build_parser()
+    hil = _Parser(prog="python -m hil")
+    _add_transports(hil.add_subparsers(dest="hil_cmd"))
+    assert _empty_helps(main, "tdfh-rt") + _empty_helps(hil, "python -m hil") == []
+    # the texts the first hour looks for
+    r = tdfh("--help")
+    assert "robustness, effort" in r.stdout
+    text = " ".join(tdfh("run", "--help").stdout.split())     # argparse wraps to the terminal
+    for words in ("serial://DEVICE", "can://INTERFACE/CHANNEL", "replay://FILE.mcap", "ffc-tuned",
+                  "paper-yaw-move", "hold the attitude measured at activation"):
+        assert words in text, words
+    r = tdfh("sim", "--help")
+    assert "ffc-tuned" in r.stdout and "lqr-tuned" in r.stdout
+
+
+def test_the_help_walk_finds_an_empty_help():
+    from tdfh_rt.cli import _Parser
+    p = _Parser(prog="x")
+    p.add_argument("--documented", help="text")
+    p.add_argument("--bare")
+    assert _empty_helps(p, "x") == ["x --bare"]
