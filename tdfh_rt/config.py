@@ -12,8 +12,10 @@ Config is read on the lifecycle side only; nothing on the real-time path reads i
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -469,6 +471,56 @@ def _allowed(err: dict) -> str:
     return f" (allowed: {', '.join(bits)})" if bits else ""
 
 
+def _model_at(model, loc) -> type | None:
+    """The model class that holds the key at ``loc`` (``loc[:-1]`` walked through the fields)."""
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return None
+        todo, found = [field.annotation], None
+        while todo and found is None:        # unwrap Optional, list[...] and unions
+            t = todo.pop()
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                found = t
+            else:
+                todo.extend(typing.get_args(t))
+        if found is None:
+            return None
+        model = found
+    return model
+
+
+def _did_you_mean(title: str, loc) -> str:
+    """'; did you mean m?' for an unknown key: the nearest key of the same table (difflib), or a key
+    the unknown one starts with (``mass`` -> ``m``); else the allowed keys."""
+    root = next((c for c in _all_models() if c.__name__ == title), None)
+    model = _model_at(root, loc) if root is not None and loc else None
+    if model is None or not isinstance(loc[-1], str):
+        return ""
+    key, names = loc[-1], list(model.model_fields)
+    near = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+    if not near:
+        by_lower = {n.lower(): n for n in names}
+        near = difflib.get_close_matches(key.lower(), list(by_lower), n=1, cutoff=0.6)
+        near = [by_lower[n] for n in near]
+    if not near:
+        near = sorted((n for n in names if key.lower().startswith(n.lower())), key=len)[-1:]
+    if near:
+        return f"; did you mean {near[0]}?"
+    return f" (allowed keys: {', '.join(names)})"
+
+
+def _all_models() -> list[type]:
+    out, todo = [], [_Model]
+    while todo:
+        c = todo.pop()
+        out.append(c)
+        todo.extend(c.__subclasses__())
+    return out
+
+
 def format_errors(exc: ValidationError, prefix: str = "") -> list[str]:
     """One line per error: the TOML path, what is wrong and the allowed range."""
     lines = []
@@ -483,7 +535,7 @@ def format_errors(exc: ValidationError, prefix: str = "") -> list[str]:
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
         if err.get("type") == "extra_forbidden":
-            msg = "unknown key"
+            msg = "unknown key" + _did_you_mean(exc.title, loc)
         lines.append(f"{path}: {msg}{_allowed(err)}")
     return lines
 

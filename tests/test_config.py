@@ -1,6 +1,8 @@
 """Config models: strictness, ranges, defaults, precedence, and check-config."""
 
 import math
+import subprocess
+import sys
 
 import pytest
 
@@ -27,7 +29,7 @@ def test_frozen_and_strict():
     assert "plant.m" in e.value.errors[0]
     with pytest.raises(C.ConfigError) as e:
         C.validate_config({"plant": {"mass": 1.0}})
-    assert e.value.errors == ["plant.mass: unknown key"]
+    assert e.value.errors == ["plant.mass: unknown key; did you mean m?"]
     # strict mode still takes an int for a float
     assert C.validate_config({"loop": {"rate_hz": 500}}).loop.rate_hz == 500.0
 
@@ -92,6 +94,20 @@ def test_builtin_scenarios():
     with pytest.raises(C.ConfigError) as e:
         C.load(None, "nope")
     assert "unknown scenario 'nope'" in e.value.errors[0]
+
+
+def test_unknown_keys_get_the_nearest_key_or_the_allowed_ones(tmp_path):
+    bad = tmp_path / "typos.toml"
+    bad.write_text("[plnat]\nm = 1.0\n[plant]\nJtheta = 0.1\nzzz = 1\n[ffc.pitch]\npoless = [[-1, 0]]\n"
+                   "[scenario]\nname = 'x'\nduratoin = 3\n")
+    r = subprocess.run([sys.executable, "-m", "tdfh_rt", "check-config", str(bad)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    for line in ("plnat: unknown key; did you mean plant?", "plant.Jtheta: unknown key; did you mean J_theta?",
+                 "ffc.pitch.poless: unknown key; did you mean poles?",
+                 "scenario.duratoin: unknown key; did you mean duration?",
+                 "plant.zzz: unknown key (allowed keys: L, m, J_theta,"):
+        assert f"{bad}: {line}" in r.stderr, line
 
 
 def test_check_file_lists_every_error(tmp_path):
