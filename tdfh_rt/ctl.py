@@ -4,7 +4,7 @@
 
 The socket is ``--socket PATH``, else ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock``. The
 protocol is one JSON object per line each way (see ``tdfh_rt.sidecar``). ``status`` prints the status
-JSON on stdout. Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad input
+as a readable block on stdout (``--json``: the status JSON). Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad input
 or no daemon answering at the socket.
 """
 
@@ -107,6 +107,46 @@ def build_request(action: str, args: list[str]) -> dict:
             "psi": _angle(rest[1], "PSI")}
 
 
+#: what the daemon's loop takes for ``mode setpoint`` (tdfh_rt.loop: the pitch stops of its config)
+SETPOINT_RANGE = ("allowed: plant.theta_min <= THETA <= plant.theta_max of the daemon's config, "
+                  "-0.9 to 0.9 rad by default, the stops; |PSI| < 1000 rad")
+
+
+def _num(v, fmt: str) -> str:
+    return "-" if not isinstance(v, (int, float)) or isinstance(v, bool) else format(v, fmt)
+
+
+def format_status(st: dict) -> str:
+    """The status reply as a block for a terminal; the time is scenario time (0 at the first
+    ACTIVE tick), and before it the state says ARMING or DISARMED instead of a time."""
+    state = st.get("state") or "no record yet"
+    if state == "ACTIVE" or (state == "FAILSAFE" and st.get("t")):
+        when = f"t {_num(st.get('t'), '.3f')} s (scenario time)"
+    else:
+        when = f"loop time {_num(st.get('t_loop'), '.3f')} s (the scenario starts at ACTIVE)"
+    lines = [f"state     {state}   mode {st.get('mode') or '-'}   {when}   tick {st.get('seq', '-')}"]
+    if st.get("theta") is not None:
+        for ax in ("theta", "psi"):
+            lines.append(f"{ax:<9} {_num(st.get(ax), '+.4f')} rad   ref {_num(st.get(ax + '_ref'), '+.4f')}"
+                         f"   error {_num(st.get('e_' + ax), '+.4f')}")
+        lines.append(f"U         theta {_num(st.get('u_theta'), '.2f')}   psi {_num(st.get('u_psi'), '.2f')} "
+                     f"% PWM   phi {_num(st.get('phi'), '+.3f')} rad")
+        lines.append(f"pulses    main {_num(st.get('pulse_mr'), '.0f')} us   tail "
+                     f"{_num(st.get('pulse_tr'), '.0f')} us   servo {_num(st.get('pulse_servo'), '.0f')} us")
+        lines.append(f"flags     {', '.join(st.get('flags') or []) or 'none'}")
+        lines.append(f"tick us   wake {_num(st.get('wake_us'), '.1f')}   compute {_num(st.get('compute_us'), '.1f')}"
+                     f"   completion {_num(st.get('completion_us'), '.1f')}   sample age "
+                     f"{_num(st.get('sample_age_us'), '.1f')}")
+    lines.append(f"records   {st.get('ticks', '-')} written, {st.get('dropped', '-')} dropped, "
+                 f"{st.get('pending', '-')} pending; consumers {', '.join(st.get('consumers') or []) or 'none'}")
+    errors = st.get("consumer_errors") or {}
+    for name, err in errors.items():
+        lines.append(f"error     {name}: {err}")
+    lines.append(f"sidecar   pid {st.get('sidecar_pid', '-')}, up {_num(st.get('uptime_s'), '.1f')} s, "
+                 f"last record {_num(st.get('record_age_s'), '.3f')} s ago   (--json: every field)")
+    return "\n".join(lines)
+
+
 def socket_path(arg: str | None) -> str:
     return arg or os.environ.get(ENV_SOCKET) or DEFAULT_SOCKET
 
@@ -121,11 +161,16 @@ def cmd_ctl(args) -> int:
     except CtlError as e:
         raise UsageError(str(e)) from None
     if not reply["ok"]:
-        print(f"ctl {args.action}: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        reason = reply.get("error", "no reason given")
+        if req.get("mode") == "setpoint" and "range" in reason:
+            reason += f" ({SETPOINT_RANGE})"
+        print(f"ctl {args.action}: refused: {reason}", file=sys.stderr)
         return EXIT_REFUSED
-    if args.action == "status":
+    if args.action == "status" and args.json:
         json.dump(reply.get("status", {}), sys.stdout)
         sys.stdout.write("\n")
+    elif args.action == "status":
+        print(format_status(reply.get("status", {})))
     else:
         print(f"{' '.join([args.action, *args.args])}: ok")
     return EXIT_OK
@@ -143,4 +188,5 @@ def register(subparsers) -> None:
                    help=f"control socket (default: ${ENV_SOCKET} or {DEFAULT_SOCKET})")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="seconds to wait for the daemon's reply (default 5)")
+    p.add_argument("--json", action="store_true", help="status: the status as one JSON line")
     p.set_defaults(func=cmd_ctl)

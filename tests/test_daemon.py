@@ -45,7 +45,7 @@ def wait_for(pred, timeout=20.0, what="condition"):
 
 
 def status(sock):
-    r = ctl(sock, "status")
+    r = ctl(sock, "status", "--json")
     if r.returncode != 0:
         return None
     return json.loads(r.stdout)
@@ -147,6 +147,12 @@ def test_ctl_drives_a_real_time_run(tmp_path):
         assert ctl(sock, "mode", "setpoint", "-0.5", "0.1").returncode == 0
         st = status(sock)
         assert st["mode"] == "setpoint" and st["state"] == "ACTIVE"
+        r = ctl(sock, "mode", "setpoint", "3", "0")     # beyond the stops: refused with the range
+        assert r.returncode == 1 and "outside the allowed range" in r.stderr
+        assert "-0.9 to 0.9 rad" in r.stderr and "plant.theta_max" in r.stderr
+        r = ctl(sock, "status")                         # the readable block, in scenario time
+        assert r.returncode == 0 and r.stdout.startswith("state     ACTIVE   mode setpoint   t ")
+        assert "(scenario time)" in r.stdout.splitlines()[0]
         assert ctl(sock, "disarm").returncode == 0
         assert wait_for(lambda: (status(sock) or {}).get("state") == "DISARMED", what="DISARMED")
         assert ctl(sock, "stop").returncode == 0

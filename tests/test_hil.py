@@ -250,7 +250,7 @@ def test_sigkill_of_the_daemon_and_the_mcu_watchdog_zeroes_the_pulses(tmp_path, 
         t0 = time.monotonic()
         state = None
         while time.monotonic() - t0 < 60 and state != "ACTIVE" and d.poll() is None:
-            s = subprocess.run([PY, "-m", "tdfh_rt", "ctl", "--socket", str(sock), "status"],
+            s = subprocess.run([PY, "-m", "tdfh_rt", "ctl", "--socket", str(sock), "status", "--json"],
                                capture_output=True, text=True, timeout=30)
             if s.returncode == 0:
                 state = json.loads(s.stdout).get("state")

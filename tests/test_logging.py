@@ -194,7 +194,7 @@ def test_crash_loses_at_most_about_a_second_and_recover(tmp_path):
     received = 0
     t_end = time.monotonic() + 120
     while received < 6000 and time.monotonic() < t_end and p.poll() is None:
-        st = tdfh("ctl", "--socket", str(sock), "status", timeout=30)
+        st = tdfh("ctl", "--socket", str(sock), "status", "--json", timeout=30)
         if st.returncode == 0:
             received = json.loads(st.stdout)["received"]
         time.sleep(0.2)

@@ -469,10 +469,15 @@ def test_a_stale_socket_is_replaced_and_a_live_one_refused(shm, sock_path):
 
 def test_ctl_commands_through_a_real_subprocess(daemon):
     _, loop, path = daemon
-    r = ctl("status", "--socket", path)
+    r = ctl("status", "--socket", path, "--json")
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["state"] in R.STATE_NAMES and isinstance(doc["ticks"], int)
+    r = ctl("status", "--socket", path)          # for a person: a block, not a JSON line
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith(f"state     {doc['state']}") and not r.stdout.lstrip().startswith("{")
+    assert any(line.startswith("records ") for line in lines) and max(map(len, lines)) < 120
 
     r = ctl("arm", "--socket", path)
     assert r.returncode == 0 and r.stdout.strip() == "arm: ok", r.stderr
@@ -483,7 +488,7 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     r = ctl("mode", "setpoint", "-0.25", "0.5", env=env)
     assert r.returncode == 0, r.stderr
     assert loop.commands[-1] == (R.MODE, R.MODE_SETPOINT, -0.25, 0.5)
-    r = ctl("status", env=env)
+    r = ctl("status", "--json", env=env)
     assert r.returncode == 0 and json.loads(r.stdout)["mode"] in R.MODE_NAMES
 
 
