@@ -130,9 +130,19 @@ def cmd_sim(args) -> int:
                     jobs=jobs, trace_every=10 if plot_dir else 0,
                     progress=not args.no_progress, log_dir=str(log_dir) if log_dir else None)
     if plot_dir:
-        from tdfh_rt.plots import run_figure
+        from tdfh_rt.plots import overlay_figure, run_figure
         for r in runs:
-            run_figure(r, plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png")
+            path = plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png"
+            run_figure(r, path)
+            print(f"wrote {path}", file=sys.stderr)
+        if len(controllers) > 1:     # per case, every controller on shared axes
+            for case in cases:
+                path = plot_dir / f"{scen.name}_case{case}_overlay.png"
+                overlay_figure([r for r in runs if r["case"] == case], path)
+                print(f"wrote {path}", file=sys.stderr)
+    for r in runs:
+        if log_dir and r.get("log"):
+            print(f"wrote {r['log']}", file=sys.stderr)
     for r in runs:
         r.pop("trace", None)
     if args.json:
@@ -186,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     s.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario length")
     s.add_argument("--json", action="store_true", help="one JSON document on stdout")
-    s.add_argument("--plot", metavar="DIR", help="write PNGs per run")
+    s.add_argument("--plot", metavar="DIR", help="write a PNG per run and, with several controllers, "
+                   "an overlay PNG per case")
     s.add_argument("--log", metavar="DIR", help="write one MCAP file per run (through the daemon's "
                    "lockstep loop: the same ISE)")
     s.add_argument("--jobs", type=int, default=0, help="parallel processes (default: all cores)")

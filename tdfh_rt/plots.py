@@ -82,6 +82,29 @@ def run_figure(run: dict, path: Path) -> None:
     _save(fig, path)
 
 
+def overlay_figure(runs: list[dict], path: Path) -> None:
+    """One case, several controllers on shared axes: theta, psi (with the reference), U_theta and
+    U_psi of each (the comparison figure of the paper)."""
+    first = runs[0]
+    fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    fig.suptitle(f"{first['scenario']}  case {first['case']}  ({first['actuation']}): "
+                 + ", ".join(r["controller"] for r in runs), fontsize=10)
+    tr = first["trace"]
+    ax[0].plot(tr.t, tr.theta_ref, "k--", lw=1, label=r"$\theta^*$")
+    ax[1].plot(tr.t, tr.psi_ref, "k--", lw=1, label=r"$\psi^*$")
+    for r in runs:
+        t, name = r["trace"].t, r["controller"]
+        ax[0].plot(t, r["trace"].theta, lw=1.1, label=name)
+        ax[1].plot(t, r["trace"].psi, lw=1.1, label=name)
+        ax[2].plot(t, r["trace"].u_theta, lw=1, label=name)
+        ax[3].plot(t, r["trace"].u_psi, lw=1, label=name)
+    for a, label in zip(ax, (r"$\theta$ [rad]", r"$\psi$ [rad]", r"$U_\theta$ [% PWM]", r"$U_\psi$ [% PWM]")):
+        a.set_ylabel(label)
+    finish_axes(ax)
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def bode_figure(data: dict, path: Path) -> None:
     """|e/xi| of (38)/(39) for each axis and epsilon (Fig. 3 style)."""
     axes = data["axes"]

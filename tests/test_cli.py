@@ -35,8 +35,15 @@ def test_sim_table_and_plots(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "ours | paper Table 4" in r.stdout and "actuation realistic" in r.stdout
     pngs = sorted(p.name for p in (tmp_path / "png").iterdir())
-    assert pngs == ["paper_case2_ffc.png", "paper_case2_lqr-paper.png", "paper_case2_lqr.png"]
+    assert pngs == ["paper_case2_ffc.png", "paper_case2_lqr-paper.png", "paper_case2_lqr.png",
+                    "paper_case2_overlay.png"]      # several controllers: one overlay per case
     assert all((tmp_path / "png" / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in pngs)
+    assert r.stderr.splitlines() == [f"wrote {tmp_path / 'png' / n}" for n in
+                                     ["paper_case2_ffc.png", "paper_case2_lqr-paper.png", "paper_case2_lqr.png",
+                                      "paper_case2_overlay.png"]]
+    one = tdfh("sim", "--case", "2", "--controller", "ffc", "--duration", "1", "--plot",
+               str(tmp_path / "one"), "--no-progress")
+    assert one.returncode == 0 and sorted(p.name for p in (tmp_path / "one").iterdir()) == ["paper_case2_ffc.png"]
 
 
 @pytest.mark.parametrize("args,needle", [

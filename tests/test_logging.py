@@ -179,6 +179,7 @@ def test_sim_log_dir_writes_one_file_per_run(tmp_path):
     assert [x["ise_theta"] for x in runs] == [x["ise_theta"] for x in plain]
     files = sorted(p.name for p in tmp_path.glob("*.mcap"))
     assert len(files) == 4
+    assert sorted(r.stderr.splitlines()) == sorted(f"wrote {tmp_path / n}" for n in files)
     for name in files:
         v = tdfh("replay", str(tmp_path / name), "--verify")
         assert v.returncode == 0, v.stdout
