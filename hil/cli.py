@@ -182,8 +182,12 @@ def short_summary(s: dict) -> str:
              f"{s['commands_armed']} armed, {s['commands_refused']} refused; "
              f"{s['watchdog_trips']} watchdog trip(s); {s['late_ticks']} late tick(s)"]
     for f in s["faults"]:
-        lines.append("hil: fault " + ", ".join(f"{k} {v}" for k, v in f.items() if v is not None
-                                                and not isinstance(v, (dict, list))))
+        when = ("not injected" if f.get("injected_s") is None else
+                f"at scenario t {f['scenario_s']:.3f} s (emulator clock {f['injected_s']:.3f} s)"
+                if f.get("scenario_s") is not None else f"at emulator clock {f['injected_s']:.3f} s")
+        rest = ", ".join(f"{k} {v}" for k, v in f.items() if v is not None and k not in
+                         ("kind", "at", "injected_s", "scenario_s") and not isinstance(v, (dict, list)))
+        lines.append(f"hil: fault {f['kind']}@{f['at']:g} {when}" + (f": {rest}" if rest else ""))
     m = s["mcu"]["outputs"]
     lines.append(f"hil: MCU armed {s['mcu']['armed']}, outputs main {m['mr_us']} us, tail {m['tr_us']} "
                  f"us, servo {m['servo_us']} us; plant theta {s['plant']['theta']} psi "

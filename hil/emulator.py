@@ -353,6 +353,16 @@ class Emulator:
             deadline += PERIOD_NS
         return self.summary()
 
+    def _fault_report(self, f: Fault) -> dict:
+        """A fault's report with the operator's clock added: ``scenario_s`` is the daemon's scenario
+        time at injection (seconds after the first armed command, less the config's esc.arm_time,
+        the ARMING phase); ``injected_s`` stays the emulator's clock (s since it started)."""
+        d = f.report()
+        d["scenario_s"] = None
+        if f.injected_s is not None and self.first_armed_ns is not None:
+            d["scenario_s"] = round((f.injected_ns - self.first_armed_ns) / 1e9 - self.cfg.esc.arm_time, 3)
+        return d
+
     def summary(self) -> dict:
         m = self.mcu
         p = self.plant.plant
@@ -371,7 +381,7 @@ class Emulator:
             "first_armed_s": None if self.first_armed_ns is None else round(self.now_s(self.first_armed_ns), 4),
             "last_command_s": None if not self.last_cmd_ns else round(self.now_s(self.last_cmd_ns), 4),
             "watchdog_trips": m.wd_trips, "watchdog": self.watchdog,
-            "faults": [f.report() for f in self.faults],
+            "faults": [self._fault_report(f) for f in self.faults],
             "mcu": {"wd_ms": m.wd_ms, "rx_ok": m.rx_ok, "rx_bad": m.rx_bad, "flags": m.flags,
                     "armed": m.armed, "outputs": {"mr_us": m.out_mr, "tr_us": m.out_tr,
                                                   "servo_us": m.out_servo}},

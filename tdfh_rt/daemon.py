@@ -43,6 +43,8 @@ def register(sub) -> None:
     r.add_argument("--lockstep", action="store_true",
                    help="simulated clock: run the sim plant as fast as possible")
     r.add_argument("--seed", type=int, default=0, help="noise seed of the simulated plant")
+    r.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO, no memory locking and, "
+                   "on sim://, no spinning before each deadline (a shared machine; the timing is worse)")
     r.add_argument("--arm", action="store_true", help="arm at start (hardware backends, by hand)")
     r.add_argument("--no-auto-arm", action="store_true", help="sim:// and lockstep: wait for ctl arm")
     r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: config or "
@@ -226,12 +228,16 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             clock = SimClock()
             rt_report = {"skipped": "lockstep"}
         else:
-            clock = RealClock(margin_ns=int(cfg.realtime.spin_margin_us * 1000))
             rc = cfg.realtime
+            off = args.no_realtime
+            if off and rc.require_realtime:
+                raise UsageError("--no-realtime: the config sets realtime.require_realtime = true")
+            clock = RealClock(margin_ns=0 if off else int(rc.spin_margin_us * 1000))
             try:
-                rt_report = rtsetup.apply_realtime(priority=rc.fifo_priority if rc.sched_fifo else None,
+                rt_report = rtsetup.apply_realtime(priority=rc.fifo_priority if rc.sched_fifo and not off
+                                                   else None,
                                                    cpus=rc.cpus or None,
-                                                   lock_memory=rc.lock_memory,
+                                                   lock_memory=rc.lock_memory and not off,
                                                    require=rc.require_realtime)
             except rtsetup.RealtimeError as e:
                 raise UsageError(f"realtime.require_realtime: {e}") from None
@@ -303,8 +309,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         err = summary["log"].get("error") or summary["log"].get("stopped")
         if err:
             summary["log"]["stopped"] = err
-            summary["events"].append({"t": round(summary["ticks"] * cfg.loop.period, 6), "kind": "log",
-                                      "detail": err})
+            summary["events"].append({"t": round(summary["ticks"] * cfg.loop.period, 6), "t_scenario": None,
+                                      "kind": "log", "detail": err})
     summary["scenario"] = loop.scenario.name if loop is not None else scen.name
     summary["case"] = loop.case if loop is not None else int(args.case)
     if (side.get("consumers") or {}).get("mavlink") is not None:
@@ -339,6 +345,15 @@ def _write_json(path, obj) -> None:
     write_atomic(path, json.dumps(obj, indent=1, allow_nan=False))
 
 
+def event_when(e: dict) -> str:
+    """When an event happened, for a person: in scenario time (as the status line), else the phase."""
+    if e.get("t_scenario") is not None:
+        return f"at t = {e['t_scenario']:.3f} s"
+    if e.get("phase") == "arming":
+        return f"while ARMING, {e['t_arming']:.3f} s after the arm"
+    return f"while {(e.get('phase') or 'not active').upper()}" if e.get("phase") else "at the end of the run"
+
+
 def format_summary(s: dict) -> str:
     def f(x):
         return "-" if x is None else f"{x:.6g}"
@@ -352,9 +367,13 @@ def format_summary(s: dict) -> str:
         v = lp[key]
         lines.append(f"{key:<17} p50 {v['p50']:8.1f}  p99 {v['p99']:8.1f}  p99.9 {v['p999']:8.1f}  "
                      f"max {v['max']:8.1f}")
+    if lp.get("paced_by") == "device":
+        lines.append(f"  (device-paced: wake lateness is frame arrival -> loop wake; "
+                     f"{lp.get('frame_timeouts', 0)} wait(s) ended without a frame and are counted "
+                     "apart, in missed > 1 ms)")
     for e in s["events"]:
         if e["kind"] in ("failsafe", "log"):
-            lines.append(f"{e['kind']} at t = {e['t']:.3f} s: {e['detail']}")
+            lines.append(f"{e['kind']} {event_when(e)}: {e['detail']}")
     if s.get("log"):
         lg = s["log"]
         lines.append(f"log {lg.get('path')}: " + (lg["stopped"] if lg.get("stopped") else

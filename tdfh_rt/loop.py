@@ -91,6 +91,7 @@ class Loop:
         self.h_completion = LatencyHist()
         self.h_age = LatencyHist()
         self.overruns = 0
+        self.frame_timeouts = 0   # device-paced: waits that ended without a frame (not in h_wake)
         self.ticks = 0
         self.active_ticks = 0
         self.sq_th = self.sq_ps = self.sq_th_true = self.sq_ps_true = 0.0
@@ -238,7 +239,11 @@ class Loop:
                 deadline += period
                 continue
             sup.overrun(k, False)
-            h_wake.add(lateness)
+            if paced and not got:
+                # a timeout is not a lateness: the wait is the configured limit, so count it apart
+                self.frame_timeouts += 1
+            else:
+                h_wake.add(lateness)
 
             # ---- commands (mailbox) and stop
             if poll is not None:
@@ -520,7 +525,7 @@ class Loop:
     def summary(self) -> dict:
         T = self.T
         n = self.active_ticks
-        ev = [{"t": round(tick * T, 6), "kind": kind, "detail": detail} for tick, kind, detail in self.sup.events]
+        ev = event_times(self.sup.events, T)
 
         def fin(x):
             return x if math.isfinite(x) else None
@@ -549,9 +554,40 @@ class Loop:
             "completion_us": _pct(self.h_completion),
             "sample_age_us": _pct(self.h_age),
             "overruns": self.overruns,
-            "missed_gt_1ms": self.h_wake.over_1ms,
+            "missed_gt_1ms": self.h_wake.over_1ms + self.frame_timeouts,
+            "paced_by": "device" if getattr(self.backend, "paced", False) else "clock",
+            "frame_timeouts": self.frame_timeouts,
             "realtime": {},
         }
+
+
+def event_times(events, T: float) -> list[dict]:
+    """The supervisor's (tick, kind, detail) events with both clocks: ``t`` is loop time (s since
+    the loop's first tick), ``t_scenario`` scenario time (0 at the ACTIVE tick of the current arm;
+    None outside it), and ``phase`` says where an event without scenario time fell (``arming`` with
+    ``t_arming``, the seconds since the arm, or ``disarmed``). Lifecycle side."""
+    out = []
+    active_at = arm_at = None
+    for tick, kind, detail in events:
+        d = {"t": round(tick * T, 6), "kind": kind, "detail": detail, "t_scenario": None}
+        if active_at is not None:
+            d["t_scenario"] = round((tick - active_at) * T, 6)
+        elif arm_at is not None:
+            d.update(phase="arming", t_arming=round((tick - arm_at) * T, 6))
+        else:
+            d["phase"] = "disarmed"
+        if kind == "state":
+            if detail == "ARMING":
+                arm_at, active_at = tick, None
+            elif detail == "ACTIVE":
+                active_at, arm_at = tick, None
+                d["t_scenario"] = 0.0
+                d.pop("phase", None)
+                d.pop("t_arming", None)
+            elif detail == "DISARMED":
+                arm_at = active_at = None
+        out.append(d)
+    return out
 
 
 def _pct(h: LatencyHist) -> dict:

@@ -83,7 +83,7 @@ def test_lockstep_run_is_bit_identical_to_sim(sim_args, url, tmp_path):
     assert {"overruns", "missed_gt_1ms", "realtime"} <= set(out["loop"])
     # every tick's record plus the final one (final state, zero command) reached the consumer
     assert out["records"]["dropped"] == 0 and out["records"]["received"] == out["ticks"] + 1
-    assert all(set(e) == {"t", "kind", "detail"} for e in out["events"])
+    assert all({"t", "t_scenario", "kind", "detail"} <= set(e) for e in out["events"])
 
 
 def test_failsafe_run_exits_3_and_reports_it(tmp_path):
@@ -93,7 +93,12 @@ def test_failsafe_run_exits_3_and_reports_it(tmp_path):
     assert r.returncode == 3, r.stderr
     out = json.loads(r.stdout)
     assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == "MCU e-stop"
-    assert [e for e in out["events"] if e["kind"] == "failsafe"][0]["t"] == pytest.approx(3.5, abs=0.002)
+    trip = [e for e in out["events"] if e["kind"] == "failsafe"][0]
+    assert trip["t"] == pytest.approx(3.5, abs=0.002)            # loop time: 2 s of ARMING first
+    assert trip["t_scenario"] == pytest.approx(1.5, abs=0.002)   # the time the operator sees
+    human = tdfh("run", "--lockstep", "--backend", "sim://?fault=estop@1.5", "--duration", "10",
+                 "--ctl-socket", str(tmp_path / "h.sock"), env=clean_env())
+    assert human.returncode == 3 and "failsafe at t = 1.500 s: MCU e-stop" in human.stderr, human.stderr
     stats = json.loads((tmp_path / "stats.json").read_text())
     assert set(stats) >= {"wake_lateness_us", "compute_us", "completion_us", "sample_age_us",
                           "overruns", "missed_gt_1ms", "realtime"}
@@ -229,3 +234,15 @@ def test_no_record_lost_at_1khz_over_60s(tmp_path):
     assert rec["dropped"] == 0 and rec["gaps"] == 0
     assert rec["written"] == rec["received"] == s["ticks"] - s["overruns"] + 1   # + the final record
     assert s["active_ticks"] + s["overruns"] >= 60000 - 1
+
+
+def test_status_line_shows_arming_as_such_and_no_realtime_turns_fifo_and_mlock_off(tmp_path):
+    r = tdfh("run", "--duration", "1.5", "--no-realtime", "--ctl-socket", str(tmp_path / "c.sock"),
+             env=clean_env(), timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert "realtime: SCHED_FIFO: not requested" in lines and "realtime: mlockall: not requested" in lines
+    status = [line for line in lines if line.split()[:1] in (["ARMING"], ["ACTIVE"], ["DISARMED"])]
+    assert any(line.startswith("ARMING   arming ") for line in status), status
+    assert not any(line.startswith("ARMING   t ") for line in status), status
+    assert any(line.startswith("ACTIVE   t ") for line in status), status

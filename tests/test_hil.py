@@ -228,6 +228,10 @@ def test_soft_faults_are_counted_and_the_run_goes_on(tmp_path, tolerant):
     assert out["completed"] and out["final_state"] == "DISARMED" and not out["failsafe_reason"]
     h = out["backend_health"]
     assert h["decoder"]["bad"] > 0 and h["decoder"]["discarded_bytes"] > 300 and h["lost"] > 0
+    # the waits that ended without a frame (the 8 ms stall) are counted, not read as a lateness
+    lp = out["loop"]
+    assert lp["paced_by"] == "device" and lp["frame_timeouts"] >= 3
+    assert lp["missed_gt_1ms"] >= lp["frame_timeouts"]
     assert summary["bitflips_rx"] > 0 and summary["commands_dropped"] > 0
     assert summary["frames_dropped"] > 0 and 8 <= summary["frames_stalled"] <= 9
     assert summary["mcu"]["rx_bad"] > 0 and summary["watchdog_trips"] == 0

@@ -54,7 +54,10 @@ def test_lockstep_is_bit_identical_to_sim(actuation, case, ctrl):
     assert out["active_ticks"] == 20000
     # arming held the zero command for 2 s before ACTIVE
     assert [e["kind"] for e in out["events"]] == ["state", "state", "complete", "state"]
-    assert out["events"][1] == {"t": 2.0, "kind": "state", "detail": "ACTIVE"}
+    assert out["events"][1] == {"t": 2.0, "t_scenario": 0.0, "kind": "state", "detail": "ACTIVE"}
+    assert out["events"][0] == {"t": 0.0, "t_scenario": None, "phase": "disarmed", "kind": "state",
+                                "detail": "ARMING"}
+    assert out["events"][2]["t_scenario"] == 20.0 and out["events"][2]["t"] == 22.0
 
 
 @pytest.mark.parametrize("fault,reason", [
