@@ -7,7 +7,8 @@ and writes into DIR:
 - ``u.png``: U_theta and U_psi; ``phi.png``: the tail-rotor tilt;
 - ``ise.png``: the cumulative ISE of each axis, like Fig. 10 of the paper; it restarts at every arm,
   as the daemon's own ISE does, so its last value is the run's ISE;
-- ``timing.png``: histograms of the loop's wake lateness, compute time and tick completion;
+- ``timing.png``: histograms of the loop's wake lateness, compute time and tick completion, on
+  log-spaced bins up to the largest value (the tail is shown, the max marked);
 - ``index.html``: the figures and the summary table (run, per-arm figures, loop timing, events).
 
 The panels are those of ``tdfh-rt sim --plot`` (``tdfh_rt.plots``). Bad input (missing, truncated or
@@ -88,6 +89,14 @@ def _decimate(n: int, limit: int = 20000) -> slice:
     return slice(None, None, max(1, n // limit))
 
 
+def tail_bins(v):
+    """Log-spaced bin edges (us) from the least to the largest value of ``v``: the tail is on the
+    axis and every outlier is counted in a bin, none clipped or cut."""
+    import numpy as np
+    lo = max(float(v.min()), 0.01)
+    return np.geomspace(lo * 0.9999, max(float(v.max()), lo * 2) * 1.0001, 80)
+
+
 def write_figures(s: dict, out: Path, title: str) -> None:
     from tdfh_rt.plots import finish_axes, panel_angle, panel_ise, panel_phi, panel_u, plt, _save
     d = _decimate(len(s["t_loop"]))
@@ -121,9 +130,12 @@ def write_figures(s: dict, out: Path, title: str) -> None:
         v = s[key][s[key] > 0] / 1000.0
         if v.size:
             import numpy as np
-            hi = max(float(np.percentile(v, 99.99)), 1.0)
-            a.hist(np.clip(v, 0, hi), bins=100, color="tab:blue", log=True)
+            edges = tail_bins(v)
+            hi = float(v.max())
+            a.hist(v, bins=edges, color="tab:blue", log=True)
+            a.set_xscale("log")
             a.axvline(float(np.percentile(v, 99)), color="k", ls="--", lw=1, label="p99")
+            a.axvline(hi, color="tab:red", ls=":", lw=1.2, label=f"max {hi:.4g} us")
             a.legend(fontsize=8)
         a.set_title(name, fontsize=10)
         a.set_xlabel("us")

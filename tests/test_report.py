@@ -86,3 +86,15 @@ def test_an_unwritable_out_folder_exits_2(logged, tmp_path):
     blocker.write_text("x")
     r = tdfh("report", str(logged[0]), "--out", str(blocker))
     assert r.returncode == 2 and "not a folder" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_timing_histogram_bins_keep_the_tail():
+    """The wake axis used to end at the 99.99th percentile: a 62 us outlier among 1 us ticks was
+    clipped out of sight. Every value, the max included, now falls inside the bins."""
+    import numpy as np
+    from tdfh_rt.report import tail_bins
+    v = np.concatenate([np.full(100_000, 0.3), np.linspace(0.5, 1.2, 1000), [62.0]])
+    edges = tail_bins(v)
+    counts, _ = np.histogram(v, bins=edges)
+    assert counts.sum() == v.size and edges[-1] >= 62.0 and edges[0] <= 0.3
+    assert counts[-1] == 1                       # the outlier, alone in the last bin
