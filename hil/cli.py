@@ -68,8 +68,8 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
     p.add_argument("--nice", type=int, default=-10, help="CFS nice value of the emulator's thread where "
                    "permitted (default -10; never a real-time policy)")
     p.add_argument("--exit-when-host-leaves", nargs="?", type=float, const=2.0, default=None,
-                   metavar="S", help="exit once the host (the daemon) has sent commands and then none "
-                   "for S seconds (default 2), as when it exits")
+                   metavar="S", help="exit once the host (the daemon) has run its loop (200 commands) "
+                   "and then sent none for S seconds (default 2), as when it exits")
     p.add_argument("--summary-json", metavar="FILE", help="write the full JSON summary here instead of "
                    "stdout (on a terminal, stdout gets a short summary; piped, the full JSON)")
 

@@ -49,6 +49,10 @@ def _timer_slack(ns: int) -> None:
         pass
 
 
+#: commands after which the host counts as running its loop (for ``host_gone_s``): 0.2 s at 1 kHz
+HOST_LOOP_COMMANDS = 200
+
+
 class Emulator:
     """Transport-independent core; ``SerialEmulator`` and ``CanEmulator`` move the bytes."""
 
@@ -307,8 +311,8 @@ class Emulator:
 
     def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
         """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``; with
-        ``host_gone_s``, also once the host has sent commands and then none for that long while
-        the link was up (the daemon exited)."""
+        ``host_gone_s``, also once the host's loop has sent commands (``HOST_LOOP_COMMANDS``) and
+        then none for that long while the link was up (the daemon exited)."""
         _timer_slack(1000)
         self.nice_applied = None
         if self.nice:
@@ -331,7 +335,9 @@ class Emulator:
             if end is not None and t >= end:
                 self.ended = "duration"
                 break
-            if (gone_ns and self.last_cmd_ns and t - self.last_cmd_ns > gone_ns
+            # the host's loop has run (a stream of commands, not the one its start-up sends: the
+            # daemon's real-time setup can take seconds after that) and then gone quiet
+            if (gone_ns and self.commands_seen >= HOST_LOOP_COMMANDS and t - self.last_cmd_ns > gone_ns
                     and t - self.disconnected_until > gone_ns):
                 self.ended = "host gone"
                 self.log(f"no command from the host for {host_gone_s:g} s: it has gone, exiting")
