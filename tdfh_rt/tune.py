@@ -232,6 +232,10 @@ def _finite(x):
     return x
 
 
+#: designs per executor task in ``tune``: the progress bar's step
+PROGRESS_CHUNK = 4
+
+
 def evaluate_candidates(task) -> list[dict]:
     """Worker task: score one generation (picklable; runs on any executor).
 
@@ -409,17 +413,23 @@ def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int
             for k in kinds:
                 U = opts[k].ask(alternatives)
                 X = _to_unit(spaces[k].bounds, U)
-                futs[k] = executor.submit(evaluate_candidates, (cfg, scenario, spaces[k], X, objective,
-                                                                constraints, duration))
+                # a few designs per task, so that the bar (and its ETA) moves per evaluated design
+                # from the first tasks on, not once per generation
+                futs[k] = []
+                for lo in range(0, len(X), PROGRESS_CHUNK):
+                    part = X[lo:lo + PROGRESS_CHUNK]
+                    f = executor.submit(evaluate_candidates, (cfg, scenario, spaces[k], part, objective,
+                                                              constraints, duration))
+                    f.add_done_callback(lambda _f, n=len(part): bar.update(n))
+                    futs[k].append(f)
             for k in kinds:
-                entries = futs[k].result()
+                entries = [e for f in futs[k] for e in f.result()]
                 for e in entries:
                     e["generation"] = g
                 opts[k].tell([e["f"] for e in entries], [e["alt"] for e in entries])
                 result.history[k].append([{"f": e["f"], "feasible": e["feasible"], "alt": e["alt"]}
                                           for e in entries])
                 everything[k].extend(entries)
-                bar.update(len(entries))
             bar.set_postfix({k: f"{opts[k].best[1]:.4g}" for k in kinds})
         # the chosen design: the best by score that also passes the full robustness check
         timing = Timing.from_config(cfg)

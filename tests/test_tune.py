@@ -292,3 +292,25 @@ def test_tune_bad_input_exits_2_with_a_clear_message(args, needle, capsys):
 def test_tune_bad_input_in_a_real_process():
     r = tdfh("tune", "--budget", "0", "--no-progress")
     assert r.returncode == 2 and "--budget: 0" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_tune_progress_moves_per_few_designs_not_per_generation(capsys):
+    """'tune 0/64, ETA ?' for most of a minute: a generation was one task per controller. Now each
+    task holds PROGRESS_CHUNK designs, and the bar moves as each task ends."""
+    from tdfh_rt import tune as T
+
+    class Counting(LocalExecutor):
+        tasks: list[int] = []
+
+        def submit(self, fn, arg):
+            Counting.tasks.append(len(arg[3]))
+            return super().submit(fn, arg)
+
+    cfg, scen = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
+    with Counting(1) as ex:
+        r = T.tune(cfg, scen, executor=ex, kinds=("ffc", "lqr"), budget=16, popsize=8, seed=3,
+                   duration=0.3, progress=True)
+    assert Counting.tasks == [T.PROGRESS_CHUNK] * (2 * 2 * 8 // T.PROGRESS_CHUNK)
+    assert r.meta["evaluations"] == {"ffc": 16, "lqr": 16}
+    bar = capsys.readouterr().err
+    assert "tune:" in bar and "32/32" in bar
