@@ -259,4 +259,9 @@ def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_parser(build_parser(), argv)
+    try:
+        parser = build_parser()       # imports the command modules: Ctrl-C can land here
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return run_parser(parser, argv)
