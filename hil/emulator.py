@@ -49,6 +49,10 @@ def _timer_slack(ns: int) -> None:
         pass
 
 
+#: commands after which the host counts as running its loop (for ``host_gone_s``): 0.2 s at 1 kHz
+HOST_LOOP_COMMANDS = 200
+
+
 class Emulator:
     """Transport-independent core; ``SerialEmulator`` and ``CanEmulator`` move the bytes."""
 
@@ -338,8 +342,10 @@ class Emulator:
         self.k = k + 1
         self.ticks += 1
 
-    def run(self, duration: float | None = None, stop=None) -> dict:
-        """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``."""
+    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
+        """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``; with
+        ``host_gone_s``, also once the host's loop has sent commands (``HOST_LOOP_COMMANDS``) and
+        then none for that long while the link was up (the daemon exited)."""
         _timer_slack(1000)
         self.nice_applied = None
         if self.nice:
@@ -355,9 +361,19 @@ class Emulator:
         end = self.t_start_ns + int(duration * 1e9) if duration else None
         deadline = self.t_start_ns
         sleep = time.sleep
+        gone_ns = int(host_gone_s * 1e9) if host_gone_s else 0
+        self.ended = "stopped"
         while not self.stop_requested and not (stop is not None and stop()):
             t = now()
             if end is not None and t >= end:
+                self.ended = "duration"
+                break
+            # the host's loop has run (a stream of commands, not the one its start-up sends: the
+            # daemon's real-time setup can take seconds after that) and then gone quiet
+            if (gone_ns and self.commands_seen >= HOST_LOOP_COMMANDS and t - self.last_cmd_ns > gone_ns
+                    and t - self.disconnected_until > gone_ns):
+                self.ended = "host gone"
+                self.log(f"no command from the host for {host_gone_s:g} s: it has gone, exiting")
                 break
             if t < deadline:
                 sleep((deadline - t) * 1e-9)
@@ -378,11 +394,22 @@ class Emulator:
             deadline += PERIOD_NS
         return self.summary()
 
+    def _fault_report(self, f: Fault) -> dict:
+        """A fault's report with the operator's clock added: ``scenario_s`` is the daemon's scenario
+        time at injection (seconds after the first armed command, less the config's esc.arm_time,
+        the ARMING phase); ``injected_s`` stays the emulator's clock (s since it started)."""
+        d = f.report()
+        d["scenario_s"] = None
+        if f.injected_s is not None and self.first_armed_ns is not None:
+            d["scenario_s"] = round((f.injected_ns - self.first_armed_ns) / 1e9 - self.cfg.esc.arm_time, 3)
+        return d
+
     def summary(self) -> dict:
         m = self.mcu
         p = self.plant.plant
         return {
             "transport": self.kind, **self.describe(), "nice": getattr(self, "nice_applied", None),
+            "ended": getattr(self, "ended", None),
             "duration_s": round(self.now_s(), 3), "ticks": self.ticks, "late_ticks": self.late_ticks,
             "max_late_ms": round(self.max_late_ns / 1e6, 3), "skipped_ticks": self.skipped_ticks,
             "frames_sent": self.frames_sent, "frames_dropped": self.frames_dropped,
@@ -395,7 +422,7 @@ class Emulator:
             "first_armed_s": None if self.first_armed_ns is None else round(self.now_s(self.first_armed_ns), 4),
             "last_command_s": None if not self.last_cmd_ns else round(self.now_s(self.last_cmd_ns), 4),
             "watchdog_trips": self.wd_trips_before + m.wd_trips, "watchdog": self.watchdog,
-            "faults": [f.report() for f in self.faults],
+            "faults": [self._fault_report(f) for f in self.faults],
             "mcu": {"wd_ms": m.wd_ms, "rx_ok": m.rx_ok, "rx_bad": m.rx_bad, "flags": m.flags,
                     "armed": m.armed, "outputs": {"mr_us": m.out_mr, "tr_us": m.out_tr,
                                                   "servo_us": m.out_servo}},

@@ -130,9 +130,19 @@ def cmd_sim(args) -> int:
                     jobs=jobs, trace_every=10 if plot_dir else 0,
                     progress=not args.no_progress, log_dir=str(log_dir) if log_dir else None)
     if plot_dir:
-        from tdfh_rt.plots import run_figure
+        from tdfh_rt.plots import overlay_figure, run_figure
         for r in runs:
-            run_figure(r, plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png")
+            path = plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png"
+            run_figure(r, path)
+            print(f"wrote {path}", file=sys.stderr)
+        if len(controllers) > 1:     # per case, every controller on shared axes
+            for case in cases:
+                path = plot_dir / f"{scen.name}_case{case}_overlay.png"
+                overlay_figure([r for r in runs if r["case"] == case], path)
+                print(f"wrote {path}", file=sys.stderr)
+    for r in runs:
+        if log_dir and r.get("log"):
+            print(f"wrote {r['log']}", file=sys.stderr)
     for r in runs:
         r.pop("trace", None)
     if args.json:
@@ -179,13 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="built-in scenario (paper, paper-yaw-move) or a TOML file (default: paper)")
     s.add_argument("--case", default="1", metavar="N|all", help="disturbance case 1-5, list or all")
     s.add_argument("--controller", default="ffc", metavar="NAME[,NAME...]|all",
-                   help="ffc (ffc-paper), lqr-paper, lqr, or all")
+                   help="ffc (ffc-paper), lqr-paper, lqr, ffc-tuned, lqr-tuned, or all "
+                   "(= ffc,lqr-paper,lqr)")
     s.add_argument("--actuation", choices=("ideal", "realistic"), default=None,
                    help="actuation/sensing effects (default: as the scenario says)")
     s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     s.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario length")
     s.add_argument("--json", action="store_true", help="one JSON document on stdout")
-    s.add_argument("--plot", metavar="DIR", help="write PNGs per run")
+    s.add_argument("--plot", metavar="DIR", help="write a PNG per run and, with several controllers, "
+                   "an overlay PNG per case")
     s.add_argument("--log", metavar="DIR", help="write one MCAP file per run (through the daemon's "
                    "lockstep loop: the same ISE)")
     s.add_argument("--jobs", type=int, default=0, help="parallel processes (default: all cores)")
@@ -193,13 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bode", help="disturbance attenuation (38)/(39), Fig. 3")
-    b.add_argument("--config", metavar="FILE")
+    b.add_argument("--config", metavar="FILE", help="config TOML whose [ffc] poles to analyse "
+                   "(default: Table 2)")
     b.add_argument("--plot", metavar="FILE", help="write a PNG")
-    b.add_argument("--json", action="store_true")
+    b.add_argument("--json", action="store_true", help="the curves and peaks as one JSON document")
     b.set_defaults(func=cmd_bode)
 
     c = sub.add_parser("check-config", help="validate a config or scenario file")
-    c.add_argument("file", metavar="FILE")
+    c.add_argument("file", metavar="FILE", help="config or scenario TOML to validate")
     c.set_defaults(func=cmd_check_config)
 
     import importlib
@@ -246,4 +259,9 @@ def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_parser(build_parser(), argv)
+    try:
+        parser = build_parser()       # imports the command modules: Ctrl-C can land here
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return run_parser(parser, argv)

@@ -122,6 +122,20 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     r = tdfh("replay", str(bad), "--verify")
     assert r.returncode == 1
     assert "FAILED at tick 12345" in r.stdout and "u_theta" in r.stdout
+    # several files (the README's logs/tdfh-*.mcap): each gets its answer, any failure fails the lot
+    r = tdfh("replay", str(path), str(bad), "--verify")
+    assert r.returncode == 1, r.stderr
+    assert f"{path}: OK: 20000 ACTIVE ticks" in r.stdout and f"{bad}: FAILED at tick 12345" in r.stdout
+    assert "1 of 2 file(s) reproduced bit for bit" in r.stdout
+    r = tdfh("replay", str(path), str(path), "--verify", "--json")
+    assert r.returncode == 0 and [json.loads(line)["ok"] for line in r.stdout.splitlines()] == [True, True]
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    r = tdfh("replay", str(junk), str(path), "--verify")
+    assert r.returncode == 2 and f"{junk}: error:" in r.stderr and "Traceback" not in r.stderr
+    assert f"{path}: OK" in r.stdout and "1 of 2 file(s)" in r.stdout
+    r = tdfh("replay", str(path), str(path), "--controller", "lqr")
+    assert r.returncode == 2 and "only --verify takes several" in r.stderr
 
 
 def test_what_if(run20, tmp_path):
@@ -165,6 +179,7 @@ def test_sim_log_dir_writes_one_file_per_run(tmp_path):
     assert [x["ise_theta"] for x in runs] == [x["ise_theta"] for x in plain]
     files = sorted(p.name for p in tmp_path.glob("*.mcap"))
     assert len(files) == 4
+    assert sorted(r.stderr.splitlines()) == sorted(f"wrote {tmp_path / n}" for n in files)
     for name in files:
         v = tdfh("replay", str(tmp_path / name), "--verify")
         assert v.returncode == 0, v.stdout
@@ -180,7 +195,7 @@ def test_crash_loses_at_most_about_a_second_and_recover(tmp_path):
     received = 0
     t_end = time.monotonic() + 120
     while received < 6000 and time.monotonic() < t_end and p.poll() is None:
-        st = tdfh("ctl", "--socket", str(sock), "status", timeout=30)
+        st = tdfh("ctl", "--socket", str(sock), "status", "--json", timeout=30)
         if st.returncode == 0:
             received = json.loads(st.stdout)["received"]
         time.sleep(0.2)
