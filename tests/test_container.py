@@ -331,7 +331,14 @@ def ctl(ct: Container, action: str, user: str = "alice", check: bool = True):
 
 
 def state(ct: Container) -> str:
-    return json.loads(ctl(ct, "status").stdout)["state"]
+    """The daemon's state from ``ctl status --json``; a daemon that has not yet handed its first
+    record to the sidecar answers ``null``, so that is waited out (10 s at most)."""
+    deadline = time.monotonic() + 10.0
+    while True:
+        st = json.loads(ctl(ct, "status --json").stdout)["state"]
+        if st is not None or time.monotonic() > deadline:
+            return st
+        time.sleep(0.2)
 
 
 def journal(ct: Container, since_cursor: str | None = None) -> str:
@@ -510,7 +517,7 @@ def test_systemctl_stop_sends_the_zero_command_and_leaves_a_log_that_replay_veri
     ctl(ct, "arm")
     wait_for("ACTIVE", lambda: state(ct) == "ACTIVE", ARM_WAIT)
     wait_for("the rotors to spin",
-             lambda: json.loads(ctl(ct, "status").stdout)["pulse_mr"] > ESC_ZERO_US + 50, 10)
+             lambda: json.loads(ctl(ct, "status --json").stdout)["pulse_mr"] > ESC_ZERO_US + 50, 10)
     time.sleep(1.0)
     log = newest_log(ct)
     mark = cursor(ct)
