@@ -29,6 +29,7 @@ def test_sim_json_is_one_document_with_the_contract_keys(tmp_path):
         (1, "ffc"), (1, "lqr-paper"), (3, "ffc"), (3, "lqr-paper")]
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_sim_table_and_plots(tmp_path):
     r = tdfh("sim", "--case", "2", "--controller", "all", "--duration", "3", "--actuation", "realistic",
              "--plot", str(tmp_path / "png"), "--no-progress")
@@ -80,6 +81,7 @@ def test_check_config(tmp_path):
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_bode_json_and_plot(tmp_path):
     out = tmp_path / "bode.png"
     r = tdfh("bode", "--json", "--plot", str(out))

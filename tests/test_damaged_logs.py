@@ -175,6 +175,7 @@ def _chunk_of(log, offset: int):
     return None, 0
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_random_byte_flips(log, tmp_path):
     data = log["data"]
 
@@ -238,6 +239,7 @@ def test_flipped_bytes_through_report(log, tmp_path):
     check()
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_a_flipped_byte_in_a_chunk_through_the_real_commands(log, tmp_path):
     """The case of the issue, through real processes: a flipped byte in a zstd chunk."""
     a, b, n = log["chunks"][3]
@@ -269,6 +271,7 @@ def test_a_flipped_byte_in_a_chunk_through_the_real_commands(log, tmp_path):
 
 # ------------------------------------------------------------------------- runs never overwrite
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_run_refuses_an_existing_log_unless_force(tmp_path):
     p = tmp_path / "run.mcap"
     p.write_bytes(b"an earlier run")
@@ -313,6 +316,7 @@ def test_auto_named_logs_never_collide(tmp_path):
     assert p1 != p2 and p1.exists() and p2.exists()
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_a_start_refused_by_a_live_socket_writes_no_log(tmp_path):
     """Another daemon answers on the control socket (here a real listening Unix socket): the run
     is refused with exit 2 and leaves no file in logs/ nor at --log."""
@@ -334,6 +338,7 @@ def test_a_start_refused_by_a_live_socket_writes_no_log(tmp_path):
         srv.close()
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_a_refused_start_rotates_nothing_away(tmp_path):
     """Rotation happens once the run has started: a refused start leaves the old logs alone."""
     logs = tmp_path / "logs"

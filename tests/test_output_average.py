@@ -179,6 +179,7 @@ def test_defaults_keep_the_paper_controllers_unfiltered():
         assert make_controller(name, cfg20).output_average == 20
 
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_bad_value_on_the_command_line_exits_2_without_a_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[ffc]\noutput_average = 0\n")
@@ -291,6 +292,7 @@ def test_the_filter_costs_the_phase_of_its_mean_delay():
 
 # ------------------------------------------------------------------------------- daemon, log, replay
 
+@pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_daemon_log_replays_bit_for_bit_with_the_filter_and_flags_saturation_from_raw(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
     path = tmp_path / "run.mcap"
