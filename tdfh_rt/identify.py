@@ -292,9 +292,11 @@ def windows(logs, *, delay: int = 0, hold: int = 0, lag: float = 0.0, window_s: 
 
 
 def simulate(P: np.ndarray, X0: np.ndarray, w: Windows, rep: int, m: float, L: float, g: float,
-             T: float) -> tuple[np.ndarray, np.ndarray]:
+             T: float, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (10) from X0 under the windows' rotor outputs and phi: the same RK4 step with the inputs
     held over each tick as the simulated bench (``model.Plant.step``), vectorised over trajectories.
+    ``exact=False``: one semi-implicit Euler step per tick instead, five times cheaper, for the
+    Jacobian only (the residuals always come from the RK4 step).
 
     ``P`` is (8, B) and ``X0`` (4, B) with B = rep * len(w): trajectory j uses window j % len(w).
     Returns theta and psi at the W sample instants, each (W, B). Design side."""
@@ -324,6 +326,16 @@ def simulate(P: np.ndarray, X0: np.ndarray, w: Windows, rep: int, m: float, L: f
         return ((a - sc * psd_ * psd_ - Bt * thd_ - mgL * c) * inv11,
                 (b + 2.0 * sc * thd_ * psd_ - Bp * psd_) / (Jp + mL2 * c * c))
 
+    if not exact:
+        for k in range(nW):
+            out_th[k] = th
+            out_ps[k] = ps
+            a1, b1 = f(th, thd, psd, t1[k], t2[k])
+            thd = thd + h * a1
+            psd = psd + h * b1
+            th = th + h * thd
+            ps = ps + h * psd
+        return out_th, out_ps
     for k in range(nW):
         out_th[k] = th
         out_ps[k] = ps
@@ -389,7 +401,9 @@ def _jac_sim(p, X, w, m, L, g, T, free_p: bool):
         Xi[i] += dx[i]
         Xs.append(Xi)
     rep = len(P)
-    th, ps = simulate(np.hstack(P), np.hstack(Xs), w, rep, m, L, g, T)
+    th, ps = simulate(P[0], X, w, 1, m, L, g, T)
+    exact = np.concatenate([th, ps])                     # (2W, n): the residuals' simulation
+    th, ps = simulate(np.hstack(P), np.hstack(Xs), w, rep, m, L, g, T, exact=False)
     y = np.concatenate([th, ps])                         # (2W, rep*n)
     y = y.reshape(y.shape[0], rep, n)
     base = y[:, 0]
@@ -400,7 +414,7 @@ def _jac_sim(p, X, w, m, L, g, T, free_p: bool):
         Jp = np.transpose(Jp, (0, 2, 1))                 # (2W, n, 8)
         k = 9
     Jx = np.transpose((y[:, k:k + 4] - base[:, None]) / dx[None, :, None], (0, 2, 1))
-    return base, Jp, Jx
+    return exact, Jp, Jx
 
 
 def _blocks(r, Jp, Jx, sig):
@@ -422,16 +436,16 @@ def _blocks(r, Jp, Jx, sig):
 def sandwich_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
     """95 % half-widths from the cluster-robust covariance H^-1 (sum s_w s_w^T) H^-1 n/(n-1), with
     a Student t quantile on n - 1 degrees of freedom (n windows)."""
-    from scipy.stats import t as student
+    from scipy.special import stdtrit
     n = len(sw)
     Hinv = np.linalg.pinv(Hw.sum(axis=0))
     s = sw - sw.mean(axis=0)
     cov = Hinv @ (s.T @ s) @ Hinv * (n / max(n - 1, 1))
-    return float(student.ppf(0.975, max(n - 1, 1))) * np.sqrt(np.clip(np.diag(cov), 0, None))
+    return float(stdtrit(max(n - 1, 1), 0.975)) * np.sqrt(np.clip(np.diag(cov), 0, None))
 
 
 def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bool = True,
-           max_iter: int = 20, tol: float = 1e-6) -> OEFit:
+           max_iter: int = 20, tol: float = 0.02) -> OEFit:
     """Output error: simulate every window from its own start state through the model and fit the
     eight constants and the start states to the measured angles (Gauss-Newton, Levenberg damping).
 
@@ -490,7 +504,13 @@ def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bo
                 p_new, X_new = p, X
                 y_new, Jp_new, Jx_new = y, Jp, Jx
                 break
-        step = np.max(np.abs(dp) / np.maximum(np.abs(p), 1e-3)) if free_p else np.max(np.abs(dX))
+        if free_p:
+            # the step against the parameters' own standard errors: below a few % of one, it
+            # moves nothing the intervals can see
+            se = np.sqrt(np.clip(np.diag(np.linalg.pinv(H)), 1e-300, None))
+            step = float(np.max(np.abs(dp) / se))
+        else:
+            step = float(np.max(np.abs(dX) / np.array([1e-4, 1e-4, 1e-3, 1e-3])))
         p, X, y, Jp, Jx = p_new, X_new, y_new, Jp_new, Jx_new
         if step < tol or lam > 1e6:
             converged = step < tol
@@ -518,8 +538,6 @@ def fit_per_axis(w: Windows, sim_th: np.ndarray, sim_ps: np.ndarray) -> tuple[fl
 #: what to record when a parameter is not determined (the runs of the operator guide)
 RUN_STEPS = "a steps run (tdfh-rt run --excitation steps --log steps.mcap)"
 RUN_CHIRP = "a chirp run with the tilt disturbance (tdfh-rt run --excitation chirp --case 3 --log chirp.mcap)"
-#: the tail-rotor constants are told apart only by a phi that moves; the rest by accelerations
-NEEDS_PHI = ("k_pp", "k_tp")
 WEAK_SIGNAL = {
     "J_theta": "pitch accelerations (theta'') too small",
     "J_psi": "yaw accelerations (psi'') too small",
@@ -583,7 +601,7 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
     for label, p in (("identified", cv_values), ("config", pc)):
         if not np.all(np.isfinite(p)):
             continue
-        st = oe_fit(wh, p, m, L, g, T, free_p=False, max_iter=6)
+        st = oe_fit(wh, p, m, L, g, T, free_p=False, max_iter=4)
         th, ps = simulate(np.repeat(p[:, None], len(wh), axis=1), st.x0, wh, 1, m, L, g, T)
         validation[label] = fit_per_axis(wh, th, ps)
     for ax, v in zip(("pitch", "yaw"), validation.get("identified", (float("nan"),) * 2)):
@@ -595,8 +613,10 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
     phi_moves = any(np.ptp(w.sphi[w.log == i]) > 0.05 for i in range(len(logs)))
     undetermined = [k for k in PARAMS if not (abs(vals[k]) > 0 and cis[k] <= REL_CI_WARN * abs(vals[k]))]
     if undetermined:
-        need_phi = [k for k in undetermined if k in NEEDS_PHI and not phi_moves]
-        runs = ([RUN_CHIRP] if need_phi else []) + ([RUN_STEPS] if set(undetermined) - set(need_phi) else [])
+        have = {lg.config.get("excitation") for lg in logs}
+        runs = ([RUN_STEPS] if "steps" not in have else []) + (
+            [RUN_CHIRP] if "chirp" not in have or not phi_moves else [])
+        runs = runs or ["longer runs of both kinds (--duration 120)"]
         warnings.append("the data cannot determine " + ", ".join(undetermined) + " (95 % intervals wider "
                         f"than +-{100 * REL_CI_WARN:g} %): " + "; ".join(
                             f"{k} +- {100 * cis[k] / abs(vals[k]) if vals[k] else float('inf'):.0f} %, "

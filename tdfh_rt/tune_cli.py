@@ -297,7 +297,7 @@ def register(sub) -> None:
     t.add_argument("--report", metavar="FILE", help="also write the full search record as JSON")
     t.set_defaults(func=cmd_tune)
 
-    s = sub.add_parser("study", help="studies of the controllers (robustness)")
+    s = sub.add_parser("study", help="studies of the controllers (robustness, effort) and of identify")
     ss = s.add_subparsers(dest="study", metavar="STUDY", parser_class=sub._parser_class)
     r = ss.add_parser("robustness", help="plant +-spread (Latin hypercube) x phi amplitude sweep")
     _common(r, actuation=True)
@@ -325,6 +325,9 @@ def register(sub) -> None:
     e.add_argument("--out", metavar="DIR", help="write table.md, results.json and ise_vs_effort.png there")
     e.set_defaults(func=cmd_study_effort)
 
+    from tdfh_rt.identify_study import register as register_identify_study
+    register_identify_study(ss)
+
     def no_study(args) -> int:
-        raise UsageError("study: name a study (allowed: robustness, effort)")
+        raise UsageError("study: name a study (allowed: robustness, effort, identify)")
     s.set_defaults(func=no_study)

@@ -101,3 +101,163 @@ def test_bad_arguments(tmp_path, args, needle):
     f.write_bytes(b"")
     r = tdfh("identify", str(f), *args)
     assert r.returncode == 2 and needle in r.stderr
+
+
+# ------------------------------------------------- realistic bench: output error, intervals, warnings
+
+from tdfh_rt.identify import PARAMS  # noqa: E402
+from tdfh_rt import identify_study as S  # noqa: E402
+
+REAL = ("--lag", "0.05", "--esc-hold-ticks", "20", "--delay-ticks", "1")
+
+
+def realistic(d, cfg, scen, name, kind, case, seed, duration="40"):
+    path = d / f"{name}.mcap"
+    if not path.exists():
+        logged(d, cfg, scen, name, "--excitation", kind, "--case", case, "--duration", duration,
+               "--backend", f"sim://?actuation=realistic&seed={seed}")
+    return path
+
+
+def test_one_chirp_run_is_accurate_or_names_what_it_cannot_determine(plant):
+    """The one-run case of the guide: a chirp with the tilt disturbance, realistic bench. Every
+    parameter the tool does not name as undetermined is within 5 %, and its interval covers it."""
+    d, cfg, scen = plant
+    path = realistic(d, cfg, scen, "real", "chirp", "3", 4)
+    r, out = identify(path, *REAL)
+    assert r.returncode == 0, r.stderr
+    for k, v in TRUE.items():
+        if k in out["undetermined"]:
+            assert any(k in w and "cannot determine" in w for w in out["warnings"])
+            continue
+        assert out["values"][k] == pytest.approx(v, rel=0.05), k
+        assert abs(out["values"][k] - v) <= max(out["ci95"][k], 0.05 * abs(v)), k
+
+
+def test_steps_run_alone_names_the_yaw_constants_and_the_run_to_add(plant):
+    """Steps at phi = 0 scale the yaw equation only through m L^2 cos^2: J_psi, B_psi, k_pt and k_pp
+    are not determined, and the tool says so, names the signal and the run to add; --strict exits 1
+    and writes no --out."""
+    d, cfg, scen = plant
+    path = realistic(d, cfg, scen, "real-steps", "steps", "1", 5)
+    r, out = identify(path, *REAL)
+    assert r.returncode == 0, r.stderr
+    assert {"J_psi", "k_pp"} <= set(out["undetermined"])
+    msg = " ".join(out["warnings"])
+    assert "cannot determine" in msg and "yaw accelerations (psi'') too small" in msg
+    assert "--excitation chirp --case 3" in msg
+    plant_file = d / "strict.toml"
+    r = tdfh("identify", str(path), "--mass", "1.03", "--length", "0.164", *REAL, "--strict",
+             "--out", str(plant_file))
+    assert r.returncode == 1 and "warning: the data cannot determine" in r.stdout
+    assert not plant_file.exists() and "not written" in r.stdout
+    # without --strict the file is written, the undetermined values commented out: it still loads
+    r = tdfh("identify", str(path), "--mass", "1.03", "--length", "0.164", *REAL, "--out", str(plant_file))
+    assert r.returncode == 0, r.stderr
+    text = plant_file.read_text()
+    assert "# J_psi = " in text and "NOT DETERMINED" in text and "\nJ_theta = " in text
+    assert tdfh("check-config", str(plant_file)).stdout.strip() == "OK"
+
+
+def test_two_runs_realistic_intervals_validation_and_out(plant, tmp_path):
+    """The guide's two runs on the realistic bench: every parameter within 3 % with an interval that
+    is not wide (no undetermined), the validation printed for the identified model and for the
+    config's plant, and --out carries the intervals and the validation figures as comments."""
+    d, cfg, scen = plant
+    chirp = realistic(d, cfg, scen, "real", "chirp", "3", 4)
+    steps = realistic(d, cfg, scen, "real-steps", "steps", "1", 5)
+    table1 = tmp_path / "table1.toml"
+    table1.write_text("[plant]\n")
+    out = tmp_path / "plant.toml"
+    r = tdfh("identify", str(chirp), str(steps), "--mass", "1.03", "--length", "0.164", *REAL,
+             "--config", str(table1), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "validation:" in r.stdout and "identified model" in r.stdout and "config's plant" in r.stdout
+    text = out.read_text()
+    assert "# validation on" in text and "(95 %, +- " in text
+    assert tdfh("check-config", str(out)).stdout.strip() == "OK"
+    r = tdfh("identify", str(chirp), str(steps), "--mass", "1.03", "--length", "0.164", *REAL,
+             "--config", str(table1), "--json")
+    res = json.loads(r.stdout)
+    assert res["undetermined"] == [] and len(res["per_log"]) == 2
+    for k, v in TRUE.items():
+        assert res["values"][k] == pytest.approx(v, rel=0.03), k
+        assert res["ci95"][k] < 0.05 * abs(v), k
+    covered = sum(abs(res["values"][k] - v) <= res["ci95"][k] for k, v in TRUE.items())
+    assert covered >= 7, res
+    v = res["validation_fit_percent"]
+    # the plant these runs were flown on explains them; Table 1 (7-37 % off, B_theta half) does not
+    assert v["identified"]["pitch"] > 90 and v["identified"]["yaw"] > 90
+    assert v["config"]["pitch"] < v["identified"]["pitch"] - 10
+
+
+def test_runs_from_two_different_benches_disagree(plant, tmp_path):
+    """A chirp on one plant and steps on another (the bench changed between the runs): the
+    per-run estimates disagree beyond their intervals, and the tool says so."""
+    d, cfg, scen = plant
+    chirp = realistic(d, cfg, scen, "real", "chirp", "3", 4)
+    other = tmp_path / "other.toml"
+    other.write_text("[plant]\n" + "".join(f"{k} = {v * (1.2 if k == 'k_tt' else 1.0)}\n"
+                                           for k, v in TRUE.items()))
+    steps = logged(tmp_path, other, scen, "steps-other", "--excitation", "steps", "--case", "1",
+                   "--duration", "40", "--backend", "sim://?actuation=realistic&seed=6")
+    r = tdfh("identify", str(chirp), str(steps), "--mass", "1.03", "--length", "0.164", *REAL, "--strict")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "disagree beyond their intervals on" in r.stdout and "k_tt" in r.stdout
+
+
+def test_bad_inputs_exit_2_with_a_message(plant, tmp_path):
+    d, cfg, scen = plant
+    chirp = realistic(d, cfg, scen, "real", "chirp", "3", 4)
+    base = ["--mass", "1.03", "--length", "0.164", *REAL]
+    r = tdfh("identify", str(chirp), str(tmp_path / "missing.mcap"), *base)
+    assert r.returncode == 2 and "missing.mcap: no such file" in r.stderr and "Traceback" not in r.stderr
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a log\n")
+    r = tdfh("identify", str(chirp), str(text), *base)
+    assert r.returncode == 2 and "notes.mcap: not an MCAP file" in r.stderr
+    # a valid MCAP file that is not a run log
+    from mcap.writer import Writer
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b'{"type":"object"}')
+        cid = w.register_channel("/x", "json", sid)
+        w.add_message(cid, 1, b"{}", 1)
+        w.finish()
+    r = tdfh("identify", str(other), *base)
+    assert r.returncode == 2 and "not a tdfh-rt run log" in r.stderr and "Traceback" not in r.stderr
+    r = tdfh("identify", str(chirp), str(chirp), *base)
+    assert r.returncode == 2 and "given twice" in r.stderr
+
+
+def test_study_one_case_covers_and_is_accurate(tmp_path):
+    """The fast path of the coverage claim: one perturbed plant, one seed, both runs recorded through
+    tdfh-rt run. Every estimate within 3 %, no parameter undetermined, and 7 of 8 intervals cover."""
+    c = S.one_case("minus", 1, 40.0, str(tmp_path), one_run=False)
+    assert c["undetermined"] == []
+    for k in PARAMS:
+        assert abs(c["error_percent"][k]) < 3.0, (k, c["error_percent"])
+    assert sum(c["covered"].values()) >= 7, c
+
+
+@pytest.mark.slow
+def test_study_small_coverage_claim(tmp_path):
+    """A small seeded study (3 plants x 2 seeds, 40 s runs): the intervals cover the truth in at
+    least 90 % of the parameter-cases, the accuracy bounds hold, and the chirp alone is never
+    confident and wrong."""
+    res = S.study(2, list(S.PLANTS), 40.0, str(tmp_path), jobs=1, one_run=2, first_seed=101)
+    s = res["summary"]
+    covered = sum(s["coverage"][k]["all"][0] for k in PARAMS)
+    total = sum(s["coverage"][k]["all"][1] for k in PARAMS)
+    assert covered >= 0.9 * total, S.format_tables(res)
+    assert s["verdict"]["accuracy"], S.format_tables(res)
+    assert s["verdict"]["one_run_never_confident_wrong"], S.format_tables(res)
+
+
+def test_study_command_rejects_bad_arguments():
+    r = tdfh("study", "identify", "--plants", "table1,nope")
+    assert r.returncode == 2 and "--plants: nope" in r.stderr
+    r = tdfh("study", "identify", "--duration", "5")
+    assert r.returncode == 2 and "--duration" in r.stderr
