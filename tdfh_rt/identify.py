@@ -1,4 +1,5 @@
-"""Plant identification from logged runs: least squares on eq. (10) (design side, numpy/scipy).
+"""Plant identification from logged runs: least squares, then output error, on eq. (10) (design side,
+numpy/scipy).
 
 Eq. (10) is linear in the unknown constants once the angles, their derivatives, U and phi are known:
 
@@ -9,14 +10,23 @@ Eq. (10) is linear in the unknown constants once the angles, their derivatives, 
 must come from outside: m and L (a scale and a balance point) are measured inputs, and the gravity
 term m g L cos(th) then fixes it. The unknowns are p = [J_t, J_p, B_t, B_p, k_tt, k_pt, k_pp, k_tp].
 
-Method: one zero-phase low-pass filter is applied to every term of both equations over the ACTIVE
-stretches of each log (derivatives are finite differences of the filtered angles: the filter and
-d/dt commute), the ends are trimmed, the samples decimated to 100 Hz, both equations stacked and
-weighted by their residual spread, and solved by least squares. The 95 % confidence intervals come from sigma^2 (A^T A)^-1 on the decimated samples.
-The filtered samples are still correlated, so the intervals are indicative rather than exact.
+Method, in two stages (docs/identification.md says why):
 
-A fit the data cannot support is refused, naming the missing signal: for example, without a phi that
-moves (disturbance case 1) k_pp and k_tp cannot be told apart.
+1. Least squares (``fit``): one zero-phase low-pass filter is applied to every term of both equations
+   over the ACTIVE stretches of each log (derivatives are finite differences of the filtered angles:
+   the filter and d/dt commute), the ends are trimmed, the samples decimated to 100 Hz, both
+   equations stacked and weighted by their residual spread, and solved. Quick and start-free, but the
+   regressors are noisy, so it is biased where the excitation is weak and its OLS intervals are far
+   too narrow: it is only the start of stage 2, and the place of the hard refusals.
+2. Output error (``oe_fit``): the logged commands go through the actuator model, the data are cut
+   into 2 s windows, each window is simulated from its own fitted start state with the bench's RK4
+   step, and the eight constants are fitted to the measured angles. The 95 % intervals are the
+   cluster-robust sandwich over windows. ``identify`` adds the validation on held-out windows, each
+   log's own estimate, and the warnings.
+
+A log the data cannot support at all is refused (no excitation, or a negative inertia without the
+actuator model); a parameter whose 95 % interval is wider than +-5 % is named as not determined, with
+the signal that was too small and the run to add.
 """
 
 from __future__ import annotations
@@ -507,8 +517,9 @@ def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bo
         if free_p:
             # the step against the parameters' own standard errors: below a few % of one, it
             # moves nothing the intervals can see
+            # (or below 1e-8 of the value, for logs without noise)
             se = np.sqrt(np.clip(np.diag(np.linalg.pinv(H)), 1e-300, None))
-            step = float(np.max(np.abs(dp) / se))
+            step = float(np.max(np.abs(dp) / np.maximum(se, 2.0 / tol * 1e-8 * np.abs(p))))
         else:
             step = float(np.max(np.abs(dX) / np.array([1e-4, 1e-4, 1e-3, 1e-3])))
         p, X, y, Jp, Jx = p_new, X_new, y_new, Jp_new, Jx_new
@@ -578,9 +589,9 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
     ls = fit(logs, m, L, g, delay=delay, hold=hold, lag=lag)
     p0 = np.array([ls.values[k] for k in PARAMS])
     w = windows(logs, delay=delay, hold=hold, lag=lag)
-    if len(w) < 4:
-        raise IdentifyError(f"only {len(w)} window(s) of {WINDOW_S:g} s away from the pitch stops: "
-                            "record longer runs (60 s, tdfh-rt run --excitation chirp|steps)")
+    if len(w) < 2 * HOLD_OUT:
+        raise IdentifyError(f"only {len(w)} window(s) of {WINDOW_S:g} s away from the pitch stops (need "
+                            f"{2 * HOLD_OUT}): record longer runs (60 s, tdfh-rt run --excitation chirp|steps)")
     full = oe_fit(w, p0, m, L, g, T)
     vals = dict(zip(PARAMS, map(float, full.values)))
     cis = dict(zip(PARAMS, map(float, full.ci95)))

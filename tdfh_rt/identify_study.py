@@ -118,12 +118,9 @@ def one_case(plant: str, seed: int, duration: float, folder: str, one_run: bool 
 
 def _method_tag() -> str:
     """A short hash of the identification code as imported: a case result kept in the folder is
-    reused only when it was computed by the same code."""
+    reused only when it was computed by the same ``identify.py``."""
     import hashlib
-    h = hashlib.sha256()
-    for mod in ("identify.py", "identify_study.py"):
-        h.update((Path(__file__).parent / mod).read_bytes())
-    return h.hexdigest()[:10]
+    return hashlib.sha256((Path(__file__).parent / "identify.py").read_bytes()).hexdigest()[:10]
 
 
 METHOD_TAG = _method_tag()
@@ -144,7 +141,8 @@ def study(seeds: int, plants: list[str], duration: float, folder: str, jobs: int
           one_run: int = 0, first_seed: int = 1, progress=None) -> dict:
     """Every (plant, seed) case, in ``jobs`` processes; the chirp run is also identified alone for
     the first ``one_run`` seeds of each plant. Returns the cases and the summary."""
-    tasks = [(p, s, s < first_seed + one_run) for p in plants for s in range(first_seed, first_seed + seeds)]
+    # seed by seed across the plants, so that a study cut short still covers every plant
+    tasks = [(p, s, s < first_seed + one_run) for s in range(first_seed, first_seed + seeds) for p in plants]
     cases = []
     if jobs <= 1:
         for i, (p, s, one) in enumerate(tasks):

@@ -14,7 +14,7 @@ TRUE = dict(J_theta=0.11, J_psi=0.08, B_theta=0.02, B_psi=0.7, k_tt=0.85, k_pt=0
 def tdfh(*args):
     env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
     return subprocess.run([sys.executable, "-m", "tdfh_rt", *args], capture_output=True, text=True,
-                          timeout=300, env=env)
+                          timeout=900, env=env)
 
 
 @pytest.fixture(scope="module")
