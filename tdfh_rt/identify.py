@@ -226,6 +226,8 @@ def fit(logs, m: float, L: float, g: float = 9.81, rel_ci_max: float = 0.25, *, 
 #: one window of the output-error fit, in ticks (2 s at 1 kHz): long enough for the damping terms to
 #: show, short enough that an open-loop simulation from a wrong start stays near the data
 WINDOW_S = 2.0
+#: the first stage of the fit: windows short enough that a start 50 % off still tracks the data
+SHORT_WINDOW_S = 0.25
 #: windows that come this close (rad) to a pitch end stop are left out: the model has no stops
 STOP_MARGIN = 0.05
 #: every HOLD_OUT-th window is held out of the validation fit
@@ -310,6 +312,11 @@ def simulate(P: np.ndarray, X0: np.ndarray, w: Windows, rep: int, m: float, L: f
 
     ``P`` is (8, B) and ``X0`` (4, B) with B = rep * len(w): trajectory j uses window j % len(w).
     Returns theta and psi at the W sample instants, each (W, B). Design side."""
+    with np.errstate(all="ignore"):     # a trial step far off may overflow: its cost is then rejected
+        return _simulate(P, X0, w, rep, m, L, g, T, exact)
+
+
+def _simulate(P, X0, w, rep, m, L, g, T, exact):
     Jt, Jp, Bt, Bp, ktt, kpt, kpp, ktp = P
     R1 = np.tile(w.r1, (rep, 1)).T
     R2 = np.tile(w.r2, (rep, 1)).T
@@ -592,7 +599,12 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
     if len(w) < 2 * HOLD_OUT:
         raise IdentifyError(f"only {len(w)} window(s) of {WINDOW_S:g} s away from the pitch stops (need "
                             f"{2 * HOLD_OUT}): record longer runs (60 s, tdfh-rt run --excitation chirp|steps)")
-    full = oe_fit(w, p0, m, L, g, T)
+    # continuation: short windows first, where a simulation from a far start cannot run away (the
+    # open-loop pitch is nearly a double integrator), then the full windows from that estimate
+    short = oe_fit(windows(logs, delay=delay, hold=hold, lag=lag, window_s=SHORT_WINDOW_S), p0, m, L, g, T,
+                   max_iter=12)
+    p1 = short.values if np.all(np.isfinite(short.values)) else p0
+    full = oe_fit(w, p1, m, L, g, T)
     vals = dict(zip(PARAMS, map(float, full.values)))
     cis = dict(zip(PARAMS, map(float, full.ci95)))
     warnings: list[str] = []
