@@ -213,7 +213,7 @@ def fit(logs, m: float, L: float, g: float = 9.81, rel_ci_max: float = 0.25, *, 
         raise IdentifyError("not enough excitation to support a fit: " + "; ".join(
             f"{p} = {values[p]:.4g} +- {cis[p]:.2g} needs {SIGNAL[p]}" for p in weak or PARAMS))
     bad = [p for p in ("J_theta", "J_psi", "B_theta", "B_psi") if values[p] + cis[p] < 0]
-    if bad:
+    if bad and not (delay or hold or lag):
         raise IdentifyError("the data do not fit eq. (10): " + ", ".join(f"{p} = {values[p]:.4g}" for p in bad)
                             + " would be negative. The rotors probably lag the command: give the "
                             "actuator model (--lag S, --esc-hold-ticks N, --delay-ticks N)")
@@ -595,6 +595,12 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
     T = 1.0 / float(logs[0].config["config"]["loop"]["rate_hz"])
     ls = fit(logs, m, L, g, delay=delay, hold=hold, lag=lag)
     p0 = np.array([ls.values[k] for k in PARAMS])
+    # with the actuator model given, a negative inertia or damping from the biased least squares is
+    # only a bad start: start it at a positive scale and let the output-error fit decide
+    mL2 = m * L * L
+    for i, k in enumerate(PARAMS[:4]):
+        if not p0[i] > 0:
+            p0[i] = mL2 if k.startswith("J_") else 0.01 * mL2
     w = windows(logs, delay=delay, hold=hold, lag=lag)
     if len(w) < 2 * HOLD_OUT:
         raise IdentifyError(f"only {len(w)} window(s) of {WINDOW_S:g} s away from the pitch stops (need "
