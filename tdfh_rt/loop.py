@@ -31,8 +31,8 @@ from tdfh_rt.record import (ARM, DISARM, FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FL
                             FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG, MODE, MODE_HOLD, MODE_NAMES,
                             MODE_SCENARIO, MODE_SETPOINT, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
-                            REFUSED_FAILSAFE_LATCHED, REFUSED_NOT_DISARMED, REFUSED_UNKNOWN_COMMAND,
-                            SELECT, SET_GAIN, STOP)
+                            REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET, REFUSED_NOT_DISARMED,
+                            REFUSED_UNKNOWN_COMMAND, SELECT, SET_GAIN, STOP)
 
 
 class StopFlag:
@@ -488,7 +488,8 @@ class Loop:
         if code == ARM:
             why = sup.arm(k)
             if why:
-                reason = REFUSED_FAILSAFE_LATCHED if sup.state == FAILSAFE else REFUSED_NOT_DISARMED
+                reason = (REFUSED_MCU_RESET if sup.arm_lock else
+                          REFUSED_FAILSAFE_LATCHED if sup.state == FAILSAFE else REFUSED_NOT_DISARMED)
         elif code == DISARM:
             sup.disarm(k)
         elif code == STOP:
@@ -571,6 +572,7 @@ class Loop:
             "completed": self.completed,
             "final_state": final,
             "failsafe_reason": self.sup.reason,
+            "arming_locked": self.sup.arm_lock or None,
             "events": ev,
             "loop": self.loop_stats(),
         }

@@ -448,6 +448,7 @@ REFUSED_SHUTTING_DOWN = 10
 REFUSED_EXPIRED = 11
 REFUSED_BAD_SELECTION = 12
 REFUSED_BAD_GAIN = 13
+REFUSED_MCU_RESET = 14
 #: reason code -> text, for the operator
 REASONS: dict[int, str] = {
     REASON_NONE: "",
@@ -464,6 +465,10 @@ REASONS: dict[int, str] = {
     REFUSED_EXPIRED: "the command expired before the loop took it",
     REFUSED_BAD_SELECTION: "no such scenario or disturbance case",
     REFUSED_BAD_GAIN: "gain refused: unknown index, not finite, or the design would not be stable",
+    REFUSED_MCU_RESET: ("the MCU rebooted under this daemon (MCU reset), so the encoder zero is not "
+                        "verified: arming stays refused until the daemon is restarted. Stop it, let "
+                        "the body rest on its lower stop, reset the MCU there, check the rest angle "
+                        "with 'tdfh-rt check sensors', then start the daemon again"),
 }
 
 

@@ -8,6 +8,11 @@
   ``McuResetError``), and a degraded link (more MCU samples lost over a sliding window than
   ``bridge.link_loss_max``; ``check_link``).
 - In every state except ACTIVE, the zero command goes out on every channel.
+- An MCU reset also locks arming for the rest of the process (``arm_lock``): the rebooted MCU's
+  encoder counts may have restarted away from the rest stop, so the angles' zero is no longer
+  verified. ``disarm`` clears the failsafe but not the lock; only a new daemon (a fresh handshake, on
+  an MCU booted with the body on its stop) arms again. ``arm`` is the one place every way of arming
+  goes through (``--arm``, ``ctl arm``, MAVLink).
 
 ``check`` and the transition methods are real-time side: scalar comparisons, no allocation except
 the rare event tuple appended on a state change.
@@ -63,6 +68,7 @@ class Supervisor:
         self.reason_code = 0
         self.events: list[tuple[int, str, str]] = []
         self.arm_count = 0
+        self.arm_lock = ""             # why arming is refused for good (MCU_RESET), else ''
         self._arming_left = 0
         self._streak = 0
         self._fresh = True
@@ -85,6 +91,8 @@ class Supervisor:
 
     def arm(self, tick: int) -> str:
         """Request arming. Returns '' when accepted, else the reason it is refused. Real-time side."""
+        if self.arm_lock:
+            return f"{self.arm_lock}: arming is refused until the daemon is restarted"
         if self.state == FAILSAFE:
             return "failsafe latched: disarm first"
         if self.state != DISARMED:
@@ -104,7 +112,10 @@ class Supervisor:
             self._event(tick, "state", "DISARMED")
 
     def trip(self, tick: int, reason: str, detail: str = "") -> None:
-        """Latch FAILSAFE (the first reason is kept). Real-time side."""
+        """Latch FAILSAFE (the first reason is kept). An MCU reset also locks arming, even when a
+        failsafe was already latched or the state was DISARMED. Real-time side."""
+        if reason == MCU_RESET:
+            self.arm_lock = MCU_RESET
         if self.state != FAILSAFE:
             self.state = FAILSAFE
             self.reason = reason

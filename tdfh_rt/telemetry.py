@@ -681,7 +681,8 @@ class MavlinkTelemetry:
             return True
         err = r.get("error") or "refused"
         result = m.MAV_RESULT_FAILED if "no answer" in err else (
-            m.MAV_RESULT_DENIED if err == R.REASONS[R.REFUSED_BAD_SELECTION] else m.MAV_RESULT_TEMPORARILY_REJECTED)
+            m.MAV_RESULT_DENIED if err in (R.REASONS[R.REFUSED_BAD_SELECTION], R.REASONS[R.REFUSED_MCU_RESET])
+            else m.MAV_RESULT_TEMPORARILY_REJECTED)
         self._refuse(msg, result, f"{what} refused: {err}")
         return False
 

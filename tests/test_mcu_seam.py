@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from support import Emu, env
+from support import PY, Emu, env
 from test_hil import TOLERANT, TOLERANT_EMU, daemon_cmd, log_is_intact
 
 RESETS = ("reset", "reset-zero", "reset-silent")
@@ -66,6 +66,84 @@ def test_an_mcu_reset_mid_flight_latches_failsafe_and_the_rebooted_mcu_never_dri
     assert last["state_name"] == "FAILSAFE" and last["pulse_mr"] == 800 and last["pulse_tr"] == 800
     assert any(e["kind"] == "failsafe" and e["detail"] == "MCU reset" for e in log["events"])
     assert log["verify"]["ok"], log["verify"]
+
+
+def ctl(sock, *args):
+    return subprocess.run([PY, "-m", "tdfh_rt", "ctl", "--socket", str(sock), *args], capture_output=True,
+                          text=True, timeout=30, env=env())
+
+
+def wait_state(sock, daemon, want, timeout=60.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout and daemon.poll() is None:
+        s = ctl(sock, "status")
+        if s.returncode == 0 and json.loads(s.stdout).get("state") == want:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"not {want} within {timeout:g} s (daemon exit {daemon.poll()})")
+
+
+def test_after_a_reset_with_the_counts_restarting_no_way_of_arming_flies_on_the_wrong_zero(tmp_path):
+    """reset-zero mid-flight: the encoder counts restart at 0 wherever the body was, so the host's
+    angles are off. After the FAILSAFE "MCU reset", ``ctl disarm`` clears the failsafe, but ``ctl arm``
+    and a signed MAVLink arm are refused for the rest of the daemon's process, naming the cause and
+    the remedy, and the rebooted MCU never drives the rotors above 800 us."""
+    from test_telemetry import KEY, PASSPHRASE, SYSID, Peer, mavlink2
+    key = tmp_path / "tdfh.key"
+    assert subprocess.run([PY, "-m", "tdfh_rt", "keygen", str(key)], input=PASSPHRASE + "\n", text=True,
+                          capture_output=True, timeout=60, env=env()).returncode == 0
+    cfg = tmp_path / "c.toml"
+    # the daemon stays up in FAILSAFE (a run by hand exits after failsafe_linger) for the operator
+    cfg.write_text(TOLERANT + "failsafe_linger = 60\n"
+                   f'[telemetry]\nkey_file = "{key}"\nsystem_id = {SYSID}\n')
+    gcs = Peer(KEY)
+    emu = Emu(tmp_path, "rearm", "--fault", "reset-zero@1.5", *TOLERANT_EMU, config=cfg)
+    sock = tmp_path / "rearm.sock"
+    d = subprocess.Popen(daemon_cmd(tmp_path, "rearm", emu.link, "--arm", "--case", "3", "--duration", "30",
+                                    "--mavlink", f"udpout:127.0.0.1:{gcs.port}", config=cfg),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        wait_state(sock, d, "FAILSAFE")
+        assert ctl(sock, "disarm").returncode == 0
+        wait_state(sock, d, "DISARMED")
+        r = ctl(sock, "arm")
+        assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+        assert "ctl arm: refused: the MCU rebooted under this daemon (MCU reset)" in r.stderr
+        assert "restarted" in r.stderr and "check sensors" in r.stderr
+        gcs.wait("HEARTBEAT", 20.0)
+        gcs.drain(0.5)
+        ack, texts = gcs.command("signed", mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, wait=5.0)
+        assert ack is not None and ack.result == mavlink2.MAV_RESULT_DENIED, (ack, texts)
+        assert "the MCU rebooted under this daemon (MCU reset)" in "".join(texts), texts
+        time.sleep(1.0)   # had anything armed, ARMING lasts 0.5 s, then ACTIVE
+        assert json.loads(ctl(sock, "status").stdout)["state"] == "DISARMED"
+        assert ctl(sock, "arm").returncode == 1
+        assert ctl(sock, "stop").returncode == 0
+        out, err = d.communicate(timeout=60)
+    finally:
+        if d.poll() is None:
+            d.kill()
+            d.communicate()
+        summary = emu.stop()
+    assert "Traceback" not in err, err
+    assert d.returncode == 0, err            # stopped while disarmed
+    out = json.loads(out)
+    assert out["final_state"] == "DISARMED" and out["arming_locked"] == "MCU reset", out["events"]
+    fs = [e for e in out["events"] if e["kind"] == "failsafe"]
+    assert len(fs) == 1 and fs[0]["detail"].startswith("MCU reset: "), fs
+    # the rebooted MCU: never armed, its ESC outputs never left 800 us
+    f = summary["faults"][0]
+    assert f["kind"] == "reset-zero" and f["counts"] == "restart" and f["injected_s"] is not None
+    assert f["max_esc_us_after"] == 800 and f["armed_after"] is False, f
+    assert not summary["mcu"]["armed"] and summary["mcu"]["outputs"]["mr_us"] == 800
+    log = log_is_intact(tmp_path / "rearm.mcap")
+    arms = [e["detail"] for e in log["events"] if e["kind"] == "command" and ": arm: " in e["detail"]]
+    assert [a.split(":")[0] for a in arms] == ["ctl", "mavlink 255/190", "ctl"], arms
+    assert all(": arm: refused: the MCU rebooted under this daemon" in a for a in arms), arms
+    k_reset = next(i for i, t in enumerate(log["ticks"]) if t["state_name"] == "FAILSAFE")
+    after = log["ticks"][k_reset:]
+    assert all(t["state_name"] in ("FAILSAFE", "DISARMED") for t in after)
+    assert all(t["pulse_mr"] == 800 and t["pulse_tr"] == 800 for t in after)
 
 
 def test_reset_faults_are_checked_at_the_command_line(tmp_path):

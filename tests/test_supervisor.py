@@ -159,3 +159,34 @@ def test_mcu_reset_and_link_degraded_have_their_own_reason_codes():
     s = armed()
     s.trip(3, McuResetError.reason, "boot HELLO")
     assert s.reason_code == REASONS.index("MCU reset") and s.events[-1][2] == "MCU reset: boot HELLO"
+
+
+@pytest.mark.parametrize("before", ["active", "failsafe", "disarmed"])
+def test_an_mcu_reset_locks_arming_for_good_and_disarm_does_not_clear_it(before):
+    """After an MCU reset the encoder zero is unverified: disarm clears the failsafe, never the lock,
+    whatever the state was when the reset came (a failsafe already latched for another reason, or
+    disarmed)."""
+    from tdfh_rt.supervisor import MCU_RESET
+    s = armed() if before != "disarmed" else Supervisor(1e-3, arm_time=0.005)
+    if before == "failsafe":
+        s.trip(2, "stale sample")
+    s.trip(3, MCU_RESET, "its BOOT flag is set again")
+    assert s.state == FAILSAFE and s.arm_lock == MCU_RESET
+    assert s.reason == ("stale sample" if before == "failsafe" else MCU_RESET)
+    n = s.arm_count
+    for k in range(4, 8):
+        s.disarm(k)
+        assert s.state == DISARMED
+        assert s.arm(k) == "MCU reset: arming is refused until the daemon is restarted"
+        assert s.state == DISARMED and s.arm_count == n and not s.advance_arming(k)
+
+
+def test_no_other_failsafe_reason_locks_arming():
+    from tdfh_rt.supervisor import MCU_RESET, REASONS
+    for reason in REASONS[1:]:
+        if reason == MCU_RESET:
+            continue
+        s = armed()
+        s.trip(5, reason)
+        s.disarm(6)
+        assert s.arm_lock == "" and s.arm(7) == "" and s.state == ARMING, reason
