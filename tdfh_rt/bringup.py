@@ -162,7 +162,7 @@ class Bench:
         self.in_cal = False
         self.next_send = 0.0
         self.sample = None          # (theta, psi, flags, seq)
-        self.samples = 0
+        self.samples = 0            # samples received from the MCU (all of them, not one per call)
         self.opened = False
         self.cal_since = self.armed_since = 0.0
 
@@ -240,7 +240,9 @@ class Bench:
         s = self.b.latest()
         if s is not None:
             self.sample = (s.theta, s.psi, self.b.flags, s.seq)
-            self.samples += 1
+            # every sample decoded counts, also those ``latest`` skipped: a call that was late (a
+            # loaded computer) takes several at once, and counting calls would understate the rate
+            self.samples = self.b.samples
         self._guard()
 
     def run_for(self, seconds: float, console: Console | None = None, stop_on_input: bool = False,

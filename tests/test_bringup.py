@@ -393,6 +393,30 @@ def test_check_sensors_watch_shows_the_rest_angle_and_the_guided_check_fails_wit
     assert 1500 + round(0.3 * 636.6) in [int(x[3]) for x in outputs(s)]
 
 
+def test_a_late_service_call_counts_every_sample_it_takes_not_one(tmp_path, cfgfile):
+    """The live rate of ``check sensors`` counts the samples received. A tool held off the CPU (a
+    loaded computer) takes a backlog of samples in one call; counting calls showed 113-308
+    samples/s on a loaded machine while the MCU sent 1000."""
+    from tdfh_rt.backends import open_backend
+    emu = Emu(tmp_path, "late", *SLACK, "--config", str(cfgfile))
+    cfg = CF.load_file(str(cfgfile))
+    bench = bringup.Bench(open_backend(f"serial://{emu.link}", cfg, None), cfg)
+    try:
+        bench.open()
+        for _ in range(3):
+            n0, seq0, lost0 = bench.samples, bench.sample[3], bench.b.lost
+            for _ in range(30):               # held off reading: about 300 samples wait in the pty
+                bench._send()                 # (the keep-alive goes on: the MCU's watchdog is not the point)
+                time.sleep(0.01)
+            bench.service(0.005)
+            took = bench.samples - n0
+            spanned = (bench.sample[3] - seq0) & 0xFFFF
+            assert took > 1 and took == spanned - (bench.b.lost - lost0), (took, spanned)
+    finally:
+        bench.close()
+        emu.stop()
+
+
 def test_calibrate_esc_over_can_in_one_process(monkeypatch, capsys):
     from hil.emulator import CanEmulator
     from tdfh_rt.cli import main
