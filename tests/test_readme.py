@@ -101,6 +101,8 @@ def _apply(block: Block, text: str, where: str) -> None:
     if not 1 <= n <= len(block.lines):
         raise DirectiveError(f"{where}: line {n} is not in the block ({len(block.lines)} lines)")
     line = block.lines[n - 1]
+    if not line.text.strip() or line.text.lstrip().startswith("#"):   # a miscounted line number
+        raise DirectiveError(f"{where}: line {n} of the block is blank or a comment: nothing runs there")
     parts = [p.strip() for p in m.group(2).split(";")]
     for i, part in enumerate(parts):
         key, _, rest = part.partition(" ")
@@ -329,6 +331,16 @@ def test_every_block_is_found_and_every_directive_is_known():
     ids = [b.id for b in BLOCKS]
     assert len(ids) == len(set(ids)) and len(BLOCKS) >= 10
     assert {b.doc for b in BLOCKS} == set(DOCS)
+
+
+def test_a_directive_on_a_blank_or_comment_line_is_refused():
+    # hil.md once said 'line 4' for the fifth line (the blank line counts): the emulator it meant to
+    # interrupt ran in the foreground until the block's time limit
+    for body in ("true\n\nsleep 1", "true\n# a comment\nsleep 1"):
+        text = f"<!-- readme-test: line 2: interrupt-after 3: runs until stopped -->\n```sh\n{body}\n```\n"
+        with pytest.raises(DirectiveError, match="line 2 of the block is blank or a comment"):
+            parse("x.md", text)
+    assert parse("x.md", "<!-- readme-test: line 3: exit 0 -->\n```sh\ntrue\n\nsleep 1\n```\n")
 
 
 def test_the_harness_catches_a_wrong_exit_code_a_missing_file_and_a_job_that_does_not_end(tmp_path):
