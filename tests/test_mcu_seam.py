@@ -76,7 +76,7 @@ def ctl(sock, *args):
 def wait_state(sock, daemon, want, timeout=60.0):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout and daemon.poll() is None:
-        s = ctl(sock, "status")
+        s = ctl(sock, "status", "--json")
         if s.returncode == 0 and json.loads(s.stdout).get("state") == want:
             return
         time.sleep(0.1)
@@ -162,7 +162,10 @@ def test_reset_faults_are_checked_at_the_command_line(tmp_path):
 @pytest.fixture(scope="module")
 def loss_runs(tmp_path_factory, tolerant):
     tmp = tmp_path_factory.mktemp("loss")
-    return {p: fly(tmp, f"drop{p}", ["--drop", str(p), *TOLERANT_EMU],
+    # 50 % loss from the start can lose every HELLO of the handshake (exit 2 at start, seen in CI):
+    # it starts 1 s after the first armed command instead, as a link that degrades in flight
+    lossy = {0.1: ["--drop", "0.1"], 0.5: ["--fault", "drop@1:0.5"]}
+    return {p: fly(tmp, f"drop{p}", [*lossy[p], *TOLERANT_EMU],
                    ["--arm", "--case", "3", "--duration", "6"], tolerant) for p in (0.1, 0.5)}
 
 

@@ -57,8 +57,8 @@ def start(*args, env_=None):
 
 
 def status(sock=None, env_=None):
-    r = tdfh("ctl", *(["--socket", str(sock)] if sock else []), "--timeout", "2", "status", env_=env_,
-             timeout=60)
+    r = tdfh("ctl", *(["--socket", str(sock)] if sock else []), "--timeout", "2", "status", "--json",
+             env_=env_, timeout=60)
     return json.loads(r.stdout) if r.returncode == 0 else None
 
 
@@ -606,7 +606,7 @@ def test_the_readme_line_runs_as_written(shared_tmp, tmp_path):
     line = next(x for x in readme.splitlines() if "& tdfh-rt ctl arm" in x).split("#")[0].strip()
     assert line == "tdfh-rt run --no-auto-arm --duration 0 & tdfh-rt ctl arm"
     e = env(TMPDIR=str(shared_tmp), PATH=f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}")
-    script = f"{line}; sleep 3; tdfh-rt ctl status; tdfh-rt ctl stop; wait"
+    script = f"{line}; sleep 3; tdfh-rt ctl status --json; tdfh-rt ctl stop; wait"
     r = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=120, env=e,
                        cwd=tmp_path)
     out = r.stdout.splitlines()
