@@ -116,7 +116,7 @@ def test_after_a_reset_with_the_counts_restarting_no_way_of_arming_flies_on_the_
         assert ack is not None and ack.result == mavlink2.MAV_RESULT_DENIED, (ack, texts)
         assert "the MCU rebooted under this daemon (MCU reset)" in "".join(texts), texts
         time.sleep(1.0)   # had anything armed, ARMING lasts 0.5 s, then ACTIVE
-        st = json.loads(ctl(sock, "status").stdout)
+        st = json.loads(ctl(sock, "status", "--json").stdout)
         assert st["state"] == "DISARMED", st
         assert ctl(sock, "arm").returncode == 1
         assert ctl(sock, "stop").returncode == 0
