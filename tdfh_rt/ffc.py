@@ -318,6 +318,45 @@ class Controller:
         self.u_theta = lo if y1 < lo else (hi if y1 > hi else y1)
         self.u_psi = lo if y2 < lo else (hi if y2 > hi else y2)
 
+    def resume(self, rec, raws) -> None:
+        """Take up a logged run after a lost record (lifecycle side; ``replay --verify``).
+
+        The controller's own states come from ``rec``, a logged tick as a mapping: its ``x0..x5``
+        hold them as ``export_states`` wrote them after that tick's step, and its commands. The
+        output average is set as just after a wrap of its ring: the ring holds the clamped raw
+        commands ``raws`` [(u_theta_raw, u_psi_raw), ...] of the last ``output_average`` steps,
+        oldest first (None for a NaN that the log wrote as null), the index is 0 and the running sum
+        is the exact sum in ring order. Whether that tick was a wrap is for the caller to find out.
+        """
+        self.import_states(rec)
+        self.u_theta, self.u_psi = rec["u_theta"], rec["u_psi"]
+        self.u_theta_raw, self.u_psi_raw = rec["u_theta_raw"], rec["u_psi_raw"]
+        n = self.output_average
+        if n == 1:
+            return
+        if len(raws) < n:
+            raise ValueError(f"resume needs the raw commands of the last {n} steps, got {len(raws)}")
+        lo, hi = self.u_min, self.u_max
+
+        def clamp(u):
+            if u is None or u - u != 0.0:
+                return _NAN
+            return lo if u < lo else (hi if u > hi else u)
+
+        s1 = s2 = 0.0
+        for j, (a, b) in enumerate(raws[-n:]):
+            self._avg_b1[j] = clamp(a)
+            self._avg_b2[j] = clamp(b)
+            s1 += self._avg_b1[j]
+            s2 += self._avg_b2[j]
+        self._avg_i = 0
+        self._avg_s1 = s1
+        self._avg_s2 = s2
+
+    def import_states(self, rec) -> None:  # pragma: no cover - interface
+        """The inverse of ``export_states``: the states from a logged tick (lifecycle side)."""
+        raise NotImplementedError
+
     def reset(self) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
@@ -414,3 +453,12 @@ class FFC(Controller):
         rec.x3 = ye[0]
         rec.x4 = ye[1]
         rec.x5 = ye[2] if self.yaw.m > 1 else 0.0
+
+    def import_states(self, rec) -> None:
+        """eta of each axis from a logged tick's x0..x5, as ``export_states`` wrote them (lifecycle
+        side)."""
+        for axis, base in ((self.pitch, 0), (self.yaw, 3)):
+            if axis.m > 2:
+                raise ValueError(f"an axis of order m = {axis.m} has more states than a record holds")
+            for j in range(axis.m + 1):
+                axis.eta[j] = rec[f"x{base + j}"]

@@ -182,3 +182,11 @@ class LQR(Controller):
         rec.x3 = self.qd_ps
         rec.x4 = 0.0
         rec.x5 = 0.0
+
+    def import_states(self, rec) -> None:
+        """The states from a logged tick's x0..x3 and its measured angles (the difference memory),
+        as after that tick's step (lifecycle side)."""
+        self.z_th, self.z_ps, self.qd_th, self.qd_ps = rec["x0"], rec["x1"], rec["x2"], rec["x3"]
+        self.prev_th = rec["theta"]
+        self.prev_ps = rec["psi"]
+        self._fresh = False

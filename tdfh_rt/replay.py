@@ -429,11 +429,11 @@ def _config_of(log: RunLog):
 _COMPARED = ("u_theta", "u_psi", "u_theta_raw", "u_psi_raw")
 
 
-def _run_open_loop(log: RunLog, controller):
-    """Feed the logged measurements through ``controller`` tick by tick; yields (tick, outputs)."""
+def _run_open_loop(ticks, controller, prev_state=None):
+    """Feed the logged measurements through ``controller`` tick by tick; yields (tick, outputs).
+    ``prev_state`` is the state before the first tick (None: none; 2 goes on without a reset)."""
     step = controller.step
-    prev_state = None
-    for d in log.ticks:
+    for d in ticks:
         active = d["state"] == 2
         if active and prev_state != 2:
             controller.reset()
@@ -452,40 +452,112 @@ def _run_open_loop(log: RunLog, controller):
         yield d, (controller.u_theta, controller.u_psi, controller.u_theta_raw, controller.u_psi_raw)
 
 
+def _first_difference(ticks, controller, prev_state=None):
+    """(ACTIVE ticks checked, the first one whose commands differ from the logged ones, or None)."""
+    n = 0
+    for d, out in _run_open_loop(ticks, controller, prev_state):
+        n += 1
+        logged = tuple(d[k] for k in _COMPARED)
+        if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
+            diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
+                     zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
+            return n, {"seq": d["seq"], "t": d["t"], "fields": diffs}
+    return n, None
+
+
+def _stepped(d) -> bool:
+    """The controller stepped on this logged tick (ACTIVE, a new sample, both angles)."""
+    return (d["state"] == 2 and not (d.get("flags") or 0) & FLAG_HELD
+            and d["theta"] is not None and d["psi"] is not None)
+
+
+def _resume(seg, make):
+    """Take up the check after a gap in the middle of an ACTIVE stretch.
+
+    The logged tick holds the controller's states after its step (``export_states``), so the
+    controller is resumed from one tick and checked from the next. With an output average of N
+    ticks the ring needs the last N raw commands and the phase of its wrap, which the log does not
+    hold: each of the N candidate ticks is tried as the wrap, and the one that reproduces the
+    following 2N ticks bit for bit is taken (the window doubles while several do). Returns (index in ``seg`` of the first checked tick,
+    resumed controller) or None when no candidate reproduces. An ACTIVE stretch of fewer than 2N
+    steps after the gap is left unchecked (the next arm resets the controller anyway).
+    """
+    n = make().output_average
+    idx = []                       # indices in seg of the stepped ticks of the leading ACTIVE stretch
+    end = len(seg)
+    for i, d in enumerate(seg):
+        if d["state"] != 2:
+            end = i
+            break
+        if _stepped(d):
+            idx.append(i)
+    if len(idx) < 2 * n:           # too short a stretch to find the wrap: it goes unchecked
+        return end, make()
+    def resumed(c):
+        ctrl = make()
+        ctrl.resume(seg[idx[c]], [(seg[j]["u_theta_raw"], seg[j]["u_psi_raw"]) for j in idx[c - n + 1:c + 1]])
+        return ctrl
+
+    # Candidates that reproduce the window; while saturated (clamped, equal) commands leave more than
+    # one, the window doubles, up to the end of the stretch.
+    cands = list(range(n - 1, min(len(idx), 2 * n - 1)))
+    span = 2 * n
+    while True:
+        cands = [c for c in cands
+                 if _first_difference(seg[idx[c] + 1:idx[c] + 1 + span], resumed(c), prev_state=2)[1] is None]
+        if len(cands) <= 1 or idx[cands[0]] + 1 + span >= end:
+            break
+        span *= 2
+    return (idx[cands[0]] + 1, resumed(cands[0])) if cands else None
+
+
 def verify(path) -> dict:
-    """Bit-for-bit check of every logged ACTIVE command against a re-run of the logged controller."""
+    """Bit-for-bit check of every logged ACTIVE command against a re-run of the logged controller.
+
+    A lost record (a gap in the tick sequence: a full ring, or a chunk that ``log recover`` could not
+    save) ends the controller's known history; the check takes up again from the states logged after
+    the gap (``_resume``), and the result says how many ticks were lost and how many could not be
+    checked for it.
+    """
     from tdfh_rt.controllers import make_controller
     log = load(path)
     cfg, _ = _config_of(log)
     name = log.config["controller"]
     # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
     # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
-    # record, after which the controller's state cannot be rebuilt.
+    # record.
     t = log.ticks
-    gaps = [(a["seq"], b["seq"]) for a, b in zip(t, t[1:])
+    cuts = [i + 1 for i, (a, b) in enumerate(zip(t, t[1:]))
             if b["seq"] != a["seq"] + 1 and not (b["seq"] > a["seq"] and (b.get("flags") or 0) & FLAG_OVERRUN)]
+    segments = [t[i:j] for i, j in zip([0] + cuts, cuts + [len(t)])]
     ctrl = make_controller(name, cfg)
-    n = 0
-    if gaps:   # check what comes before the first gap; past it the controller's history is gone
-        cut = next(i for i, d in enumerate(t) if d["seq"] == gaps[0][1])
-        log = RunLog(log.path, log.config, t[:cut], log.events, log.meta)
-    for d, out in _run_open_loop(log, ctrl):
-        n += 1
-        logged = tuple(d[k] for k in _COMPARED)
-        if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
-            diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
-                     zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
-            return {"ok": False, "ticks": n, "first_difference": {"seq": d["seq"], "t": d["t"],
-                                                                   "fields": diffs}}
-    if gaps:
-        a, b = gaps[0]
-        lost = " (ticks log recover could not save)" if "tdfh-rt-recovered" in log.meta else ""
-        return {"ok": False, "ticks": n, "first_difference": None,
-                "error": f"the log has {len(gaps)} gap(s) (first after tick {a}: {b - a - 1} missing"
-                         f"{lost}); the {n} ACTIVE ticks before it reproduced bit for bit, but a "
-                         "bit-for-bit replay past it needs every tick"}
-    return {"ok": True, "ticks": n, "controller": name, "first_difference": None,
-            "clean_end": clean_end(log.meta)}
+    checked = 0
+    gaps = []
+    for k, seg in enumerate(segments):
+        start, prev_state = 0, None
+        if k:
+            before = segments[k - 1][-1]
+            gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
+                   "unchecked": 0}
+            gaps.append(gap)
+            if seg[0]["state"] == 2:          # ACTIVE across the gap: resume from the logged states
+                got = _resume(seg, lambda: make_controller(name, cfg))
+                if got is None:
+                    lost = " (ticks log recover could not save)" if "tdfh-rt-recovered" in log.meta else ""
+                    return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
+                            "error": f"after the gap after tick {gap['after_seq']} ({gap['missing']} "
+                                     f"missing{lost}) the controller could not be taken up from the "
+                                     f"logged states; the {checked} ACTIVE ticks before it reproduced "
+                                     "bit for bit"}
+                start, ctrl = got
+                prev_state = 2
+                gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
+        n, diff = _first_difference(seg[start:], ctrl, prev_state)
+        if diff is not None:
+            return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}
+        checked += n
+    return {"ok": True, "ticks": checked, "controller": name, "first_difference": None,
+            "clean_end": clean_end(log.meta), "gaps": gaps}
 
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
@@ -505,7 +577,7 @@ def what_if(path, controller: str | None = None, config_file: str | None = None)
     sq = [0.0, 0.0]
     mx = [0.0, 0.0]
     n = 0
-    for d, out in _run_open_loop(log, ctrl):
+    for d, out in _run_open_loop(log.ticks, ctrl):
         if out is None:
             continue
         for i, key in enumerate(("u_theta", "u_psi")):
@@ -630,9 +702,19 @@ def cmd_recover(args) -> int:
         print(f"  {dropped} message(s) of intact chunks left out (a channel defined only in a lost "
               f"chunk, or data that does not decode)")
     if any(o["before_seq"] is not None and o["lost_ticks"] for o in out["losses"]):
-        print("  replay --verify checks the ticks up to the first lost one: the controller's state "
-              "cannot be rebuilt across a gap")
+        print("  replay --verify checks every tick kept: after a gap it takes the controller up "
+              "from the logged states")
     return 0
+
+
+def _gap_note(gaps) -> str:
+    """What a verification did across lost records, for the OK line ('' when none were lost)."""
+    if not gaps:
+        return ""
+    missing = sum(g["missing"] for g in gaps)
+    unchecked = sum(g["unchecked"] for g in gaps)
+    return (f" across {len(gaps)} gap(s) ({missing} tick(s) lost; the check took up again from the "
+            f"logged controller states, {unchecked} ACTIVE tick(s) after the gaps used for that)")
 
 
 def _verify_one(path: str, as_json: bool, named: bool) -> bool:
@@ -643,7 +725,7 @@ def _verify_one(path: str, as_json: bool, named: bool) -> bool:
         print(json.dumps({"file": path, **out} if named else out))
     elif out["ok"]:
         print(f"{head}OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit"
-              + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
+              + _gap_note(out["gaps"]) + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
     elif out.get("error"):
         print(f"{head}FAILED: {out['error']}")
     else:

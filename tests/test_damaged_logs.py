@@ -212,12 +212,12 @@ def test_random_byte_flips(log, tmp_path):
         lost = len(log["ticks"]) - len(got)
         if lost and max(got) > min(set(log["ticks"]) - set(got)):
             assert f"{lost} tick(s) lost, seq {min(set(log['ticks']) - set(got))}-" in r[1], r[1]
-        # the recovered file is intact, and the replay checks what it can: bit for bit up to a gap
+        # the recovered file is intact, and passes the bit-for-bit replay (across its gap, from the
+        # logged controller states)
         clean(run("log", "info", out), (0,))
         rv = run("replay", out, "--verify")
-        clean(rv, (0, 1))
-        if rv[0] == 1:
-            assert "gap" in rv[1] and "FAILED at tick" not in rv[1], rv[1]
+        clean(rv, (0,))
+        assert ("gap" in rv[1]) == (lost > 0 and max(got) > min(set(log["ticks"]) - set(got))), rv[1]
     check()
 
 
@@ -259,8 +259,11 @@ def test_a_flipped_byte_in_a_chunk_through_the_real_commands(log, tmp_path):
     assert len(_recovered_ticks(out)) == len(log["ticks"]) - n
     r = tdfh("log", "info", out)
     assert r.returncode == 0 and "check: OK" in r.stdout and f"{n} tick(s) lost" in r.stdout
+    # a recovered file passes replay --verify: past the lost chunk the check takes the controller up
+    # again from the logged states, and says so
     r = tdfh("replay", out, "--verify")
-    assert r.returncode == 1 and "gap" in r.stdout and "reproduced bit for bit" in r.stdout
+    assert r.returncode == 0 and "reproduced bit for bit across 1 gap(s)" in r.stdout, r.stdout
+    assert f"({n} tick(s) lost;" in r.stdout
     # nothing to save: exit 2, nothing written
     tiny = tmp_path / "tiny.mcap"
     tiny.write_bytes(log["data"][:20])

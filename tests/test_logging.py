@@ -2,6 +2,7 @@
 a full disk, rotation, and bad files."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -393,5 +394,19 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     lost = tmp_path / "lost.mcap"
     _, log = _logged_run(lost, lose=(3000,))
     assert (log["gaps"], log["missing"], log["skipped"]) == (1, 1, 0)
+    # the check takes the controller up again from the states logged after the gap: the output
+    # average (20 ticks) needs the wrap phase found, so 20-40 ticks after the gap go to that
     v = replay.verify(lost)
-    assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
+    kept = replay.load(lost)
+    active = sum(1 for d in kept.ticks if d["state"] == 2)
+    assert v["ok"], v
+    assert v["gaps"] == [{"after_seq": 2999, "missing": 1, "unchecked": v["gaps"][0]["unchecked"]}]
+    assert 20 <= v["gaps"][0]["unchecked"] <= 40 and v["ticks"] == active - v["gaps"][0]["unchecked"]
+    # the states really are what the check resumes from: with x0 (pitch eta_1) off by one ulp after
+    # the gap, no wrap candidate reproduces, and the commands after the gap are not called checked
+    from tdfh_rt.controllers import make_controller
+    cfg, _ = replay._config_of(kept)
+    seg = [d for d in kept.ticks if d["seq"] > 2999]
+    assert replay._resume(seg, lambda: make_controller("ffc", cfg))[0] == v["gaps"][0]["unchecked"]
+    bent = [dict(d, x0=math.nextafter(d["x0"], math.inf)) for d in seg]
+    assert replay._resume(bent, lambda: make_controller("ffc", cfg)) is None

@@ -319,3 +319,42 @@ def test_daemon_log_replays_bit_for_bit_with_the_filter_and_flags_saturation_fro
         assert active[k]["u_theta"] == pytest.approx(want[0], abs=1e-12)
         assert active[k]["u_psi"] == pytest.approx(want[1], abs=1e-12)
     assert out["ticks"] >= 3000 and sim_cfg is not None and scen is not None
+
+
+class _Rec(dict):
+    """A logged tick as replay reads it: export_states writes attributes, import_states reads keys."""
+
+    def __setattr__(self, key, value):
+        self[key] = value
+
+
+@pytest.mark.parametrize("name", ["ffc", "lqr"])
+@pytest.mark.parametrize("n", [1, 20])
+def test_resume_from_a_logged_tick_at_a_wrap_goes_on_bit_for_bit(name, n):
+    """replay --verify across a lost record: a controller resumed from one logged tick (its exported
+    states, its commands, the raw commands of the last N steps, the ring taken as just wrapped) steps
+    on exactly as the one that ran; resumed off the wrap it does not (the phase matters)."""
+    cfg, _ = C.load(None, "paper", {name: {"output_average": n}})
+    rng = np.random.default_rng(3)
+    ref = make_controller(name, cfg)
+    ref.reset()
+    inputs = [(0.05 * math.sin(2e-3 * k) + 1e-4 * rng.standard_normal(), 0.05 * math.cos(3e-3 * k),
+               0.04, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0) for k in range(5 * 20 + 60)]
+    raws, ticks = [], []
+    for x in inputs:
+        ref.step(*x)
+        d = _Rec(theta=x[0], psi=x[1], u_theta=ref.u_theta, u_psi=ref.u_psi,
+                 u_theta_raw=ref.u_theta_raw, u_psi_raw=ref.u_psi_raw)
+        ref.export_states(d)
+        raws.append((ref.u_theta_raw, ref.u_psi_raw))
+        ticks.append(d)
+    assert all(cfg.saturation.u_min < u < cfg.saturation.u_max for r in raws for u in r)  # no clamp hides a phase
+    for w, should_match in ((5 * 20 - 1, True), (5 * 20 + 6, n == 1)):   # a wrap, then off it
+        resumed = make_controller(name, cfg)
+        resumed.resume(ticks[w], raws[w - n + 1:w + 1])
+        outs = []
+        for x, d in zip(inputs[w + 1:], ticks[w + 1:]):
+            resumed.step(*x)
+            outs.append((resumed.u_theta, resumed.u_psi, resumed.u_theta_raw, resumed.u_psi_raw)
+                        == (d["u_theta"], d["u_psi"], d["u_theta_raw"], d["u_psi_raw"]))
+        assert all(outs) == should_match, (w, outs.count(False))
