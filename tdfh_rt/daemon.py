@@ -59,6 +59,9 @@ def register(sub) -> None:
     r.add_argument("--no-log", action="store_true", help="write no MCAP file")
     r.add_argument("--mavlink", metavar="ENDPOINT", help="MAVLink 2 telemetry and signed commands, "
                    "e.g. udpout:127.0.0.1:14550 (default: the [telemetry] config; docs/telemetry.md)")
+    r.add_argument("--foxglove", metavar="[HOST:]PORT", help="serve the run live to Foxglove on a "
+                   "WebSocket (host default 127.0.0.1; needs pip install -e '.[foxglove]'; "
+                   "docs/foxglove.md)")
     r.set_defaults(func=cmd_run)
 
 
@@ -134,8 +137,24 @@ def cmd_run(args) -> int:
                                force=args.force)
     from tdfh_rt import telemetry as TM
     telemetry = TM.prepare(args, cfg)
+    args.foxglove_at = prepare_foxglove(args.foxglove)
     return _run(args, cfg, scen, backend, auto_arm=auto_arm, service=service, duration=duration,
                 socket_path=sock, stats_path=stats_path, log_path=log_path, telemetry=telemetry)
+
+
+def prepare_foxglove(value):
+    """``--foxglove [HOST:]PORT`` -> (host, port) or None; the SDK is looked up, not imported (the
+    server runs in the sidecar, never in this process). Lifecycle side."""
+    if value is None:
+        return None
+    from tdfh_rt import viz
+    try:
+        at = viz.parse_endpoint(value)
+    except ValueError as e:
+        raise UsageError(f"--foxglove: {e}") from None
+    if not viz.sdk_available():
+        raise UsageError(f"--foxglove needs the foxglove-sdk package: {viz.EXTRA_HINT}")
+    return at
 
 
 def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int, *,
@@ -171,7 +190,7 @@ def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
     return ("tdfh_rt.mcaplog:McapLogger",
             {"path": str(path), "config": config, "metadata": meta,
              "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS),
-             "replace": bool(replace), "unique": bool(unique)})
+             "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})
 
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,
@@ -214,6 +233,11 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             choices = TM.selectable(args, cfg, scen)
             consumers.append(TM.consumer_spec(cfg, telemetry, controller=controller, choices=choices,
                                               case=int(args.case)))
+        if getattr(args, "foxglove_at", None):
+            from tdfh_rt import viz
+            from tdfh_rt.supervisor import REASONS
+            consumers.append(viz.consumer_spec(*args.foxglove_at, period=cfg.loop.period,
+                                               reasons=REASONS))
         if log_path is not None:   # the last consumer built: a refused start creates no log
             consumers.append(logger_spec(log_path, cfg, scen, controller=args.controller,
                                          case=int(args.case), backend=backend.url, seed=args.seed,
@@ -228,7 +252,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         try:
             sidecar.start()
         except SidecarError as e:
-            raise UsageError(str(e) if str(e).startswith(("--mavlink", "--log")) else
+            raise UsageError(str(e) if str(e).startswith(("--mavlink", "--log", "--foxglove")) else
                              f"--ctl-socket: {e}") from None
         if log_path is not None and not args.log:
             # after the start succeeded (a refused start deletes nothing); the run's own log is kept
@@ -356,6 +380,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     summary["case"] = loop.case if loop is not None else int(args.case)
     if (side.get("consumers") or {}).get("mavlink") is not None:
         summary["telemetry"] = side["consumers"]["mavlink"]
+    if (side.get("consumers") or {}).get("foxglove") is not None:
+        summary["foxglove"] = side["consumers"]["foxglove"]
     summary["controller"] = args.controller
     summary["backend"] = backend.url
     try:

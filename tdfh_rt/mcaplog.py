@@ -10,6 +10,9 @@ Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file with
   of the records' ``sample_seq``) are ``link`` events with their counts, at most one every
   ``LINK_EVENT_EVERY`` s of loop time, not one per frame.
 - ``/tdfh/config``: the full validated config and the scenario, once, at the start.
+- ``/tdfh/signals``, ``/tdfh/log``, ``/tdfh/tf``, ``/tdfh/scene``: the Foxglove topics of
+  ``tdfh_rt.viz`` (100 Hz signals, Foxglove log lines, the 3D bench), the same as ``run --foxglove``
+  serves live, so that one layout serves both.
 - metadata ``tdfh-rt``: version, git describe, host, scenario, case, controller, backend, seed.
 - metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing, skipped slots and nulls counted
   by the writer.
@@ -149,8 +152,10 @@ class McapLogger:
 
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
                  compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
-                 replace: bool = True, unique: bool = False) -> None:
+                 replace: bool = True, unique: bool = False, period: float = 0.001) -> None:
         from mcap.writer import CompressionType, Writer
+
+        from tdfh_rt import viz
 
         self.reasons = tuple(reasons)
         self._f, p = create_log_file(path, replace=replace, unique=unique)
@@ -168,8 +173,14 @@ class McapLogger:
         self.ch_tick = self.w.register_channel(TICK_TOPIC, "json", tick)
         self.ch_event = self.w.register_channel(EVENT_TOPIC, "json", ev)
         self.ch_config = self.w.register_channel(CONFIG_TOPIC, "json", cf)
+        self._viz_ch = {}
+        for topic, (sname, schema, meta) in viz.topics(viz.decimation_for(period)).items():
+            sid = self.w.register_schema(sname, "jsonschema", json.dumps(schema).encode())
+            self._viz_ch[topic] = [self.w.register_channel(topic, "json", sid, metadata=meta), 0]
         self.w.add_metadata("tdfh-rt", {k: str(v) for k, v in metadata.items()})
         self.t0_ns = time.time_ns()
+        self.viz = viz.VizTopics(self._viz_emit, period=period, t0_ns=self.t0_ns,
+                                 reasons=self.reasons)
         self.w.add_message(self.ch_config, log_time=self.t0_ns, publish_time=self.t0_ns, sequence=0,
                            data=json.dumps(config, allow_nan=False).encode())
         self._flush_every = flush_interval
@@ -202,6 +213,11 @@ class McapLogger:
         self._event(0, 0.0, "log", f"logging to {os.path.basename(self.path)}")
 
     # ------------------------------------------------------------------ sidecar side
+    def _viz_emit(self, topic: str, ns: int, data: bytes) -> None:
+        ch = self._viz_ch[topic]
+        self.w.add_message(ch[0], log_time=ns, publish_time=ns, sequence=ch[1], data=data)
+        ch[1] += 1
+
     def _event(self, seq: int, t_loop: float, kind: str, detail: str) -> None:
         ns = self.t0_ns + int(t_loop * 1e9)
         self.w.add_message(self.ch_event, log_time=ns, publish_time=ns, sequence=self.events,
@@ -215,6 +231,7 @@ class McapLogger:
             return
         try:
             self._event(self._last_seq or 0, self._last_tloop, kind, detail)
+            self.viz.note(kind, detail)
         except OSError as e:
             self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
             self.stopped_t = self._last_tloop
@@ -225,6 +242,7 @@ class McapLogger:
             return
         try:
             self._consume(records)
+            self.viz.feed(records)
         except OSError as e:
             self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
             self.stopped_t = self._last_tloop
@@ -325,6 +343,7 @@ class McapLogger:
         try:
             if self._lost_pending:
                 self._link_event(self._last_seq or 0, self._last_tloop)
+            self.viz.finish()
             self._event(self._last_seq or 0, self._last_tloop, "log", "logging finished")
             self.w.add_metadata(SUMMARY_META, {k: str(v) for k, v in out.items()})
             self.w.finish()
