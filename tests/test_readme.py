@@ -43,7 +43,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-DOCS = ["README.md", "docs/operator-guide.md", "docs/hil.md", "docs/daemon.md"]
+DOCS = ["README.md", "docs/operator-guide.md", "docs/hil.md", "docs/daemon.md", "docs/foxglove.md"]
 VENV_BIN = Path(sys.executable).parent
 DIRECTIVE = re.compile(r"^\s*<!--\s*readme-test:\s*(.*?)\s*-->\s*$")
 FENCE = re.compile(r"^(\s*)```(\S*)\s*$")

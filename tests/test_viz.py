@@ -1,0 +1,94 @@
+"""The Foxglove topics built from records (tdfh_rt.viz): decimation, the block's worst timing, the
+state and failsafe lines, lost records, the run's last record, the bench's transforms, and the
+--foxglove value."""
+
+import json
+import math
+
+import pytest
+
+from tdfh_rt import record as R
+from tdfh_rt import viz
+
+
+def rec(seq, state=R.STATE_ACTIVE, flags=0, wake_ns=1000, completion_ns=20000, **kw):
+    d = {n: 0 for n in R.FIELD_NAMES}
+    d.update(seq=seq, t_loop=seq * 0.001, state=state, flags=flags, wake_ns=wake_ns,
+             completion_ns=completion_ns, theta=0.1, psi=-0.2, phi=0.3, theta_true=math.nan)
+    d.update(kw)
+    return tuple(d[n] for n in R.FIELD_NAMES)
+
+
+def built(records, reasons=("", "operator stop", "stale sample")):
+    out = []
+    v = viz.VizTopics(lambda topic, ns, data: out.append((topic, ns, json.loads(data))),
+                      period=0.001, t0_ns=10**18, reasons=reasons)
+    v.feed(records)
+    v.finish()
+    return v, out
+
+
+def of(out, topic):
+    return [m for t, _, m in out if t == topic]
+
+
+def test_one_signal_message_per_ten_ticks_with_the_worst_timing_of_the_ten():
+    recs = [rec(s, wake_ns=5000 if s == 13 else 1000, completion_ns=90000 if s == 17 else 20000)
+            for s in range(35)]
+    v, out = built(recs)
+    sig = of(out, viz.SIGNALS_TOPIC)
+    assert [m["seq"] for m in sig] == [0, 10, 20, 30, 34]      # and the run's last record
+    # the message at 20 carries the worst of ticks 10-19 (the block it closes) and its own tick
+    assert sig[2]["wake_max_us"] == 5.0 and sig[2]["completion_max_us"] == 90.0
+    assert sig[2]["wake_us"] == 1.0 and sig[1]["wake_max_us"] == 1.0
+    assert sig[0]["theta"] == 0.1 and sig[0]["state_name"] == "ACTIVE"
+    assert len(of(out, viz.TF_TOPIC)) == len(sig) and v.decimation == 10
+    assert of(out, viz.SCENE_TOPIC)                               # the bench at the start
+
+
+def test_states_failsafe_reason_and_lost_records_as_log_lines():
+    recs = [rec(0, state=R.STATE_ARMING), rec(1, state=R.STATE_ACTIVE), rec(2),
+            rec(6), rec(7, flags=R.FLAG_OVERRUN), rec(12, flags=R.FLAG_OVERRUN),
+            rec(13, state=R.STATE_FAILSAFE, flags=2 << viz.REASON_SHIFT)]
+    _, out = built(recs)
+    lines = [(m["level"], m["message"]) for m in of(out, viz.LOG_TOPIC)]
+    assert (viz.INFO, "ARMING") in lines and (viz.INFO, "ACTIVE") in lines
+    assert (viz.WARNING, "3 record(s) lost before tick 6") in lines
+    assert (viz.WARNING, "late wake: 4 slot(s) skipped") in lines
+    assert (viz.ERROR, "FAILSAFE: stale sample") in lines
+    assert lines[-1] == (viz.INFO, "run ended in FAILSAFE")
+
+
+def test_nan_is_null_and_the_transforms_follow_the_angles():
+    _, out = built([rec(0, theta=math.nan, psi=0.5, phi=-0.4)])
+    sig = of(out, viz.SIGNALS_TOPIC)[0]
+    assert sig["theta"] is None
+    tf = of(out, viz.TF_TOPIC)[0]["transforms"]
+    yaw, pitch, tail = (t["rotation"] for t in tf)
+    assert yaw["z"] == pytest.approx(math.sin(0.25)) and yaw["w"] == pytest.approx(math.cos(0.25))
+    assert pitch == {"x": 0.0, "y": -0.0, "z": 0.0, "w": 1.0}       # NaN theta: drawn level
+    assert tail["x"] == pytest.approx(math.sin(-0.2))
+    assert tf[2]["translation"]["x"] == -viz.ARM
+
+
+def test_the_same_topics_and_schemas_for_the_log_and_live():
+    t = viz.topics(10)
+    assert {k: v[0] for k, v in t.items()} == {
+        "/tdfh/signals": "tdfh.Signals", "/tdfh/log": "foxglove.Log",
+        "/tdfh/tf": "foxglove.FrameTransforms", "/tdfh/scene": "foxglove.SceneUpdate"}
+    assert t["/tdfh/signals"][2]["decimation"] == "10" and t["/tdfh/signals"][2]["rate_hz"] == "100"
+    assert all(s["type"] == "object" for _, s, _ in t.values())
+    assert set(viz.signals_schema()["properties"]) >= {"theta", "theta_ref", "wake_max_us", "state_name"}
+
+
+@pytest.mark.parametrize("value,expected", [("8765", ("127.0.0.1", 8765)),
+                                            ("0.0.0.0:9000", ("0.0.0.0", 9000)),
+                                            ("[::1]:8765", ("::1", 8765)), ("0", ("127.0.0.1", 0))])
+def test_endpoint_default_host_is_loopback(value, expected):
+    assert viz.parse_endpoint(value) == expected
+
+
+@pytest.mark.parametrize("value", ["", "abc", "host:", ":1", "1:2:x", "70000", "a b:1", "-1"])
+def test_bad_endpoint_says_what_is_wrong(value):
+    with pytest.raises(ValueError, match="HOST|PORT|host"):
+        viz.parse_endpoint(value)
