@@ -144,8 +144,12 @@ def test_live_client_sees_the_run_as_logged(tmp_path):
     live = got["/tdfh/signals"]
     assert len(live) > 100
     seqs = [m["seq"] for _, m in live]
-    assert all(b - a == 10 for a, b in zip(seqs[:-2], seqs[1:-1]))   # the last: the final record
+    # one per block of 10 ticks (a late wake may skip a block's first slots), then the final record
+    blocks = [q // 10 for q in seqs[:-1]]
+    assert blocks == sorted(set(blocks)) and seqs[-1] > seqs[-2]
     logged = {json.loads(m.data)["seq"]: json.loads(m.data) for _, _, m in log["/tdfh/signals"]}
+    # a client that reads gets every message from its subscription on
+    assert seqs == [q for q in sorted(logged) if q >= seqs[0]]
     ticks = {json.loads(m.data)["seq"]: json.loads(m.data) for _, _, m in log["/tdfh/tick"]}
     for _, m in live:
         assert m == logged[m["seq"]]
@@ -269,10 +273,24 @@ def test_without_the_sdk_the_run_names_the_extra(tmp_path):
 @pytest.fixture(scope="module")
 def lockstep_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("fg")
-    r = tdfh("run", "--lockstep", "--case", "3", "--duration", "3", "--log", str(d / "run.mcap"),
-             "--json", "--ctl-socket", str(d / "c.sock"))
-    assert r.returncode == 0, r.stderr
+    r = tdfh("run", "--lockstep", "--case", "3", "--duration", "3", "--backend",
+             "sim://?fault=estop@2", "--log", str(d / "run.mcap"), "--json", "--ctl-socket",
+             str(d / "c.sock"))
+    assert r.returncode == 3, r.stderr     # the e-stop at 2 s: FAILSAFE
     return d / "run.mcap"
+
+
+def test_the_log_has_the_states_and_the_failsafe_reason_as_foxglove_log_lines(lockstep_log):
+    _, topics = read_log(lockstep_log)
+    lines = [json.loads(m.data) for _, _, m in topics["/tdfh/log"]]
+    why = [json.loads(m.data)["detail"] for _, _, m in topics["/tdfh/events"]
+           if json.loads(m.data)["kind"] == "failsafe"]
+    assert len(why) == 1 and why[0]
+    assert [(x["level"], x["message"]) for x in lines if x["level"] >= 2][1:4] == \
+        [(2, "ARMING"), (2, "ACTIVE"), (4, f"FAILSAFE: {why[0]}")]
+    assert lines[-1]["message"] == "run ended in FAILSAFE"
+    sig = [json.loads(m.data) for _, _, m in topics["/tdfh/signals"]]
+    assert sig[-1]["state_name"] == "FAILSAFE" and sig[-1]["pulse_mr"] == 800
 
 
 def _layout_refs(layout: dict):
