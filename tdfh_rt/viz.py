@@ -425,7 +425,9 @@ class FoxgloveLive:
         self.sent = 0
         self.viz = VizTopics(self._emit, period=period, t0_ns=time.time_ns(), reasons=reasons)
         import sys
-        print(f"foxglove: serving {self.url} (open it in Foxglove: Open connection, "
+        exposed = "" if host in _LOOPBACK else (" - reachable from other machines, with no "
+                                                 "authentication")
+        print(f"foxglove: serving {self.url}{exposed} (open it in Foxglove: Open connection, "
               "Foxglove WebSocket)", file=sys.stderr, flush=True)
 
     def _emit(self, topic: str, ns: int, data: bytes) -> None:
