@@ -215,6 +215,31 @@ def transforms(ns: int, theta: float, psi: float, phi: float) -> dict:
     ]}
 
 
+_TF_TEMPLATE = (
+    '{"transforms":['
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"yaw",'
+    '"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%r,"w":%r}},'
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"yaw","child_frame_id":"pitch",'
+    '"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":%r,"z":0.0,"w":%r}},'
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"pitch","child_frame_id":"tail",'
+    '"translation":{"x":%r,"y":0.0,"z":0.0},"rotation":{"x":%r,"y":0.0,"z":0.0,"w":%r}}]}')
+
+
+def transforms_json(ns: int, theta: float, psi: float, phi: float) -> bytes:
+    """``transforms(...)`` encoded, from a template (a fifth of the time of json on the dict; the
+    angles must be finite). Sidecar side."""
+    sec, nsec = divmod(ns, 1_000_000_000)
+    sin, cos = math.sin, math.cos
+    return (_TF_TEMPLATE % (sec, nsec, sin(psi / 2.0), cos(psi / 2.0),
+                            sec, nsec, sin(-theta / 2.0), cos(-theta / 2.0),
+                            sec, nsec, -ARM, sin(phi / 2.0), cos(phi / 2.0))).encode()
+
+
+_SIGNALS_TEMPLATE = ("{" + ",".join(f'"{n}":%d' if n in _INTS else f'"{n}":%r' for n in SIGNAL_FIELDS)
+                     + ',"state_name":"%s","wake_us":%r,"wake_max_us":%r,"completion_us":%r,'
+                       '"completion_max_us":%r}')
+
+
 def _finite(v: float) -> float:
     return v if math.isfinite(v) else 0.0
 
@@ -272,8 +297,8 @@ class VizTopics:
         level = WARNING if "refused" in detail else INFO
         self.log(level, f"{kind}: {detail}", self._t_loop)
 
-    def _signals(self, r) -> None:
-        ns = self._ns(r[self._i_tloop])
+    def signals_dict(self, r, wake_max: int = 0, compl_max: int = 0) -> dict:
+        """The ``tdfh.Signals`` message of record ``r`` (NaN as None). Sidecar side."""
         d = {}
         for name, i, is_int in zip(self._names, self._idx, self._ints):
             v = r[i]
@@ -281,13 +306,32 @@ class VizTopics:
         s = r[self._i_state]
         d["state_name"] = R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s)
         d["wake_us"] = r[self._i_wake] / 1000.0
-        d["wake_max_us"] = max(self._wake_max, r[self._i_wake]) / 1000.0
+        d["wake_max_us"] = max(wake_max, r[self._i_wake]) / 1000.0
         d["completion_us"] = r[self._i_compl] / 1000.0
-        d["completion_max_us"] = max(self._compl_max, r[self._i_compl]) / 1000.0
+        d["completion_max_us"] = max(compl_max, r[self._i_compl]) / 1000.0
+        return d
+
+    def signals_json(self, r, wake_max: int = 0, compl_max: int = 0) -> bytes:
+        """``signals_dict`` encoded: from a template, or through json when a value is not finite
+        (the template would write nan or inf). Sidecar side."""
+        s = r[self._i_state]
+        w, c = r[self._i_wake], r[self._i_compl]
+        text = _SIGNALS_TEMPLATE % (*(r[i] for i in self._idx),
+                                    R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s),
+                                    w / 1000.0, max(wake_max, w) / 1000.0,
+                                    c / 1000.0, max(compl_max, c) / 1000.0)
+        if "nan" in text or "inf" in text:     # no field name or state name holds either
+            return self._encode(self.signals_dict(r, wake_max, compl_max)).encode()
+        return text.encode()
+
+    def _signals(self, r) -> None:
+        ns = self._ns(r[self._i_tloop])
+        self.emit(SIGNALS_TOPIC, ns, self.signals_json(r, self._wake_max, self._compl_max))
+        self.emit(TF_TOPIC, ns, transforms_json(ns, _finite(r[self._i_theta]),
+                                                _finite(r[self._i_psi]), _finite(r[self._i_phi])))
+        self.counts[SIGNALS_TOPIC] += 1
+        self.counts[TF_TOPIC] += 1
         self._wake_max = self._compl_max = 0
-        self._send(SIGNALS_TOPIC, ns, d)
-        self._send(TF_TOPIC, ns, transforms(ns, _finite(r[self._i_theta]), _finite(r[self._i_psi]),
-                                            _finite(r[self._i_phi])))
         self._last_sent = r[self._i_seq]
 
     def feed(self, records) -> None:

@@ -92,3 +92,16 @@ def test_endpoint_default_host_is_loopback(value, expected):
 def test_bad_endpoint_says_what_is_wrong(value):
     with pytest.raises(ValueError, match="HOST|PORT|host"):
         viz.parse_endpoint(value)
+
+
+def test_the_template_encoders_give_what_json_gives_on_the_dicts():
+    v = viz.VizTopics(lambda *a: None, period=0.001, t0_ns=0)
+    for r in (rec(7, theta=0.123456789012, psi=-1e-7, phi=2.5e-12, t_loop=1234.5678901),
+              rec(8, state=R.STATE_FAILSAFE, flags=0xFFFF, theta=-0.0, u_theta=1e300)):
+        assert json.loads(v.signals_json(r, 5000, 7)) == v.signals_dict(r, 5000, 7)
+    nan = rec(9, psi=math.nan, u_psi=math.inf)
+    assert json.loads(v.signals_json(nan)) == v.signals_dict(nan)
+    assert json.loads(v.signals_json(nan))["psi"] is None
+    for ns, th, ps, ph in ((0, 0.0, 0.0, 0.0), (1_765_000_000_123_456_789, 0.7, -3.1, 0.6)):
+        assert json.loads(viz.transforms_json(ns, th, ps, ph)) == \
+            json.loads(json.dumps(viz.transforms(ns, th, ps, ph)))
