@@ -21,13 +21,14 @@ import argparse
 import json
 import os
 import socket
-import statistics
 import struct
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+
+from bench_telemetry import compare, loop_figures
 
 
 class Client(threading.Thread):
@@ -92,15 +93,8 @@ def run(seconds: float, *, server: bool) -> dict:
         r = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if client:
             client.join(timeout=40)
-    if r.returncode != 0:
-        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-2000:]}")
-    s = json.loads(r.stdout)
-    lp = s["loop"]
-    out = {k: lp[k] for k in ("wake_lateness_us", "compute_us", "completion_us", "overruns",
-                              "missed_gt_1ms")}
-    out["ticks"] = s["ticks"]
-    out["dropped"] = s["records"]["dropped"]
-    rt = lp.get("realtime") or {}
+    s, out = loop_figures(r)
+    rt = s["loop"].get("realtime") or {}
     out["realtime"] = {k: (v.get("applied") if isinstance(v, dict) else v) for k, v in rt.items()}
     if client:
         out["client_connected"] = client.connected
@@ -121,23 +115,8 @@ def main() -> None:
         for name in order:
             runs[name].append(run(args.seconds, server=name == "on"))
             time.sleep(0.5)
-    summary = {}
-    for name, rs in runs.items():
-        summary[name] = {
-            "wake_p99_us": statistics.median(r["wake_lateness_us"]["p99"] for r in rs),
-            "wake_p999_us": statistics.median(r["wake_lateness_us"]["p999"] for r in rs),
-            "completion_p99_us": statistics.median(r["completion_us"]["p99"] for r in rs),
-            "compute_p50_us": statistics.median(r["compute_us"]["p50"] for r in rs),
-            "overruns": sum(r["overruns"] for r in rs),
-            "missed_gt_1ms": sum(r["missed_gt_1ms"] for r in rs),
-            "dropped": sum(r["dropped"] or 0 for r in rs),
-        }
+    summary, verdict = compare(runs)
     summary["on"]["client_messages"] = [r.get("client_messages") for r in runs["on"]]
-    verdict = {}
-    for key in ("wake_p99_us", "completion_p99_us"):
-        off, on = summary["off"][key], summary["on"][key]
-        allowed = off + max(0.10 * off, 2.0)
-        verdict[key] = {"off": off, "on": on, "allowed": round(allowed, 3), "pass": on <= allowed}
     json.dump({"seconds": args.seconds, "repeat": args.repeat, "cpus": os.cpu_count(),
                "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
                "summary": summary, "target": verdict, "runs": runs}, sys.stdout, indent=1)

@@ -55,6 +55,20 @@ class GroundStation:
         self.sock.close()
 
 
+def loop_figures(r: subprocess.CompletedProcess) -> tuple[dict, dict]:
+    """The summary of a finished ``run --json`` and its loop figures; exits on a failed run. Also
+    used by bench_foxglove.py."""
+    if r.returncode != 0:
+        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-2000:]}")
+    s = json.loads(r.stdout)
+    lp = s["loop"]
+    out = {k: lp[k] for k in ("wake_lateness_us", "compute_us", "completion_us", "overruns",
+                              "missed_gt_1ms")}
+    out["ticks"] = s["ticks"]
+    out["dropped"] = s["records"]["dropped"]
+    return s, out
+
+
 def run(seconds: float, *, telemetry: bool, gcs: GroundStation) -> dict:
     with tempfile.TemporaryDirectory() as d:
         key = os.path.join(d, "k.key")
@@ -71,20 +85,35 @@ def run(seconds: float, *, telemetry: bool, gcs: GroundStation) -> dict:
         env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
         before = gcs.datagrams
         r = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    if r.returncode != 0:
-        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-2000:]}")
-    s = json.loads(r.stdout)
+    s, out = loop_figures(r)
     lp = s["loop"]
-    out = {k: lp[k] for k in ("wake_lateness_us", "compute_us", "completion_us", "overruns",
-                              "missed_gt_1ms")}
-    out["ticks"] = s["ticks"]
-    out["dropped"] = s["records"]["dropped"]
     out["sched_fifo"] = (lp["realtime"].get("sched_fifo") or {}).get("applied") if isinstance(
         lp["realtime"].get("sched_fifo"), dict) else None
     out["datagrams_received"] = gcs.datagrams - before
     if telemetry:
         out["telemetry_sent"] = s.get("telemetry", {}).get("sent")
     return out
+
+
+def compare(runs: dict[str, list[dict]]) -> tuple[dict, dict]:
+    """The medians of each side's runs and the target's verdict: with the feature on, the wake
+    p99 and the completion p99 within max(10 %, 2 us) of off. Also used by bench_foxglove.py."""
+    summary = {}
+    for name, rs in runs.items():
+        summary[name] = {
+            "wake_p99_us": statistics.median(r["wake_lateness_us"]["p99"] for r in rs),
+            "wake_p999_us": statistics.median(r["wake_lateness_us"]["p999"] for r in rs),
+            "completion_p99_us": statistics.median(r["completion_us"]["p99"] for r in rs),
+            "compute_p50_us": statistics.median(r["compute_us"]["p50"] for r in rs),
+            "overruns": sum(r["overruns"] for r in rs),
+            "dropped": sum(r["dropped"] or 0 for r in rs),
+        }
+    verdict = {}
+    for key in ("wake_p99_us", "completion_p99_us"):
+        off, on = summary["off"][key], summary["on"][key]
+        allowed = off + max(0.10 * off, 2.0)
+        verdict[key] = {"off": off, "on": on, "allowed": allowed, "pass": on <= allowed}
+    return summary, verdict
 
 
 def main() -> None:
@@ -102,21 +131,7 @@ def main() -> None:
                 time.sleep(0.5)
     finally:
         gcs.close()
-    summary = {}
-    for name, rs in runs.items():
-        summary[name] = {
-            "wake_p99_us": statistics.median(r["wake_lateness_us"]["p99"] for r in rs),
-            "wake_p999_us": statistics.median(r["wake_lateness_us"]["p999"] for r in rs),
-            "completion_p99_us": statistics.median(r["completion_us"]["p99"] for r in rs),
-            "compute_p50_us": statistics.median(r["compute_us"]["p50"] for r in rs),
-            "overruns": sum(r["overruns"] for r in rs),
-            "dropped": sum(r["dropped"] or 0 for r in rs),
-        }
-    verdict = {}
-    for key in ("wake_p99_us", "completion_p99_us"):
-        off, on = summary["off"][key], summary["on"][key]
-        allowed = off + max(0.10 * off, 2.0)
-        verdict[key] = {"off": off, "on": on, "allowed": allowed, "pass": on <= allowed}
+    summary, verdict = compare(runs)
     json.dump({"seconds": args.seconds, "repeat": args.repeat, "summary": summary, "target": verdict,
                "pass": all(v["pass"] for v in verdict.values()), "runs": runs}, sys.stdout, indent=1)
     sys.stdout.write("\n")

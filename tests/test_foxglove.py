@@ -51,13 +51,18 @@ def start_run(tmp_path, port, *extra, duration="2.5"):
                             env=clean_env(), start_new_session=True)
 
 
+def kill(proc) -> None:
+    """The daemon and its sidecar, if still running (a leaked daemon spins at SCHED_FIFO)."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 def finish(proc, timeout=60):
     try:
         out, err = proc.communicate(timeout=timeout)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill(proc)
     return out, err
 
 
@@ -120,9 +125,7 @@ def test_live_client_sees_the_run_as_logged(tmp_path):
             got = read_messages(ws, channels)
         out, err = finish(proc)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill(proc)
     assert proc.returncode == 0, err
     summary = json.loads(out)
     assert summary["records"]["dropped"] == 0 and summary["records"]["gaps"] == 0
@@ -231,12 +234,11 @@ def test_slow_and_vanished_clients_never_stall_the_loop_or_the_log(tmp_path):
                 gone.socket.close()
             out, err = finish(proc)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill(proc)
     assert proc.returncode == 0, err
     s = json.loads(out)
-    assert s["final_state"] == "DISARMED" and not s["failsafe_reason"] and s["records"]["dropped"] == 0 and s["records"]["gaps"] == 0
+    assert s["final_state"] == "DISARMED" and not s["failsafe_reason"]
+    assert s["records"]["dropped"] == 0 and s["records"]["gaps"] == 0
     # every record the loop wrote reached the log (a stalled sidecar would have tripped the
     # loop's sidecar watch into FAILSAFE above)
     assert s["log"]["messages"] == s["records"]["written"] and s["log"]["missing"] == 0
@@ -318,17 +320,13 @@ def test_every_panel_of_the_layout_points_at_a_logged_topic(lockstep_log):
         if field:
             assert field in first[topic], f"{pid}: {topic}.{field} is not a field of {topic}"
     # every panel of the mosaic has a config, and every config is in the mosaic
-    seen = []
-
-    def walk(n):
-        if isinstance(n, str):
-            seen.append(n)
-        else:
-            walk(n["first"])
-            walk(n["second"])
-
-    walk(layout["layout"])
-    assert sorted(seen) == sorted(layout["configById"])
+    sys.path.insert(0, str(LAYOUT.parent))
+    try:
+        import render
+    finally:
+        sys.path.remove(str(LAYOUT.parent))
+    seen = [pid for pid, _ in render.panels(layout)]
+    assert sorted(seen) == sorted(layout["configById"]) and len(seen) == len(set(seen))
 
 
 def test_the_layout_picture_script_draws_a_real_log(lockstep_log, tmp_path):
