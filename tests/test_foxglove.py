@@ -237,7 +237,7 @@ def test_slow_and_vanished_clients_never_stall_the_loop_or_the_log(tmp_path):
         kill(proc)
     assert proc.returncode == 0, err
     s = json.loads(out)
-    assert s["final_state"] == "DISARMED" and not s["failsafe_reason"]
+    assert s["final_state"] == "DISARMED" and not s["failsafe_reason"], (s["failsafe_reason"], err)
     assert s["records"]["dropped"] == 0 and s["records"]["gaps"] == 0
     # every record the loop wrote reached the log (a stalled sidecar would have tripped the
     # loop's sidecar watch into FAILSAFE above)
