@@ -410,13 +410,15 @@ def parse_endpoint(value: str) -> tuple[str, int]:
 
 
 def sdk_available() -> bool:
-    """Is the foxglove-sdk package installed? Looks it up without importing it. Lifecycle side."""
+    """Is the foxglove-sdk package installed? Looks it up without importing it (a submodule's
+    spec would import the package, its native library with it, into the loop's process).
+    Lifecycle side."""
     import importlib.util
     try:
-        return importlib.util.find_spec("foxglove") is not None and \
-            importlib.util.find_spec("foxglove.websocket") is not None
+        spec = importlib.util.find_spec("foxglove")
     except (ImportError, ValueError):
         return False
+    return spec is not None and spec.submodule_search_locations is not None
 
 
 class FoxgloveLive:

@@ -224,6 +224,9 @@ def test_slow_and_vanished_clients_never_stall_the_loop_or_the_log(tmp_path):
         sidecar = json.loads(r.stdout)["sidecar_pid"]
         holders = _listening_pids(port)
         assert sidecar in holders and proc.pid not in holders, (sidecar, proc.pid, holders)
+        # and the SDK's native library is loaded in the sidecar only, never in the loop's process
+        assert "_foxglove_py" in Path(f"/proc/{sidecar}/maps").read_text()
+        assert "_foxglove_py" not in Path(f"/proc/{proc.pid}/maps").read_text()
         with ws_sync.connect(f"ws://127.0.0.1:{port}", sock=raw, subprotocols=[SUBPROTOCOL],
                              max_queue=1, open_timeout=5, max_size=None) as slow:
             handshake(slow)          # subscribed; from here on it reads nothing
