@@ -344,3 +344,16 @@ def test_the_layout_picture_script_draws_a_real_log(lockstep_log, tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "docs" / "foxglove" / "render.py"), str(bad),
                         "--out", str(tmp_path / "b.png")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "bad.mcap" in r.stderr
+    # a log of the ticks only (as written before these topics): said so, exit 2
+    from mcap.writer import Writer
+    old = tmp_path / "old.mcap"
+    with open(old, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("tdfh.Tick", "jsonschema", b'{"type":"object"}')
+        ch = w.register_channel("/tdfh/tick", "json", sid)
+        w.add_message(ch, log_time=1, publish_time=1, data=b'{"seq":0}')
+        w.finish()
+    r = subprocess.run([sys.executable, str(ROOT / "docs" / "foxglove" / "render.py"), str(old),
+                        "--out", str(tmp_path / "o.png")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no /tdfh/signals" in r.stderr and "Traceback" not in r.stderr
