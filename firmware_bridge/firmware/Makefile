@@ -2,7 +2,9 @@
 #
 #   make test        host build with gcc (-Wall -Wextra -Werror), run the vector and scenario tests
 #   make asan        the same under AddressSanitizer and UBSan
-#   make board-check the board layer compiled for syntax and warnings on the host (no hardware)
+#   make board-check the board layers and main.c compiled for syntax and warnings on the host
+#   make sitl        the firmware in the loop: main.c on the host board (board/sitl/), the binary
+#                    $(BUILD)/tdfh-sitl that `python -m hil serial --mcu sitl` runs (docs/hil.md)
 #   make firmware    the Nucleo-F446RE image with arm-none-eabi-gcc (FW_DEFS=-DTDFH_USE_CAN=1: the CAN
 #                    link; see firmware_bridge/PROTOCOL.md)
 #
@@ -19,7 +21,7 @@ DATA := $(HERE)..
 CORE := $(HERE)tdfh_proto.c $(HERE)tdfh_mcu.c
 HDRS := $(HERE)tdfh_proto.h $(HERE)tdfh_mcu.h $(HERE)tests/testutil.h
 
-.PHONY: test asan board-check firmware clean
+.PHONY: test asan board-check sitl firmware clean
 
 $(BUILD)/test_vectors: $(HERE)tests/test_vectors.c $(CORE) $(HDRS)
 	@mkdir -p $(BUILD)
@@ -42,8 +44,17 @@ asan:
 
 board-check:
 	$(CC) -std=c99 $(WARN) -fsyntax-only -I$(HERE) $(HERE)board/nucleo_f446re/board.c
-	$(CC) -std=c99 $(WARN) -fsyntax-only -I$(HERE) $(HERE)board/nucleo_f446re/main.c
+	$(CC) -std=c99 $(WARN) -fsyntax-only -I$(HERE) $(HERE)main.c
 	$(CC) -std=c99 $(WARN) -fsyntax-only -I$(HERE) $(HERE)board/nucleo_f446re/startup.c
+	$(CC) -std=c99 $(WARN) -fsyntax-only -I$(HERE) $(HERE)board/sitl/board.c
+
+SITL_SRC := $(HERE)main.c $(HERE)board/sitl/board.c $(CORE)
+
+$(BUILD)/tdfh-sitl: $(SITL_SRC) $(HERE)board/board.h $(HERE)tdfh_proto.h $(HERE)tdfh_mcu.h
+	@mkdir -p $(BUILD)
+	$(CC) $(CFLAGS) $(WARN) -I$(HERE) -o $@ $(SITL_SRC)
+
+sitl: $(BUILD)/tdfh-sitl
 
 ARM_CC ?= arm-none-eabi-gcc
 ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -std=c99 -O2 -g \
@@ -53,7 +64,7 @@ firmware:
 	@mkdir -p $(BUILD)/arm
 	$(ARM_CC) $(ARM_FLAGS) $(FW_DEFS) -I$(HERE) -T$(HERE)board/nucleo_f446re/f446re.ld -Wl,--gc-sections \
 		-o $(BUILD)/arm/tdfh-f446re.elf $(HERE)board/nucleo_f446re/startup.c \
-		$(HERE)board/nucleo_f446re/board.c $(HERE)board/nucleo_f446re/main.c $(CORE) -lgcc
+		$(HERE)board/nucleo_f446re/board.c $(HERE)main.c $(CORE) -lgcc
 	arm-none-eabi-objcopy -O binary $(BUILD)/arm/tdfh-f446re.elf $(BUILD)/arm/tdfh-f446re.bin
 	arm-none-eabi-size $(BUILD)/arm/tdfh-f446re.elf
 

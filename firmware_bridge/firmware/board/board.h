@@ -1,6 +1,7 @@
 /*
  * The thin board layer: everything the portable MCU side (tdfh_mcu.c) needs from the hardware.
- * One implementation per board, in its own folder; nucleo_f446re/ is the reference board.
+ * One implementation per board, in its own folder; nucleo_f446re/ is the reference board, sitl/ the
+ * host board (the firmware in the loop of the HIL emulator). main.c runs on every board.
  */
 #ifndef TDFH_BOARD_H
 #define TDFH_BOARD_H
@@ -8,6 +9,11 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "tdfh_mcu.h"
+
+/* the firmware's configuration, before board_init: a board may change the defaults main.c put in
+ * (the Nucleo keeps them; the SITL board takes them from its environment) */
+void board_config(tdfh_mcu_config_t *cfg);
 /* clocks, pins, timers, UART or CAN, watchdog; PWM outputs start at 800/800/centre */
 void board_init(uint16_t servo_center_us);
 /* set by the 1 kHz tick interrupt; returns 1 once per tick */

@@ -116,6 +116,8 @@ static void encoder_timer(uint32_t tim)
     REG(tim + CR1) = 1u;
 }
 
+void board_config(tdfh_mcu_config_t *cfg) { (void)cfg; /* the defaults of main.c */ }
+
 void board_init(uint16_t servo_center_us)
 {
     clock_168mhz();

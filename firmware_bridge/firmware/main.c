@@ -1,15 +1,18 @@
 /*
- * The firmware's main loop: the board layer feeds the portable MCU side (tdfh_mcu.c) and sends
- * what it answers. Build with -DTDFH_USE_CAN=1 for the CAN link, else the serial link.
+ * The firmware's main loop, the same for every board: the board layer (board/board.h) feeds the
+ * portable MCU side (tdfh_mcu.c) and sends what it answers. The Nucleo image and the host SITL
+ * binary (board/sitl/) are both built from this file. Build with -DTDFH_USE_CAN=1 for the CAN
+ * link, else the serial link.
  */
-#include "../board.h"
+#include "board/board.h"
 #include "tdfh_mcu.h"
 
 #ifndef TDFH_USE_CAN
 #define TDFH_USE_CAN 0
 #endif
 
-/* firmware configuration: must match the daemon's [encoder] counts_per_rev (checked at HELLO) */
+/* firmware configuration: must match the daemon's [encoder] counts_per_rev (checked at HELLO); a
+ * board may override it at start (board_config: the SITL board takes it from its environment) */
 #define CFG_WD_MS 50u
 #define CFG_ENC_STUCK_MS 500u
 #define CFG_STATUS_MS 100u
@@ -83,6 +86,7 @@ int main(void)
     cfg.servo_center_us = CFG_SERVO_CENTER_US;
     cfg.pitch_cpr = CFG_PITCH_CPR;
     cfg.yaw_cpr = CFG_YAW_CPR;
+    board_config(&cfg);
     board_init(CFG_SERVO_CENTER_US);
     tdfh_mcu_init(&mcu, &cfg, board_seed());
     /* one HELLO at boot, so a host that is already listening learns the MCU restarted */

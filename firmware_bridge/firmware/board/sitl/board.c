@@ -1,0 +1,257 @@
+/*
+ * Host board (SITL): the firmware's main loop (main.c) and MCU core run as a Linux process, with the
+ * simulated world of the HIL emulator (hil/sitl.py) around it. Not real-time side: this is the board.
+ *
+ *   tick      CLOCK_MONOTONIC, absolute deadlines (clock_nanosleep TIMER_ABSTIME, next += 1 ms);
+ *             a late host runs the missed ticks back to back (the firmware's clock never slips)
+ *   micros    the scheduled time of the current tick (a SysTick that fires on time), from
+ *             TDFH_SITL_T0_US (default 0), wrapping at 2^32
+ *   serial    TDFH_SITL_SERIAL=PATH: a tty (a pty's slave) opened raw and non-blocking; unset: the
+ *             board makes its own pty and prints "sitl: serial pty PATH" on stderr (the daemon
+ *             opens PATH directly, a still world)
+ *   world     TDFH_SITL_WORLD=FD: an inherited AF_UNIX SOCK_SEQPACKET socket (see below); unset:
+ *             a still world (counts 0, e-stop closed, no encoder fault)
+ *   config    TDFH_SITL_WD_MS, TDFH_SITL_ENC_STUCK_MS, TDFH_SITL_CPR override main.c's defaults
+ *   CAN       none (board_can_* receive and send nothing); watchdog: none (the host has its own)
+ *
+ * The world link, one datagram per message, little-endian:
+ *   world -> firmware, 12 bytes: int32 pitch, int32 yaw counts, uint8 e-stop open, uint8 encoder
+ *     fault line, uint16 0. The board keeps the newest one; the counts of tick k are the newest
+ *     datagram when tick k runs.
+ *   firmware -> world, 12 bytes: uint32 tick number (from 0 at boot), uint16 main-rotor, tail-rotor
+ *     and servo widths in us, uint16 0: sent by board_set_pulses, once per tick.
+ * The board exits (status 0) when the world's end of the link closes, and waits at most 5 s for
+ * the world's first datagram at start.
+ */
+#define _GNU_SOURCE
+#include "../board.h"
+
+#include <errno.h>
+#include <fcntl.h>
+#include <poll.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#define PERIOD_NS 1000000L
+#define WORLD_IN_LEN 12
+#define WORLD_OUT_LEN 12
+
+static int serial_fd = -1, world_fd = -1;
+static struct timespec deadline;
+static int tick_due;
+static uint32_t tick_count, t0_us;
+static int32_t enc_pitch, enc_yaw;
+static int estop_open, enc_fault;
+
+static void die(const char *what)
+{
+    fprintf(stderr, "sitl: %s: %s\n", what, strerror(errno));
+    exit(2);
+}
+
+static unsigned long env_num(const char *name, unsigned long lo, unsigned long hi, unsigned long dflt)
+{
+    const char *s = getenv(name);
+    char *end;
+    unsigned long v;
+    if (!s || !*s)
+        return dflt;
+    errno = 0;
+    v = strtoul(s, &end, 10);
+    if (errno || *end || v < lo || v > hi) {
+        fprintf(stderr, "sitl: %s=%s (allowed: %lu to %lu)\n", name, s, lo, hi);
+        exit(2);
+    }
+    return v;
+}
+
+void board_config(tdfh_mcu_config_t *cfg)
+{
+    cfg->wd_ms = (uint16_t)env_num("TDFH_SITL_WD_MS", 1, 255, cfg->wd_ms);
+    cfg->enc_stuck_ms = (uint16_t)env_num("TDFH_SITL_ENC_STUCK_MS", 0, 60000, cfg->enc_stuck_ms);
+    cfg->pitch_cpr = cfg->yaw_cpr = (uint32_t)env_num("TDFH_SITL_CPR", 16, 16777215, cfg->pitch_cpr);
+    t0_us = (uint32_t)env_num("TDFH_SITL_T0_US", 0, 4294967295ul, 0);
+}
+
+static void set_raw(int fd)
+{
+    struct termios t;
+    if (tcgetattr(fd, &t) == 0) {
+        cfmakeraw(&t);
+        (void)tcsetattr(fd, TCSANOW, &t);
+    }
+}
+
+static void open_serial(void)
+{
+    const char *path = getenv("TDFH_SITL_SERIAL");
+    if (path && *path) {
+        serial_fd = open(path, O_RDWR | O_NOCTTY | O_NONBLOCK | O_CLOEXEC);
+        if (serial_fd < 0)
+            die(path);
+        set_raw(serial_fd);
+        return;
+    }
+    serial_fd = posix_openpt(O_RDWR | O_NOCTTY | O_NONBLOCK);
+    if (serial_fd < 0 || grantpt(serial_fd) || unlockpt(serial_fd))
+        die("posix_openpt");
+    {
+        /* held open so that the master never reads EIO while no daemon has the pty open */
+        int slave = open(ptsname(serial_fd), O_RDWR | O_NOCTTY);
+        if (slave < 0)
+            die("pty slave");
+        set_raw(slave);
+        fprintf(stderr, "sitl: serial pty %s\n", ptsname(serial_fd));
+    }
+}
+
+static void world_take(const uint8_t *d)
+{
+    enc_pitch = (int32_t)((uint32_t)d[0] | (uint32_t)d[1] << 8 | (uint32_t)d[2] << 16 | (uint32_t)d[3] << 24);
+    enc_yaw = (int32_t)((uint32_t)d[4] | (uint32_t)d[5] << 8 | (uint32_t)d[6] << 16 | (uint32_t)d[7] << 24);
+    estop_open = d[8] ? 1 : 0;
+    enc_fault = d[9] ? 1 : 0;
+}
+
+/* drain the world's datagrams, keeping the newest; exits when the world has gone */
+static void world_poll(void)
+{
+    uint8_t d[WORLD_IN_LEN + 4];
+    ssize_t n;
+    if (world_fd < 0)
+        return;
+    for (;;) {
+        n = recv(world_fd, d, sizeof d, MSG_DONTWAIT);
+        if (n == WORLD_IN_LEN)
+            world_take(d);
+        else if (n == 0)
+            exit(0);
+        else if (n < 0) {
+            if (errno == EAGAIN || errno == EWOULDBLOCK)
+                return;
+            if (errno == EINTR)
+                continue;
+            exit(0);
+        } else {
+            fprintf(stderr, "sitl: world datagram of %ld bytes (want %d)\n", (long)n, WORLD_IN_LEN);
+            exit(2);
+        }
+    }
+}
+
+void board_init(uint16_t servo_center_us)
+{
+    unsigned long fd = env_num("TDFH_SITL_WORLD", 0, 1 << 20, (unsigned long)-1 >> 1);
+    (void)servo_center_us;
+    open_serial();
+    if (fd != (unsigned long)-1 >> 1) {
+        struct pollfd p;
+        world_fd = (int)fd;
+        p.fd = world_fd;
+        p.events = POLLIN;
+        if (poll(&p, 1, 5000) != 1) {
+            fprintf(stderr, "sitl: no datagram from the world (fd %d) within 5 s\n", world_fd);
+            exit(2);
+        }
+        world_poll();
+    }
+    clock_gettime(CLOCK_MONOTONIC, &deadline);
+}
+
+int board_tick_pending(void)
+{
+    if (tick_due) {
+        tick_due = 0;
+        return 1;
+    }
+    deadline.tv_nsec += PERIOD_NS;
+    if (deadline.tv_nsec >= 1000000000L) {
+        deadline.tv_nsec -= 1000000000L;
+        deadline.tv_sec++;
+    }
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &deadline, NULL) == EINTR)
+        ;
+    /* the bytes that came during the sleep are read (main.c's receive) before this tick runs */
+    tick_due = 1;
+    return 0;
+}
+
+uint32_t board_micros(void) { return t0_us + tick_count * 1000u; }
+
+void board_encoders(int32_t *pitch, int32_t *yaw)
+{
+    world_poll();
+    *pitch = enc_pitch;
+    *yaw = enc_yaw;
+}
+
+int board_estop_open(void) { return estop_open; }
+
+int board_encoder_fault(void) { return enc_fault; }
+
+void board_set_pulses(uint16_t mr_us, uint16_t tr_us, uint16_t servo_us)
+{
+    uint8_t d[WORLD_OUT_LEN];
+    uint32_t k = tick_count++;
+    d[0] = (uint8_t)k;
+    d[1] = (uint8_t)(k >> 8);
+    d[2] = (uint8_t)(k >> 16);
+    d[3] = (uint8_t)(k >> 24);
+    d[4] = (uint8_t)mr_us;
+    d[5] = (uint8_t)(mr_us >> 8);
+    d[6] = (uint8_t)tr_us;
+    d[7] = (uint8_t)(tr_us >> 8);
+    d[8] = (uint8_t)servo_us;
+    d[9] = (uint8_t)(servo_us >> 8);
+    d[10] = d[11] = 0;
+    if (world_fd >= 0 && send(world_fd, d, sizeof d, MSG_DONTWAIT | MSG_NOSIGNAL) < 0 &&
+        errno != EAGAIN && errno != EWOULDBLOCK)
+        exit(0); /* the world has gone */
+}
+
+size_t board_serial_read(uint8_t *buf, size_t cap)
+{
+    ssize_t n = read(serial_fd, buf, cap);
+    return n > 0 ? (size_t)n : 0u; /* EAGAIN, or no peer on the pty: nothing received */
+}
+
+void board_serial_write(const uint8_t *buf, size_t n)
+{
+    while (n > 0) {
+        ssize_t w = write(serial_fd, buf, n);
+        if (w <= 0)
+            return; /* a full buffer or no peer: the bytes are lost, as on a UART */
+        buf += w;
+        n -= (size_t)w;
+    }
+}
+
+int board_can_recv(uint32_t *id, uint8_t data[8], uint8_t *dlc)
+{
+    (void)id;
+    (void)data;
+    (void)dlc;
+    return 0;
+}
+
+int board_can_send(uint32_t id, const uint8_t *data, uint8_t dlc)
+{
+    (void)id;
+    (void)data;
+    (void)dlc;
+    return 0;
+}
+
+void board_kick_watchdog(void) {}
+
+uint32_t board_seed(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (uint32_t)t.tv_nsec ^ (uint32_t)getpid() << 16;
+}
