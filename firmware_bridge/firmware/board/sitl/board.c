@@ -3,7 +3,10 @@
  * simulated world of the HIL emulator (hil/sitl.py) around it. Not real-time side: this is the board.
  *
  *   tick      CLOCK_MONOTONIC, absolute deadlines (clock_nanosleep TIMER_ABSTIME, next += 1 ms);
- *             a late host runs the missed ticks back to back (the firmware's clock never slips)
+ *             a host up to 100 ms late runs the missed ticks back to back; beyond that they are
+ *             skipped and counted (the MCU's clock pauses with its host, as the Python MCU's does)
+ *   lockstep  the firmware never runs ahead of its world: before tick k it waits for the world's
+ *             answer to tick k-1, at most 100 ms (then the tick runs on the last counts)
  *   micros    the scheduled time of the current tick (a SysTick that fires on time), from
  *             TDFH_SITL_T0_US (default 0), wrapping at 2^32
  *   serial    TDFH_SITL_SERIAL=PATH: a tty (a pty's slave) opened raw and non-blocking; unset: the
@@ -19,7 +22,8 @@
  *     fault line, uint16 0. The board keeps the newest one; the counts of tick k are the newest
  *     datagram when tick k runs.
  *   firmware -> world, 12 bytes: uint32 tick number (from 0 at boot), uint16 main-rotor, tail-rotor
- *     and servo widths in us, uint16 0: sent by board_set_pulses, once per tick.
+ *     and servo widths in us, uint16 ticks skipped so far (saturating): sent by board_set_pulses,
+ *     once per tick. The world answers every one with exactly one datagram, and sends one first.
  * The board exits (status 0) when the world's end of the link closes, and waits at most 5 s for
  * the world's first datagram at start.
  */
@@ -38,13 +42,15 @@
 #include <unistd.h>
 
 #define PERIOD_NS 1000000L
+#define CATCH_UP_NS 100000000L
+#define WORLD_WAIT_MS 100
 #define WORLD_IN_LEN 12
 #define WORLD_OUT_LEN 12
 
 static int serial_fd = -1, world_fd = -1;
 static struct timespec deadline;
 static int tick_due;
-static uint32_t tick_count, t0_us;
+static uint32_t tick_count, t0_us, world_count, skipped;
 static int32_t enc_pitch, enc_yaw;
 static int estop_open, enc_fault;
 
@@ -127,8 +133,10 @@ static void world_poll(void)
         return;
     for (;;) {
         n = recv(world_fd, d, sizeof d, MSG_DONTWAIT);
-        if (n == WORLD_IN_LEN)
+        if (n == WORLD_IN_LEN) {
             world_take(d);
+            world_count++;
+        }
         else if (n == 0)
             exit(0);
         else if (n < 0) {
@@ -176,6 +184,16 @@ int board_tick_pending(void)
     }
     while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &deadline, NULL) == EINTR)
         ;
+    {
+        struct timespec now;
+        long late;
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        late = (long)(now.tv_sec - deadline.tv_sec) * 1000000000L + (now.tv_nsec - deadline.tv_nsec);
+        if (late > CATCH_UP_NS) { /* the host was away: the missed ticks are skipped, not run */
+            skipped += (uint32_t)(late / PERIOD_NS);
+            deadline = now;
+        }
+    }
     /* the bytes that came during the sleep are read (main.c's receive) before this tick runs */
     tick_due = 1;
     return 0;
@@ -186,6 +204,13 @@ uint32_t board_micros(void) { return t0_us + tick_count * 1000u; }
 void board_encoders(int32_t *pitch, int32_t *yaw)
 {
     world_poll();
+    if (world_fd >= 0 && world_count < tick_count + 1u) { /* the world's answer to the last tick */
+        struct pollfd p;
+        p.fd = world_fd;
+        p.events = POLLIN;
+        if (poll(&p, 1, WORLD_WAIT_MS) == 1)
+            world_poll(); /* else: the tick runs on the last counts */
+    }
     *pitch = enc_pitch;
     *yaw = enc_yaw;
 }
@@ -208,7 +233,8 @@ void board_set_pulses(uint16_t mr_us, uint16_t tr_us, uint16_t servo_us)
     d[7] = (uint8_t)(tr_us >> 8);
     d[8] = (uint8_t)servo_us;
     d[9] = (uint8_t)(servo_us >> 8);
-    d[10] = d[11] = 0;
+    d[10] = (uint8_t)(skipped > 0xFFFFu ? 0xFFu : skipped);
+    d[11] = (uint8_t)(skipped > 0xFFFFu ? 0xFFu : skipped >> 8);
     if (world_fd >= 0 && send(world_fd, d, sizeof d, MSG_DONTWAIT | MSG_NOSIGNAL) < 0 &&
         errno != EAGAIN && errno != EWOULDBLOCK)
         exit(0); /* the world has gone */
