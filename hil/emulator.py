@@ -57,6 +57,8 @@ class Emulator:
     """Transport-independent core; ``SerialEmulator`` and ``CanEmulator`` move the bytes."""
 
     kind = "?"
+    #: which implementation of the MCU's rules ran (the summary says it)
+    mcu_implementation = "python (hil/mcu.py)"
 
     def __init__(self, cfg, scenario, *, seed: int = 0, wd_ms: int = 50, enc_stuck_ms: int = 500,
                  pitch_cpr: int | None = None, yaw_cpr: int | None = None,
@@ -97,6 +99,7 @@ class Emulator:
         self.stall_until = 0
         self.disconnected_until = 0
         self.estop = False
+        self.enc_line = False     # the board's encoder-fault line (enc-fault)
         self._ends: list[tuple[int, Fault]] = []
         self.last_cmd_ns = 0
         self.stop_requested = False
@@ -163,29 +166,36 @@ class Emulator:
             _, _seq, mr, tr, word = C.COMMAND_S.unpack(p)
             armed = bool(word & C.CMD_ARMED)
             ok = self.mcu.on_command(mr, tr, word & C.CMD_SERVO_MASK, armed, (word & C.CMD_RESERVED) >> 13)
-            if not ok:
-                return
-            self.commands_seen += 1
-            self.last_cmd_ns = now
-            if armed:
-                self.commands_armed += 1
-                if self.first_armed_ns is None:
-                    self.first_armed_ns = now
-                    if self.fault_clock == "arm":
-                        self.origin_ns = now
-                        self.log(f"first armed command at {self.now_s(now):.3f} s: the fault clock starts")
-            elif mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
-                for f in self.faults:
-                    if f.injected_ns and f.zero_command_ms is None:
-                        f.zero_command_ms = (now - f.injected_ns) / 1e6
+            if ok:
+                self._count_command(mr, tr, armed, now)
             return
+        self._count_request(t)
+        reply = self.mcu.on_payload(p)
+        if reply is not None:
+            self._replies.append(reply)
+
+    def _count_command(self, mr: int, tr: int, armed: bool, now: int) -> None:
+        """A command the MCU took: the counters, the fault clock (the first armed command) and the
+        time from each fault to the host's first zero command."""
+        self.commands_seen += 1
+        self.last_cmd_ns = now
+        if armed:
+            self.commands_armed += 1
+            if self.first_armed_ns is None:
+                self.first_armed_ns = now
+                if self.fault_clock == "arm":
+                    self.origin_ns = now
+                    self.log(f"first armed command at {self.now_s(now):.3f} s: the fault clock starts")
+        elif mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+            for f in self.faults:
+                if f.injected_ns and f.zero_command_ms is None:
+                    f.zero_command_ms = (now - f.injected_ns) / 1e6
+
+    def _count_request(self, t: int) -> None:
         if t == C.HELLO_REQ:
             self.hello_requests += 1
         elif t == C.CALIB:
             self.calib_frames += 1
-        reply = self.mcu.on_payload(p)
-        if reply is not None:
-            self._replies.append(reply)
 
     # ------------------------------------------------------------------ faults
     def _inject(self, f: Fault, now: int) -> None:
@@ -209,6 +219,8 @@ class Emulator:
             f.notes["phi_stuck"] = round(self.plant.phi, 4)
         elif kind == "estop":
             self.estop = True
+        elif kind == "enc-fault":
+            self.enc_line = True
         elif kind == "drop":
             self.drop = f.arg
         elif kind == "bitflip":
@@ -247,6 +259,8 @@ class Emulator:
             self.plant.servo_stuck = False
         elif kind == "estop":
             self.estop = False
+        elif kind == "enc-fault":
+            self.enc_line = False
         elif kind == "disconnect":
             self.reconnect()
         self.log(f"fault {kind} ended at {f.ended_s:.3f} s")
@@ -263,6 +277,28 @@ class Emulator:
                     self._end(item[1], now)
 
     # ------------------------------------------------------------------ the tick
+    def _track_outputs(self, mr: int, tr: int, servo: int, cal_state: int, armed: bool, now: int) -> None:
+        """The MCU's outputs of this tick, for the summary: what a rebooted MCU drove (it must stay
+        at the zero command), the output changes, and the time from each fault to zero outputs."""
+        if self.resets:
+            n = self.resets[-1].notes
+            pulse = mr if mr > tr else tr
+            if pulse > n["max_esc_us_after"]:
+                n["max_esc_us_after"] = pulse
+            if armed:
+                n["armed_after"] = True
+        if self._out_room:
+            out = (mr, tr, servo, cal_state)
+            if out != self._out_last:
+                self._out_last = out
+                self.output_changes.append([round(self.now_s(now), 4), *out])
+                self._out_room = len(self.output_changes) < OUTPUT_CHANGES_MAX
+        if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+            self.outputs_zero_ticks += 1
+            for f in self.faults:
+                if f.injected_ns and f.outputs_zero_ms is None:
+                    f.outputs_zero_ms = (now - f.injected_ns) / 1e6
+
     def tick(self, now: int) -> None:
         """One millisecond of the MCU and the plant."""
         self._faults(now)
@@ -289,14 +325,8 @@ class Emulator:
             pc = (pc - self.count0[0] + 0x80000000) % 0x100000000 - 0x80000000
             yc = (yc - self.count0[1] + 0x80000000) % 0x100000000 - 0x80000000
         mcu = self.mcu
-        flags = mcu.tick(pc, yc, self.estop, False)
-        if self.resets:   # what the rebooted MCU drove (it must stay at the zero command)
-            n = self.resets[-1].notes
-            pulse = mcu.out_mr if mcu.out_mr > mcu.out_tr else mcu.out_tr
-            if pulse > n["max_esc_us_after"]:
-                n["max_esc_us_after"] = pulse
-            if mcu.armed:
-                n["armed_after"] = True
+        flags = mcu.tick(pc, yc, self.estop, self.enc_line)
+        self._track_outputs(mcu.out_mr, mcu.out_tr, mcu.out_servo, mcu.cal_state, mcu.armed, now)
         if mcu.wd_trips != self._wd_seen:
             self._wd_seen = mcu.wd_trips
             self.watchdog.append({"t_s": round(self.now_s(now), 4),
@@ -304,17 +334,6 @@ class Emulator:
                                   if self.last_cmd_ns else None,
                                   "mcu_ticks_since_last_command": mcu.now_ms - mcu.last_cmd_ms})
             self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
-        if self._out_room:
-            out = (mcu.out_mr, mcu.out_tr, mcu.out_servo, mcu.cal_state)
-            if out != self._out_last:
-                self._out_last = out
-                self.output_changes.append([round(self.now_s(now), 4), *out])
-                self._out_room = len(self.output_changes) < OUTPUT_CHANGES_MAX
-        if mcu.outputs_zero:
-            self.outputs_zero_ticks += 1
-            for f in self.faults:
-                if f.injected_ns and f.outputs_zero_ms is None:
-                    f.outputs_zero_ms = (now - f.injected_ns) / 1e6
         t_us = int(self.t0_us + k * self.us_per_tick) & 0xFFFFFFFF
         sensor = (mcu.frame_seq, t_us, pc, yc, flags)
         extra = self._replies
@@ -346,34 +365,13 @@ class Emulator:
         """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``; with
         ``host_gone_s``, also once the host's loop has sent commands (``HOST_LOOP_COMMANDS``) and
         then none for that long while the link was up (the daemon exited)."""
-        _timer_slack(1000)
-        self.nice_applied = None
-        if self.nice:
-            try:   # a CFS priority for this thread only (Linux), never a real-time policy
-                os.setpriority(os.PRIO_PROCESS, 0, self.nice)
-                self.nice_applied = self.nice
-            except OSError:
-                self.nice_applied = "not permitted"
+        end, gone_ns = self._begin(duration, host_gone_s)
         now = time.perf_counter_ns
-        self.t_start_ns = now()
-        if self.fault_clock == "start":
-            self.origin_ns = self.t_start_ns
-        end = self.t_start_ns + int(duration * 1e9) if duration else None
         deadline = self.t_start_ns
         sleep = time.sleep
-        gone_ns = int(host_gone_s * 1e9) if host_gone_s else 0
-        self.ended = "stopped"
         while not self.stop_requested and not (stop is not None and stop()):
             t = now()
-            if end is not None and t >= end:
-                self.ended = "duration"
-                break
-            # the host's loop has run (a stream of commands, not the one its start-up sends: the
-            # daemon's real-time setup can take seconds after that) and then gone quiet
-            if (gone_ns and self.commands_seen >= HOST_LOOP_COMMANDS and t - self.last_cmd_ns > gone_ns
-                    and t - self.disconnected_until > gone_ns):
-                self.ended = "host gone"
-                self.log(f"no command from the host for {host_gone_s:g} s: it has gone, exiting")
+            if self._ending(t, end, gone_ns):
                 break
             if t < deadline:
                 sleep((deadline - t) * 1e-9)
@@ -394,6 +392,39 @@ class Emulator:
             deadline += PERIOD_NS
         return self.summary()
 
+    def _begin(self, duration: float | None, host_gone_s: float | None) -> tuple[int | None, int]:
+        """Before the first tick: timer slack, the CFS nice value, the clocks. Returns the end time
+        (ns, or None) and the host-gone limit (ns, 0 = off)."""
+        _timer_slack(1000)
+        self.nice_applied = None
+        if self.nice:
+            try:   # a CFS priority for this thread only (Linux), never a real-time policy
+                os.setpriority(os.PRIO_PROCESS, 0, self.nice)
+                self.nice_applied = self.nice
+            except OSError:
+                self.nice_applied = "not permitted"
+        self.t_start_ns = time.perf_counter_ns()
+        if self.fault_clock == "start":
+            self.origin_ns = self.t_start_ns
+        self.ended = "stopped"
+        self._gone_s = host_gone_s
+        end = self.t_start_ns + int(duration * 1e9) if duration else None
+        return end, int(host_gone_s * 1e9) if host_gone_s else 0
+
+    def _ending(self, t: int, end: int | None, gone_ns: int) -> bool:
+        """True (and ``ended`` set) once the duration is over or the host has gone."""
+        if end is not None and t >= end:
+            self.ended = "duration"
+            return True
+        # the host's loop has run (a stream of commands, not the one its start-up sends: the
+        # daemon's real-time setup can take seconds after that) and then gone quiet
+        if (gone_ns and self.commands_seen >= HOST_LOOP_COMMANDS and t - self.last_cmd_ns > gone_ns
+                and t - self.disconnected_until > gone_ns):
+            self.ended = "host gone"
+            self.log(f"no command from the host for {self._gone_s:g} s: it has gone, exiting")
+            return True
+        return False
+
     def _fault_report(self, f: Fault) -> dict:
         """A fault's report with the operator's clock added: ``scenario_s`` is the daemon's scenario
         time at injection (seconds after the first armed command, less the config's esc.arm_time,
@@ -408,7 +439,8 @@ class Emulator:
         m = self.mcu
         p = self.plant.plant
         return {
-            "transport": self.kind, **self.describe(), "nice": getattr(self, "nice_applied", None),
+            "transport": self.kind, "mcu_implementation": self.mcu_implementation, **self.describe(),
+            "nice": getattr(self, "nice_applied", None),
             "ended": getattr(self, "ended", None),
             "duration_s": round(self.now_s(), 3), "ticks": self.ticks, "late_ticks": self.late_ticks,
             "max_late_ms": round(self.max_late_ns / 1e6, 3), "skipped_ticks": self.skipped_ticks,

@@ -18,6 +18,7 @@ emulator's start). A schedule file is TOML::
 | ``envelope`` | ms (optional) | the pitch encoder reads 1.5 rad, beyond the stops |
 | ``servo-stuck`` | ms (optional) | the tilt servo stops following its pulse |
 | ``estop`` | ms (optional) | the e-stop input opens (and closes again after ARG ms) |
+| ``enc-fault`` | ms (optional) | the board's encoder-fault line reports a fault (line break, ...) |
 | ``drop`` | probability | from T on, each frame is lost with this probability, both directions |
 | ``bitflip`` | probability | from T on, each frame gets one flipped bit with this probability |
 | ``reset`` | - | the MCU reboots: fresh state (disarmed, BOOT), sequence and clock from 0, a boot HELLO; the encoder counts continue |
@@ -30,8 +31,8 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field
 
-KINDS = ("stall", "disconnect", "freeze", "garbage", "envelope", "servo-stuck", "estop", "drop",
-         "bitflip", "reset", "reset-zero", "reset-silent")
+KINDS = ("stall", "disconnect", "freeze", "garbage", "envelope", "servo-stuck", "estop", "enc-fault",
+         "drop", "bitflip", "reset", "reset-zero", "reset-silent")
 RESETS = ("reset", "reset-zero", "reset-silent")
 NEEDS_ARG = {"stall", "disconnect", "garbage", "drop", "bitflip"}
 PROBABILITY = {"drop", "bitflip"}
