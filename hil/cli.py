@@ -31,6 +31,12 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
         p.add_argument("--channel", default="tdfh0", metavar="NAME", help="bus channel (default tdfh0)")
         p.add_argument("daemon_args", nargs=argparse.REMAINDER, metavar="-- RUN-ARGS",
                        help="virtual: arguments of 'tdfh-rt run' for the daemon run in this process")
+    if transport == "serial":
+        p.add_argument("--mcu", choices=("python", "sitl"), default="python",
+                       help="the MCU: python (the rules in hil/mcu.py, default) or sitl (the compiled "
+                            "firmware, main.c on the host board, built on demand; docs/hil.md)")
+        p.add_argument("--firmware", metavar="PATH", help="--mcu sitl: this binary (default: "
+                       "firmware_bridge/firmware/build/tdfh-sitl, built when missing or out of date)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--config", metavar="FILE", help="config TOML: plant, encoder, servo (as the daemon's)")
     p.add_argument("--scenario", default="paper", metavar="NAME|FILE", help="initial state (default paper)")
@@ -61,8 +67,8 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
                    help="bursts of 1-16 garbage bytes per second")
     g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG]",
                    help="timed fault: stall@T:MS, disconnect@T:MS, freeze@T[:MS], garbage@T:N, "
-                        "envelope@T[:MS], servo-stuck@T[:MS], estop@T[:MS], drop@T:P, bitflip@T:P, "
-                        "reset@T, reset-zero@T, reset-silent@T")
+                        "envelope@T[:MS], servo-stuck@T[:MS], estop@T[:MS], enc-fault@T[:MS], "
+                        "drop@T:P, bitflip@T:P, reset@T, reset-zero@T, reset-silent@T")
     g.add_argument("--schedule", metavar="FILE", help="timed faults from a TOML file ([[fault]])")
     g.add_argument("--fault-clock", choices=("arm", "start"), default="arm",
                    help="T counts from the first armed command (default) or from the start")
@@ -124,6 +130,15 @@ def _check(args):
         raise UsageError(f"--nice: {args.nice} (allowed: -20 to 19)")
     if not 0 <= args.transport_delay_ms <= 1000 or args.seed < 0:
         raise UsageError("--transport-delay-ms (0-1000) or --seed (>= 0) out of range")
+    if getattr(args, "mcu", "python") == "sitl":
+        fixed = [("--protocol-version", args.protocol_version is not None), ("--seq0", args.seq0 != 0),
+                 ("--drift-ppm", args.drift_ppm != 0.0), ("--transport-delay-ms", args.transport_delay_ms != 0)]
+        for flag, given in fixed:
+            if given:
+                raise UsageError(f"{flag}: the SITL firmware has it built in (leave it out, or use "
+                                 "--mcu python)")
+    elif getattr(args, "firmware", None):
+        raise UsageError("--firmware: only with --mcu sitl")
     try:
         faults = [parse_flag(s) for s in args.fault]
         if args.schedule:
@@ -158,6 +173,8 @@ def build(args, faults):
             raise UsageError(f"--link: cannot create folder '{parent}': {e.strerror}") from None
         if os.path.exists(link) and not os.path.islink(link):
             raise UsageError(f"--link: '{link}' exists and is not a symlink (it is never overwritten)")
+        if args.mcu == "sitl":
+            return cfg, _sitl(args, cfg, link, scen, kw)
         try:
             return cfg, SerialEmulator(cfg, scen, link, **kw)
         except OSError as e:
@@ -176,6 +193,25 @@ def build(args, faults):
         raise UsageError(f"hil can: cannot open {args.interface}/{args.channel}: {e}") from None
 
 
+def _sitl(args, cfg, link, scen, kw):
+    """The SITL emulator: the binary (built on demand), one counts-per-revolution for both axes."""
+    from tdfh_rt.cli import UsageError
+    from hil.sitl import SitlEmulator, SitlError, ensure_binary
+    enc = cfg.encoder
+    if args.counts_per_rev is None and enc.pitch.counts_per_rev != enc.yaw.counts_per_rev:
+        raise UsageError("--mcu sitl: the firmware has one counts-per-revolution for both encoders, the "
+                         f"config has {enc.pitch.counts_per_rev} and {enc.yaw.counts_per_rev} "
+                         "(give --counts-per-rev N)")
+    log = lambda msg: print(f"hil: {msg}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        binary = ensure_binary(args.firmware, log=log)
+        return SitlEmulator(cfg, scen, link, binary=binary, **kw)
+    except SitlError as e:
+        raise UsageError(str(e)) from None
+    except OSError as e:
+        raise UsageError(f"--link: cannot create '{link}': {e.strerror}") from None
+
+
 def short_summary(s: dict) -> str:
     """A few lines for a terminal: how the run ended, traffic, watchdog trips, faults, final state."""
     lines = [f"hil: ended ({s.get('ended')}) after {s['duration_s']:.3f} s: {s['frames_sent']} frames "
@@ -190,6 +226,7 @@ def short_summary(s: dict) -> str:
                          ("kind", "at", "injected_s", "scenario_s") and not isinstance(v, (dict, list)))
         lines.append(f"hil: fault {f['kind']}@{f['at']:g} {when}" + (f": {rest}" if rest else ""))
     m = s["mcu"]["outputs"]
+    lines.append(f"hil: MCU implementation: {s['mcu_implementation']}")
     lines.append(f"hil: MCU armed {s['mcu']['armed']}, outputs main {m['mr_us']} us, tail {m['tr_us']} "
                  f"us, servo {m['servo_us']} us; plant theta {s['plant']['theta']} psi "
                  f"{s['plant']['psi']} rad (full JSON: --summary-json FILE, or pipe stdout)")

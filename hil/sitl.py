@@ -1,0 +1,438 @@
+"""The firmware in the loop (SITL): the compiled firmware (``main.c`` on the host board,
+``firmware_bridge/firmware/board/sitl/``) is the MCU, and this emulator is the world around it.
+
+Three links, all real:
+
+- the firmware's serial port is a pty of its own (it opens the slave, raw); the daemon opens the
+  emulator's pty (``--link``) as with the Python MCU. The emulator relays the bytes between the two
+  and injects the link faults on that stream: drop, bitflip, garbage, stall, disconnect;
+- the world link is an ``AF_UNIX`` ``SOCK_SEQPACKET`` socket pair (the layout is in
+  ``board/sitl/board.c``): each firmware tick sends its PWM widths; the emulator steps the plant
+  one millisecond per datagram and answers with the encoder counts, the e-stop input and the
+  encoder-fault line of the next tick. The board-input faults act there (estop, enc-fault, freeze,
+  envelope, servo-stuck), and the plant's imperfections are the Python plant's (``hil.plant``);
+- an MCU reset is a restart of the firmware process (SIGKILL, then a new one on the same pty).
+
+The firmware keeps time (its tick from the host clock, absolute deadlines), so the plant runs at the
+firmware's pace and never drifts from it; and the firmware never runs ahead of its world (before a
+tick it waits up to 100 ms for the world's answer to the last one), so a pause of this process
+pauses the MCU too, as it does the Python MCU, instead of running its watchdog out. Ticks the
+firmware skips after a pause of more than 100 ms come back in ``skipped_ticks``. The emulator learns the MCU's state only from what the
+firmware sends (SENSOR flags, STATUS) and drives (the widths): the rules exist once, in C.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import select
+import shutil
+import socket
+import struct
+import subprocess
+import time
+import tty
+from pathlib import Path
+
+from firmware_bridge import codec as C
+from hil.emulator import PERIOD_NS, SerialEmulator
+from hil.faults import Fault
+
+FW_DIR = Path(__file__).resolve().parents[1] / "firmware_bridge" / "firmware"
+DEFAULT_BINARY = FW_DIR / "build" / "tdfh-sitl"
+BUILD_COMMAND = "make -C firmware_bridge/firmware sitl"
+WORLD_IN = struct.Struct("<iiBBH")     # pitch, yaw counts, e-stop open, encoder-fault line, 0
+WORLD_OUT = struct.Struct("<IHHHH")    # tick, main-rotor, tail-rotor, servo widths (us), ticks skipped
+HOST_BUF_MAX = 4 * C.MAX_WIRE          # bytes from the host with no delimiter: forwarded as they are
+
+
+class SitlError(Exception):
+    """The SITL firmware cannot be had or started; the message says what to do."""
+
+
+def _sources() -> list[Path]:
+    return [FW_DIR / "main.c", FW_DIR / "board" / "board.h", FW_DIR / "board" / "sitl" / "board.c",
+            *(FW_DIR / n for n in ("tdfh_proto.c", "tdfh_proto.h", "tdfh_mcu.c", "tdfh_mcu.h"))]
+
+
+def ensure_binary(path: str | None = None, log=None) -> Path:
+    """The SITL binary: ``path`` as given, or the default build, built (again) when missing or older
+    than its sources. Lifecycle side."""
+    if path:
+        p = Path(path)
+        if not (p.is_file() and os.access(p, os.X_OK)):
+            raise SitlError(f"--firmware: '{path}' is not an executable file (build one with: "
+                            f"{BUILD_COMMAND}, it is firmware_bridge/firmware/build/tdfh-sitl)")
+        return p
+    srcs = _sources()
+    if not all(s.is_file() for s in srcs):
+        raise SitlError("the firmware sources are not beside this installation of hil (use a source "
+                        "checkout, or give --firmware PATH to a binary built with: " + BUILD_COMMAND + ")")
+    newest = max(s.stat().st_mtime for s in srcs)
+    if DEFAULT_BINARY.is_file() and DEFAULT_BINARY.stat().st_mtime >= newest:
+        return DEFAULT_BINARY
+    if shutil.which("make") is None or shutil.which("gcc") is None:
+        raise SitlError("the SITL firmware is not built and gcc or make is missing (Debian: apt-get "
+                        f"install gcc make), then build it with: {BUILD_COMMAND}")
+    if log:
+        log(f"building the SITL firmware: {BUILD_COMMAND}")
+    DEFAULT_BINARY.parent.mkdir(parents=True, exist_ok=True)
+    with open(DEFAULT_BINARY.parent / ".sitl.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)          # two emulators starting at once build it once
+        r = subprocess.run(["make", "-s", "-C", str(FW_DIR), "sitl"], capture_output=True, text=True,
+                           timeout=300)
+    if r.returncode != 0 or not DEFAULT_BINARY.is_file():
+        tail = (r.stderr or r.stdout).strip().splitlines()[-5:]
+        raise SitlError(f"building the SITL firmware failed ({BUILD_COMMAND}): " + " / ".join(tail))
+    return DEFAULT_BINARY
+
+
+class FirmwareView:
+    """What the emulator knows of the firmware's state: its SENSOR flags, its STATUS and the widths
+    it drives. A view for the summary, not an implementation of the rules."""
+
+    def __init__(self, wd_ms: int, servo_center_us: int) -> None:
+        self.wd_ms = wd_ms
+        self.flags = 0
+        self.armed = False
+        self.rx_ok = self.rx_bad = 0
+        self.wd_trips = 0          # watchdog trips seen (rising edges of the SENSOR flag)
+        self.out_mr = self.out_tr = C.ESC_ZERO_US
+        self.out_servo = servo_center_us
+        self.tick = -1             # the firmware's tick number of the last world datagram
+
+
+class SitlEmulator(SerialEmulator):
+    """``python -m hil serial --mcu sitl``: the daemon's pty at ``link``, the firmware ``binary`` as the
+    MCU. The MCU options (watchdog, stuck detector, counts per revolution, clock start) reach the
+    firmware through its environment (``board_config``)."""
+
+    mcu_implementation = "sitl"
+
+    def __init__(self, cfg, scenario, link: str, *, binary: Path, **kw) -> None:
+        super().__init__(cfg, scenario, link, **kw)
+        self.binary = Path(binary)
+        self.mcu_implementation = f"sitl ({self.binary.name}: main.c on board/sitl)"
+        mk = self._mcu_kw
+        self.mcu = FirmwareView(mk["wd_ms"], mk["servo_center_us"])
+        self._env = {"TDFH_SITL_WD_MS": str(mk["wd_ms"]), "TDFH_SITL_ENC_STUCK_MS": str(mk["enc_stuck_ms"]),
+                     "TDFH_SITL_CPR": str(mk["pitch_cpr"]), "TDFH_SITL_T0_US": str(self.t0_us & 0xFFFFFFFF)}
+        m, s = pty.openpty()
+        tty.setraw(s)
+        tty.setraw(m)
+        os.set_blocking(m, False)
+        self.fw_master, self.fw_slave = m, s     # the firmware's UART; the slave stays open here
+        self.fw_pty = os.ttyname(s)
+        self._cls = C.Decoder({t: self._from_fw for t in (C.SENSOR, C.STATUS, C.HELLO, C.CALIB_ACK)})
+        self._ftype = 0
+        self._fw_buf = bytearray()
+        self._host_buf = bytearray()
+        self._drop_hello = False
+        self._host_k = 0           # the world's tick when the last command went to the firmware
+        self._k0_ns = 0            # when the firmware's tick 0 ran (for the lateness)
+        self.proc: subprocess.Popen | None = None
+        self.world: socket.socket | None = None
+        self.restarts = 0
+        self._skipped_before = 0   # ticks the firmware skipped (host away > 100 ms) before a restart
+        self.world_bad = 0
+        self.fw_rx_overflow = 0
+        self.exit_codes: list[int] = []
+        try:
+            self._spawn()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ the firmware process
+    def _counts(self) -> tuple[int, int]:
+        pc, yc = self.plant.sense()
+        if self.count0 != (0, 0):
+            pc = (pc - self.count0[0] + 0x80000000) % 0x100000000 - 0x80000000
+            yc = (yc - self.count0[1] + 0x80000000) % 0x100000000 - 0x80000000
+        return pc, yc
+
+    def _send_world(self) -> None:
+        pc, yc = self._counts()
+        try:
+            self.world.send(WORLD_IN.pack(pc, yc, 1 if self.estop else 0, 1 if self.enc_line else 0, 0))
+        except (BlockingIOError, BrokenPipeError, ConnectionResetError):
+            self.world_bad += 1
+
+    def _spawn(self) -> None:
+        """Start the firmware (boot): a new world link, the first counts already in it."""
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        ours.setblocking(False)
+        self.world = ours
+        self._send_world()
+        env = {**os.environ, **self._env, "TDFH_SITL_SERIAL": self.fw_pty,
+               "TDFH_SITL_WORLD": str(theirs.fileno())}
+        try:
+            # a session of its own: the operator's Ctrl-C reaches the emulator, which ends the
+            # firmware; the firmware also exits when the world link closes (the emulator gone)
+            self.proc = subprocess.Popen([str(self.binary)], env=env, pass_fds=(theirs.fileno(),),
+                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                         start_new_session=True)
+        except OSError as e:
+            raise SitlError(f"cannot start the SITL firmware {self.binary}: {e.strerror}") from None
+        finally:
+            theirs.close()
+        if self.nice:
+            try:   # the MCU's process gets the emulator's CFS share (never a real-time policy)
+                os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
+            except OSError:
+                pass
+        self._k0_ns = 0
+        self.log(f"SITL firmware {self.binary} pid {self.proc.pid} on {self.fw_pty}")
+
+    def _kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+        if self.proc is not None:
+            self.proc.wait(timeout=10)
+            self.exit_codes.append(self.proc.returncode)
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+    def _reboot(self, f: Fault, now: int) -> None:
+        """The MCU reboots: the firmware process is killed and started again on the same pty; what
+        it had not sent is lost. The counts go on, or restart at 0 (reset-zero); reset-silent loses
+        the boot HELLO on the link."""
+        self.wd_trips_before += self.mcu.wd_trips
+        self._skipped_before = self.skipped_ticks
+        self._kill()
+        try:
+            while os.read(self.fw_master, 4096):
+                pass
+        except OSError:
+            pass
+        self._fw_buf.clear()
+        self._cls.reset()
+        self.mcu = FirmwareView(self.mcu.wd_ms, self.mcu.out_servo)
+        if f.kind == "reset-zero":
+            self.count0 = (self.plant.pc, self.plant.yc)
+        self._drop_hello = f.kind == "reset-silent"
+        self._wd_seen = 0
+        f.notes.update({"counts": "restart" if f.kind == "reset-zero" else "continue",
+                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": C.ESC_ZERO_US,
+                        "armed_after": False})
+        self.resets.append(f)
+        self.restarts += 1
+        self._spawn()
+
+    # ------------------------------------------------------------------ firmware -> host
+    def _from_fw(self, p) -> None:
+        t = self._ftype = p[0]
+        m = self.mcu
+        if t == C.SENSOR:
+            flags = p[1]
+            if flags & C.F_WATCHDOG and not m.flags & C.F_WATCHDOG:
+                m.wd_trips += 1
+                now = time.perf_counter_ns()
+                self.watchdog.append({"t_s": round(self.now_s(now), 4),
+                                      "since_last_command_ms": round((now - self.last_cmd_ns) / 1e6, 3)
+                                      if self.last_cmd_ns else None,
+                                      "mcu_ticks_since_last_command": self.k - self._host_k})
+                self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
+            m.flags = flags
+            m.armed = bool(flags & C.F_ARMED)
+            if m.armed and self.resets:
+                self.resets[-1].notes["armed_after"] = True
+        elif t == C.STATUS:
+            _, _maj, _min, _state, _wd, m.rx_bad, m.rx_ok = C.STATUS_S.unpack(p)
+
+    def _relay_from_fw(self, now: int) -> None:
+        try:
+            data = os.read(self.fw_master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return
+        buf = self._fw_buf
+        buf += data
+        out = bytearray()
+        online = now >= self.disconnected_until
+        while True:
+            i = buf.find(0)
+            if i < 0:
+                break
+            frame = bytes(buf[:i + 1])
+            del buf[:i + 1]
+            self._ftype = 0
+            self._cls.feed(frame)
+            t = self._ftype
+            if t == C.HELLO and self._drop_hello:
+                self._drop_hello = False          # reset-silent: the boot HELLO is lost
+                continue
+            garbage = b""
+            if t == C.SENSOR:
+                if self.garbage_rate and self.rng.random() < self.garbage_rate * 1e-3:
+                    garbage = bytes(self.rng.randrange(256) for _ in range(self.rng.randrange(1, 17)))
+                for f in self.faults:
+                    if f.kind == "garbage" and f.injected_ns and not f.notes:
+                        garbage += bytes(self.rng.randrange(256) for _ in range(int(f.arg)))
+                        f.notes["bytes"] = int(f.arg)
+            if not online:
+                self.frames_offline += t == C.SENSOR
+                continue
+            if now < self.stall_until:
+                self.frames_stalled += t == C.SENSOR
+                continue
+            if self.drop and self.rng.random() < self.drop:
+                self.frames_dropped += 1
+                continue
+            if self.bitflip and self.rng.random() < self.bitflip:
+                frame = self._flip(frame)
+                self.bitflips_tx += 1
+            self.garbage_bytes += len(garbage)
+            out += garbage
+            out += frame
+            self.frames_sent += 1
+        if len(buf) > HOST_BUF_MAX:
+            buf.clear()
+        if out and self.master >= 0:
+            try:
+                if os.write(self.master, out) < len(out):
+                    self.tx_overflow += 1
+            except OSError:
+                self.tx_overflow += 1
+
+    # ------------------------------------------------------------------ host -> firmware
+    def _relay_from_host(self, now: int) -> None:
+        try:
+            data = os.read(self.master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return
+        if not data:
+            return
+        if self.bitflip:
+            p = self.bitflip / C.FRAME_LEN[C.COMMAND]
+            b = bytearray(data)
+            for i in range(len(b)):
+                if self.rng.random() < p:
+                    b[i] ^= 1 << self.rng.randrange(8)
+                    self.bitflips_rx += 1
+            data = bytes(b)
+        buf = self._host_buf
+        buf += data
+        out = bytearray()
+        while True:
+            i = buf.find(0)
+            if i < 0:
+                break
+            frame = bytes(buf[:i + 1])
+            del buf[:i + 1]
+            if self.drop and self.rng.random() < self.drop:
+                self.commands_dropped += 1
+                continue
+            out += frame
+            self.dec.feed(frame)
+        if len(buf) > HOST_BUF_MAX:     # no delimiter in sight: the firmware's decoder sorts it out
+            out += buf
+            self.dec.feed(bytes(buf))
+            buf.clear()
+        if out:
+            try:
+                if os.write(self.fw_master, out) < len(out):
+                    self.fw_rx_overflow += 1
+            except OSError:
+                self.fw_rx_overflow += 1
+        for p in self._rx:
+            t = p[0]
+            if t == C.COMMAND:
+                _, _seq, mr, tr, word = C.COMMAND_S.unpack(p)
+                self._host_k = self.k
+                self._count_command(mr, tr, bool(word & C.CMD_ARMED), now)
+            else:
+                self._count_request(t)
+        self._rx.clear()
+
+    # ------------------------------------------------------------------ the world
+    def _world_step(self, now: int) -> bool:
+        """Every datagram the firmware sent: one millisecond of the plant each. False when the
+        firmware has gone (its end of the link closed)."""
+        while True:
+            try:
+                d = self.world.recv(64)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                return False
+            if not d:
+                return False
+            if len(d) != WORLD_OUT.size:
+                self.world_bad += 1
+                continue
+            k, mr, tr, servo, skipped = WORLD_OUT.unpack(d)
+            self.skipped_ticks = self._skipped_before + skipped
+            m = self.mcu
+            m.tick, m.out_mr, m.out_tr, m.out_servo = k, mr, tr, servo
+            if k == 0:
+                self._k0_ns = now
+            elif self._k0_ns:          # lateness against the firmware's clock (skipped ticks in)
+                late = now - self._k0_ns - (k + skipped) * PERIOD_NS
+                if late > PERIOD_NS:
+                    self.late_ticks += 1
+                if late > self.max_late_ns:
+                    self.max_late_ns = late
+            self._track_outputs(mr, tr, servo, C.CAL_ACTIVE if m.flags & C.F_CALIB else C.CAL_OFF,
+                                m.armed, now)
+            pl = self.plant
+            pl.actuate(mr, tr, servo)
+            pl.advance()
+            if pl.plant.th > self.max_theta:
+                self.max_theta = pl.plant.th
+            self.k += 1
+            self.ticks += 1
+            self._send_world()
+
+    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
+        """Relay and step the world until ``duration`` s, ``stop()``, ``stop_requested``, the host
+        has gone (``host_gone_s``) or the firmware exits by itself."""
+        end, gone_ns = self._begin(duration, host_gone_s)
+        now = time.perf_counter_ns
+        sel = select.select
+        while not self.stop_requested and not (stop is not None and stop()):
+            t = now()
+            if self._ending(t, end, gone_ns):
+                break
+            self._faults(t)
+            fds = [self.world, self.fw_master] + ([self.master] if self.master >= 0 else [])
+            try:
+                ready = sel(fds, [], [], 0.005)[0]
+            except InterruptedError:
+                continue
+            t = now()
+            if self.world in ready and not self._world_step(t):
+                code = self.proc.wait(timeout=10)
+                self.exit_codes.append(code)
+                self.ended = f"firmware exited ({code})"
+                self.log(f"the SITL firmware exited by itself (status {code})")
+                self.proc = None
+                break
+            if self.fw_master in ready:
+                self._relay_from_fw(t)
+            if self.master >= 0 and self.master in ready:
+                self._relay_from_host(t)
+        return self.summary()
+
+    def close(self) -> None:
+        self._kill()
+        for fd in (self.fw_master, self.fw_slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.fw_master = self.fw_slave = -1
+        super().close()
+
+    def describe(self) -> dict:
+        return {**super().describe(),
+                "sitl": {"binary": str(self.binary), "firmware_pty": self.fw_pty,
+                         "restarts": self.restarts, "exit_codes": self.exit_codes,
+                         "world_bad": self.world_bad, "firmware_rx_overflow": self.fw_rx_overflow,
+                         "firmware_ticks": self.mcu.tick + 1}}
+
