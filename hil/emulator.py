@@ -499,6 +499,18 @@ class SerialEmulator(Emulator):
     def _rx_frame(self, p) -> None:
         self._rx.append(bytes(p))
 
+    def _flip_rx(self, data: bytes) -> bytes:
+        """``--bitflip`` on the host's bytes: each byte flips one bit with the frame's share of P."""
+        p = self.bitflip / C.FRAME_LEN[C.COMMAND]
+        b = None
+        for i in range(len(data)):
+            if self.rng.random() < p:
+                if b is None:
+                    b = bytearray(data)
+                b[i] ^= 1 << self.rng.randrange(8)
+                self.bitflips_rx += 1
+        return data if b is None else bytes(b)
+
     def receive(self) -> list[bytes]:
         if self.master < 0:
             return []
@@ -512,16 +524,7 @@ class SerialEmulator(Emulator):
             if not data:
                 break
             if self.bitflip:
-                p = self.bitflip / C.FRAME_LEN[C.COMMAND]
-                b = None
-                for i in range(len(data)):
-                    if self.rng.random() < p:
-                        if b is None:
-                            b = bytearray(data)
-                        b[i] ^= 1 << self.rng.randrange(8)
-                        self.bitflips_rx += 1
-                if b is not None:
-                    data = bytes(b)
+                data = self._flip_rx(data)
             before = self.dec.bad
             self.dec.feed(data)
             for _ in range(self.dec.bad - before):
@@ -530,16 +533,23 @@ class SerialEmulator(Emulator):
         self._rx = []
         return out
 
+    def _tx_faults(self, f: bytes) -> bytes | None:
+        """``--drop`` and ``--bitflip`` on one frame to the host: None when it is lost."""
+        if self.drop and self.rng.random() < self.drop:
+            self.frames_dropped += 1
+            return None
+        if self.bitflip and self.rng.random() < self.bitflip:
+            self.bitflips_tx += 1
+            return self._flip(f)
+        return f
+
     def send(self, sensor: tuple, extra: list[bytes], garbage: bytes) -> None:
         frames = [bytes(C.encode_sensor(*sensor))] + [bytes(C.frame(p)) for p in extra]
         buf = bytearray()
         for i, f in enumerate(frames):
-            if self.drop and self.rng.random() < self.drop:
-                self.frames_dropped += 1
+            f = self._tx_faults(f)
+            if f is None:
                 continue
-            if self.bitflip and self.rng.random() < self.bitflip:
-                f = self._flip(f)
-                self.bitflips_tx += 1
             if i == 0 and garbage:
                 buf += garbage
             buf += f

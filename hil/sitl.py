@@ -47,6 +47,25 @@ WORLD_OUT = struct.Struct("<IHHHH")    # tick, main-rotor, tail-rotor, servo wid
 HOST_BUF_MAX = 4 * C.MAX_WIRE          # bytes from the host with no delimiter: forwarded as they are
 
 
+def _read(fd: int) -> bytes:
+    """What a non-blocking fd has now (b"" when nothing, or on an error: a pty with no peer)."""
+    try:
+        return os.read(fd, 4096)
+    except OSError:        # BlockingIOError and InterruptedError included
+        return b""
+
+
+def _frames(buf: bytearray):
+    """The complete frames at the front of ``buf`` (each with its 0x00 delimiter), taken out of it."""
+    while True:
+        i = buf.find(0)
+        if i < 0:
+            return
+        frame = bytes(buf[:i + 1])
+        del buf[:i + 1]
+        yield frame
+
+
 class SitlError(Exception):
     """The SITL firmware cannot be had or started; the message says what to do."""
 
@@ -195,6 +214,15 @@ class SitlEmulator(SerialEmulator):
             self.world.close()
             self.world = None
 
+    def _inject(self, f: Fault, now: int) -> None:
+        f.tick = self.k              # the world's tick: outputs_zero_ticks counts from here
+        super()._inject(f, now)
+
+    def _fault_report(self, f: Fault) -> dict:
+        """As the Python MCU's, with ``outputs_zero_ticks``: firmware ticks from the fault to the
+        first tick whose ESC widths were both 800 us (load-independent, unlike the wall clock)."""
+        return {**super()._fault_report(f), "outputs_zero_ticks": getattr(f, "zero_ticks", None)}
+
     def _reboot(self, f: Fault, now: int) -> None:
         """The MCU reboots: the firmware process is killed and started again on the same pty; what
         it had not sent is lost. The counts go on, or restart at 0 (reset-zero); reset-silent loses
@@ -202,10 +230,7 @@ class SitlEmulator(SerialEmulator):
         self.wd_trips_before += self.mcu.wd_trips
         self._skipped_before = self.skipped_ticks
         self._kill()
-        try:
-            while os.read(self.fw_master, 4096):
-                pass
-        except OSError:
+        while _read(self.fw_master):    # what the old firmware wrote and the relay had not read
             pass
         self._fw_buf.clear()
         self._cls.reset()
@@ -243,22 +268,11 @@ class SitlEmulator(SerialEmulator):
             _, _maj, _min, _state, _wd, m.rx_bad, m.rx_ok = C.STATUS_S.unpack(p)
 
     def _relay_from_fw(self, now: int) -> None:
-        try:
-            data = os.read(self.fw_master, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            return
         buf = self._fw_buf
-        buf += data
+        buf += _read(self.fw_master)
         out = bytearray()
         online = now >= self.disconnected_until
-        while True:
-            i = buf.find(0)
-            if i < 0:
-                break
-            frame = bytes(buf[:i + 1])
-            del buf[:i + 1]
+        for frame in _frames(buf):
             self._ftype = 0
             self._cls.feed(frame)
             t = self._ftype
@@ -279,12 +293,9 @@ class SitlEmulator(SerialEmulator):
             if now < self.stall_until:
                 self.frames_stalled += t == C.SENSOR
                 continue
-            if self.drop and self.rng.random() < self.drop:
-                self.frames_dropped += 1
+            frame = self._tx_faults(frame)
+            if frame is None:
                 continue
-            if self.bitflip and self.rng.random() < self.bitflip:
-                frame = self._flip(frame)
-                self.bitflips_tx += 1
             self.garbage_bytes += len(garbage)
             out += garbage
             out += frame
@@ -300,31 +311,15 @@ class SitlEmulator(SerialEmulator):
 
     # ------------------------------------------------------------------ host -> firmware
     def _relay_from_host(self, now: int) -> None:
-        try:
-            data = os.read(self.master, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            return
+        data = _read(self.master)
         if not data:
             return
         if self.bitflip:
-            p = self.bitflip / C.FRAME_LEN[C.COMMAND]
-            b = bytearray(data)
-            for i in range(len(b)):
-                if self.rng.random() < p:
-                    b[i] ^= 1 << self.rng.randrange(8)
-                    self.bitflips_rx += 1
-            data = bytes(b)
+            data = self._flip_rx(data)
         buf = self._host_buf
         buf += data
         out = bytearray()
-        while True:
-            i = buf.find(0)
-            if i < 0:
-                break
-            frame = bytes(buf[:i + 1])
-            del buf[:i + 1]
+        for frame in _frames(buf):
             if self.drop and self.rng.random() < self.drop:
                 self.commands_dropped += 1
                 continue
@@ -380,6 +375,10 @@ class SitlEmulator(SerialEmulator):
                     self.max_late_ns = late
             self._track_outputs(mr, tr, servo, C.CAL_ACTIVE if m.flags & C.F_CALIB else C.CAL_OFF,
                                 m.armed, now)
+            if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+                for f in self.faults:
+                    if f.injected_ns and getattr(f, "zero_ticks", None) is None:
+                        f.zero_ticks = self.k - f.tick
             pl = self.plant
             pl.actuate(mr, tr, servo)
             pl.advance()

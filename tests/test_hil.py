@@ -87,17 +87,22 @@ def log_is_intact(path: Path) -> dict:
 
 # ----------------------------------------------------------------------------- tracking
 
+def lockstep_case3(tmp: Path, duration: float, config: Path) -> dict:
+    """The lockstep simulation of case 3 with the HIL's imperfections: the reference of a flight."""
+    sim = subprocess.run([PY, "-m", "tdfh_rt", "run", "--lockstep", "--backend",
+                          "sim://?actuation=realistic", "--case", "3", "--duration", str(duration), "--json",
+                          "--no-log", "--config", str(config), "--ctl-socket", str(tmp / "s.sock")],
+                         capture_output=True, text=True, timeout=300, env=env())
+    assert sim.returncode == 0, sim.stderr
+    return json.loads(sim.stdout)
+
+
 @pytest.mark.long_hil
 def test_hil_case3_tracks_like_the_lockstep_sim_and_replay_verifies(tmp_path, tolerant):
     """20 s of case 3 over a pty, with the MCU clock and sequence starting just before their wraps:
     the ISE is within 20 % of the lockstep simulation with the same imperfections (realistic
     actuation: 50 Hz ESC, 50 ms lag, 4096 counts, 1 count noise, 1 ms delay; stops on)."""
-    sim = subprocess.run([PY, "-m", "tdfh_rt", "run", "--lockstep", "--backend",
-                          "sim://?actuation=realistic", "--case", "3", "--duration", "20", "--json",
-                          "--no-log", "--config", str(tolerant), "--ctl-socket", str(tmp_path / "s.sock")],
-                         capture_output=True, text=True, timeout=300, env=env())
-    assert sim.returncode == 0, sim.stderr
-    ref = json.loads(sim.stdout)
+    ref = lockstep_case3(tmp_path, 20, tolerant)
     emu = Emu(tmp_path, "case3", "--t0-us", str(2**32 - 5_000_000), "--seq0", "60000",
               "--servo-slew", "0", *TOLERANT_EMU, config=tolerant)
     try:

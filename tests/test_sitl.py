@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from support import PY, Emu, env
-from test_hil import TOLERANT, TOLERANT_EMU, daemon_cmd, log_is_intact
+from test_hil import TOLERANT, TOLERANT_EMU, daemon_cmd, lockstep_case3, log_is_intact
 
 FW = Path(__file__).resolve().parents[1] / "firmware_bridge" / "firmware"
 
@@ -75,12 +75,7 @@ def finish(tmp, run, timeout=120):
 
 
 def test_a_short_case3_flight_over_the_firmware_ends_as_the_lockstep_sim(tmp_path, firmware, tolerant):
-    sim = subprocess.run([PY, "-m", "tdfh_rt", "run", "--lockstep", "--backend",
-                          "sim://?actuation=realistic", "--case", "3", "--duration", "4", "--json",
-                          "--no-log", "--config", str(tolerant), "--ctl-socket", str(tmp_path / "s.sock")],
-                         capture_output=True, text=True, timeout=120, env=env())
-    assert sim.returncode == 0, sim.stderr
-    ref = json.loads(sim.stdout)
+    ref = lockstep_case3(tmp_path, 4, tolerant)
     r = finish(tmp_path, start(tmp_path, "case3", firmware, ["--servo-slew", "0", *TOLERANT_EMU],
                                ["--arm", "--case", "3", "--duration", "4"], tolerant))
     assert r["rc"] == 0, r["err"]
@@ -90,7 +85,11 @@ def test_a_short_case3_flight_over_the_firmware_ends_as_the_lockstep_sim(tmp_pat
         assert out[key] == pytest.approx(ref[key], rel=0.20), (key, out[key], ref[key])
     h = out["backend_health"]
     assert h["hello_ok"] and h["mcu_resets"] == 0 and h["duplicates"] == 0 and h["decoder"]["bad"] == 0
-    assert h["samples"] >= 0.9 * out["ticks"]
+    # every frame the firmware sent arrived (lost counts sequence gaps); a tick whose frame came late
+    # waits it out (a frame timeout), more often than with the Python MCU: one more process is in the
+    # way here (docs/hil.md, the figures)
+    assert h["lost"] == 0 and h["overflow"] <= 0.005 * h["samples"]
+    assert h["samples"] >= 0.8 * out["ticks"]
     s = r["emu"]
     assert s["mcu_implementation"].startswith("sitl") and s["sitl"]["restarts"] == 0
     # the firmware ticked the world, and its outputs came back: the flight ends at the zero command
@@ -99,33 +98,27 @@ def test_a_short_case3_flight_over_the_firmware_ends_as_the_lockstep_sim(tmp_pat
     assert log_is_intact(r["log"])["verify"]["ok"]
 
 
-#: kind -> (failsafe reason, bound on outputs_zero_ms). The board input reaches the firmware with the
-#: world's next datagram and the widths come back with the firmware's next one: a few ticks. A reset
-#: has no bound in wall-clock time: the plant does not step while the new process starts, and its
-#: every tick drives 800 us (max_esc_us_after).
-TRIPS = {"estop": ("MCU e-stop", 10), "enc-fault": ("invalid sample", 10), "reset": ("MCU reset", None)}
+#: kind -> (failsafe reason, bound on outputs_zero_ticks: firmware ticks from the fault to zero ESC
+#: widths, load-independent where the wall clock of a loaded machine is not). The e-stop reaches the
+#: firmware with the world's next datagram and the firmware zeroes its outputs on that tick: 2. The
+#: encoder-fault line is only flagged by the MCU; the daemon's zero command does it, within the 20 ms
+#: its zero command is allowed plus a few ticks: 25. The new process after a reset drives 800 us from
+#: its first tick on (and max_esc_us_after stays 800): 1.
+TRIPS = {"estop": ("MCU e-stop", 2), "enc-fault": ("invalid sample", 25), "reset": ("MCU reset", 1)}
 
 
 @pytest.fixture(scope="module")
 def trips(tmp_path_factory, firmware, tolerant):
-    """The tripping faults, two emulator + firmware + daemon sets at a time (one per core here)."""
+    """The tripping faults, one emulator + firmware + daemon set at a time (three processes that
+    wake every millisecond: more at once only overloads the two cores, for no time saved)."""
     tmp = tmp_path_factory.mktemp("sitltrips")
-    kinds, results = list(TRIPS), {}
-    for i in range(0, len(kinds), 2):
-        runs = []
-        try:
-            for k in kinds[i:i + 2]:
-                runs.append(start(tmp, k, firmware, ["--fault", f"{k}@1", *TOLERANT_EMU],
-                                  ["--arm", "--case", "3", "--duration", "3"], tolerant))
-        finally:
-            for run in runs:
-                results[run[0]] = finish(tmp, run)
-    return results
+    return {k: finish(tmp, start(tmp, k, firmware, ["--fault", f"{k}@1", *TOLERANT_EMU],
+                                 ["--arm", "--case", "3", "--duration", "3"], tolerant)) for k in TRIPS}
 
 
 @pytest.mark.parametrize("kind", list(TRIPS))
 def test_faults_latch_failsafe_through_the_real_firmware(trips, kind):
-    reason, outputs_ms = TRIPS[kind]
+    reason, zero_ticks = TRIPS[kind]
     r = trips[kind]
     assert r["rc"] == 3, r["err"]
     out = r["out"]
@@ -135,9 +128,8 @@ def test_faults_latch_failsafe_through_the_real_firmware(trips, kind):
     s = r["emu"]
     f = s["faults"][0]
     assert f["kind"] == kind and f["injected_s"] is not None
-    assert f["outputs_zero_ms"] is not None, f
-    if outputs_ms is not None:
-        assert f["outputs_zero_ms"] <= outputs_ms, f
+    assert f["outputs_zero_ms"] is not None and f["outputs_zero_ticks"] is not None, f
+    assert 0 <= f["outputs_zero_ticks"] <= zero_ticks, f
     assert f["zero_command_ms"] is not None and f["zero_command_ms"] <= 20, f
     assert s["mcu"]["armed"] is False and s["mcu"]["outputs"]["mr_us"] == 800
     if kind == "reset":
