@@ -21,6 +21,11 @@ def env():
             if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
 
 
+#: ``TDFH_TEST_MCU=sitl`` runs every emulator of the tests with ``--mcu sitl`` (the compiled firmware
+#: as the MCU, docs/hil.md); unset, each test's own choice (the Python MCU by default)
+TEST_MCU = os.environ.get("TDFH_TEST_MCU", "")
+
+
 class Emu:
     """``python -m hil serial`` in its own process. ``Emu.reap()`` (after each test, tests/conftest.py)
     kills those a failed test left running."""
@@ -38,6 +43,8 @@ class Emu:
     def __init__(self, tmp: Path, name: str, *args, config: Path | None = None):
         self.link = tmp / f"{name}.pty"
         self.summary_path = tmp / f"{name}.emu.json"
+        if TEST_MCU and "--mcu" not in args:
+            args = ("--mcu", TEST_MCU, *args)
         cmd = [PY, "-m", "hil", "serial", "--link", str(self.link), "--summary-json",
                str(self.summary_path), *args]
         if config:
