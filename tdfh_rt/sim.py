@@ -14,6 +14,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+from tdfh_rt import simkernel
 from tdfh_rt.actuation import servo_from_config
 from tdfh_rt.config import Config, ScenarioConfig
 from tdfh_rt.controllers import make_controller
@@ -47,8 +48,14 @@ class Trace:
 
 def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, *,
              seed: int = 0, actuation: str = "custom", duration: float | None = None,
-             trace_every: int = 0) -> dict:
-    """Run one closed-loop simulation and return its summary (and a ``trace`` when asked)."""
+             trace_every: int = 0, kernel: str = "fused") -> dict:
+    """Run one closed-loop simulation and return its summary (and a ``trace`` when asked).
+
+    ``kernel="fused"`` runs the loop in ``tdfh_rt.simkernel`` when it covers the run (the ideal bench,
+    FFC or LQR, no trace): the same arithmetic in the same order, equal bit for bit, about twice as
+    fast. ``kernel="reference"`` always runs the object loop below, the daemon's sequence."""
+    if kernel not in ("fused", "reference"):
+        raise ValueError(f"kernel must be 'fused' or 'reference', got {kernel!r}")
     T = cfg.loop.period
     dur = scenario.duration if duration is None else duration
     n_ticks = int(round(dur / T))
@@ -75,7 +82,13 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
     diverged = False
     wall0 = time.perf_counter()
     k = 0
-    for k in range(n_ticks):
+    if kernel == "fused" and trace is None and simkernel.supported(ctrl, bench, ref_th, ref_ps):
+        sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = simkernel.run(
+            ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks, lo, hi)
+        loop_ticks = range(0)
+    else:
+        loop_ticks = range(n_ticks)
+    for k in loop_ticks:
         t = k * T
         sense()
         th_m = bench.th_m

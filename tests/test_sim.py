@@ -98,3 +98,59 @@ def test_quantization_and_zero_at_stop():
     b.plant.th = -0.9 + 1.6 * 2 * math.pi / 4096
     b.sense()
     assert b.th_m == pytest.approx(-0.9 + 2 * 2 * math.pi / 4096, abs=1e-15)
+
+
+def _moving_scenario(scen):
+    """The paper scenario with its moves (and a step) inside 3.6 s, so a short run
+    crosses every branch of the reference: hold, move, step, hold after."""
+    return C.ScenarioConfig.model_validate({
+        "name": "short-moves", "duration": 3.6, "theta0": scen.theta0, "psi0": scen.psi0,
+        "theta": {"initial": -0.8, "moves": [{"t_i": 0.5, "t_f": 2.0, "to": 0.1},
+                                              {"t_i": 3.0, "t_f": 3.0, "to": 0.15}]},
+        "psi": {"initial": -0.3, "moves": [{"t_i": 1.0, "t_f": 3.4, "to": 0.4}]}})
+
+
+@pytest.mark.parametrize("overrides", [
+    {},
+    {"plant": {"stops": True}, "actuation": {"rotor_lag": 0.05}},
+    {"ffc": {"phi_known": True}, "servo": {"slew": 2.0}, "lqr": {"gravity_ff": "trim"}},
+], ids=["paper", "stops-lag", "phi-known-slew-trim"])
+def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
+    """tdfh_rt.simkernel is the same arithmetic as the daemon's objects: every figure of the run
+    (ISE measured and true, saturation, final state) is equal as floats to the reference loop."""
+    from tdfh_rt import simkernel
+    cfg, scen = C.load(None, "paper", overrides)
+    scen = _moving_scenario(scen)
+    many = not overrides     # every controller on the paper config (and two cases), three on the rest
+    for ctrl in ("ffc", "lqr-paper", "lqr") + (("ffc-tuned", "lqr-tuned") if many else ()):
+        for case in (2, 5) if many and ctrl == "ffc" else (5,):
+            fused = simulate(cfg, scen, case, ctrl)
+            ref = simulate(cfg, scen, case, ctrl, kernel="reference")
+            fused.pop("wall_seconds")
+            ref.pop("wall_seconds")
+            assert fused == ref, (ctrl, case)
+    # the kernel really ran (not a fallback to the object loop) for the plain controllers
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.sim import references
+    from tdfh_rt.simplant import bench_from_config
+    th, ps = references(scen)
+    assert simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
+
+
+def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
+    """Noise, quantization, ESC hold, delay and the output average run the object loop."""
+    from tdfh_rt import simkernel
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.sim import references
+    from tdfh_rt.simplant import bench_from_config
+    cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
+    th, ps = references(scen)
+    assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
+    cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
+    assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
+    a = simulate(cfg, scen, 3, "ffc", duration=0.5)
+    b = simulate(cfg, scen, 3, "ffc", duration=0.5, kernel="reference")
+    a.pop("wall_seconds"), b.pop("wall_seconds")
+    assert a == b
+    with pytest.raises(ValueError, match="kernel"):
+        simulate(cfg, scen, 3, "ffc", duration=0.01, kernel="numba")
