@@ -283,7 +283,9 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
                   f"{'lockstep' if args.lockstep else 'real time'}  ({arm_note})", file=sys.stderr)
         import time
         t_start = time.perf_counter()
+        started_unix = time.time()     # the first tick's wall clock: benchmarks time start-up to it
         summary = loop.run()
+        summary["loop_started_unix"] = started_unix
         summary["wall_seconds"] = time.perf_counter() - t_start
         summary["loop"]["realtime"] = rt_report
         notifier.stopping()
