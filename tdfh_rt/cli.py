@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from tdfh_rt import __version__
-from tdfh_rt.config import IDEAL, REALISTIC, ConfigError
+from tdfh_rt.errors import ConfigError   # a leaf: the parser is built without numpy or pydantic
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -46,6 +46,7 @@ def parse_cases(spec: str) -> list[int]:
 def actuation_overrides(mode: str | None) -> dict:
     if mode is None:
         return {}
+    from tdfh_rt.config import IDEAL, REALISTIC
     if mode == "realistic":
         return {"actuation": dict(REALISTIC), "plant": {"stops": True}}
     if mode == "ideal":
@@ -54,6 +55,7 @@ def actuation_overrides(mode: str | None) -> dict:
 
 
 def actuation_label(cfg) -> str:
+    from tdfh_rt.config import IDEAL, REALISTIC
     a = cfg.actuation.model_dump()
     if all(a[k] == v for k, v in REALISTIC.items()) and cfg.plant.stops:
         return "realistic"
@@ -223,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: modules that add subcommands: each has ``register(subparsers)``; heavy imports stay in handlers
 COMMAND_MODULES: list[str] = ["tdfh_rt.daemon", "tdfh_rt.ctl", "tdfh_rt.replay", "tdfh_rt.service",
-                              "tdfh_rt.identify",
+                              "tdfh_rt.identify_cli",
                               "tdfh_rt.tune_cli", "tdfh_rt.telemetry", "tdfh_rt.report",
                               "tdfh_rt.bringup"]
 COMMAND_MODULES.append("hil.cli")   # the HIL emulator: tdfh-rt hil serial|can

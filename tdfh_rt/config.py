@@ -23,20 +23,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tdfh_rt import model as _model
+from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
 from tdfh_rt.ffc import OUTPUT_AVERAGE_MAX
 
 _STRICT = ConfigDict(strict=True, frozen=True, extra="forbid")
 
 Pos = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-
-
-class ConfigError(Exception):
-    """A config, scenario or argument that failed validation. ``errors`` is a list of messages."""
-
-    def __init__(self, errors: list[str]) -> None:
-        super().__init__("\n".join(errors))
-        self.errors = errors
 
 
 class _Model(BaseModel):

@@ -25,7 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tdfh_rt.identify import PARAMS, REL_CI_WARN, IdentifyError, identify
+# tdfh_rt.identify (numpy) is imported where it is used: `tdfh-rt --help` registers this command
+# and should not pay for numpy
 
 #: factors on Table 1; each perturbed plant moves every constant by 15-30 %, in mixed directions
 PLANTS: dict[str, dict[str, float]] = {
@@ -41,6 +42,7 @@ WORST_MAX = 5.0     # % worst error
 
 
 def true_plant(name: str) -> dict[str, float]:
+    from tdfh_rt.identify import PARAMS
     from tdfh_rt.model import PlantParams
     base = PlantParams()
     f = PLANTS[name]
@@ -80,6 +82,7 @@ def actuator_model() -> dict:
 
 
 def _score(res, truth: dict) -> dict:
+    from tdfh_rt.identify import PARAMS
     err = {k: 100.0 * (res.values[k] - truth[k]) / abs(truth[k]) for k in PARAMS}
     cover = {k: bool(abs(res.values[k] - truth[k]) <= res.ci95[k]) for k in PARAMS}
     return {"values": res.values, "ci95": res.ci95, "error_percent": err, "covered": cover,
@@ -89,6 +92,7 @@ def _score(res, truth: dict) -> dict:
 
 def one_case(plant: str, seed: int, duration: float, folder: str, one_run: bool = True) -> dict:
     """Record (or reuse) the two runs of one plant and seed, identify, and score against the truth."""
+    from tdfh_rt.identify import PARAMS, REL_CI_WARN, IdentifyError, identify
     from tdfh_rt.model import PlantParams
     from tdfh_rt.replay import load
     folder = Path(folder)
@@ -162,6 +166,7 @@ def study(seeds: int, plants: list[str], duration: float, folder: str, jobs: int
 
 
 def summarize(cases: list[dict], plants: list[str]) -> dict:
+    from tdfh_rt.identify import PARAMS
     import numpy as np
     cov, acc = {}, {}
     for k in PARAMS:
@@ -197,6 +202,7 @@ def summarize(cases: list[dict], plants: list[str]) -> dict:
 
 
 def format_tables(res: dict) -> str:
+    from tdfh_rt.identify import PARAMS
     s = res["summary"]
     plants = res["plants"]
     cols = plants + ["all"]

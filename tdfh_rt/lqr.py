@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg
 
 from tdfh_rt.ffc import Controller
 from tdfh_rt.model import PlantParams, K_matrix, linearize
@@ -49,6 +48,7 @@ def design_lqr(p: PlantParams, Q_diag, R_diag) -> np.ndarray:
     A, B = augmented_linearization(p)
     Q = np.diag(np.asarray(Q_diag, dtype=float))
     R = np.diag(np.asarray(R_diag, dtype=float))
+    import scipy.linalg   # here, not at the top: the run path (an FFC run) never imports scipy
     P = scipy.linalg.solve_continuous_are(A, B, Q, R)
     return np.linalg.solve(R, B.T @ P)
 
@@ -66,6 +66,7 @@ def discrete_closed_loop(p: PlantParams, K, T: float, deriv_cutoff: float) -> np
     Design side.
     """
     A4, B4 = linearize(p, 0.0)
+    import scipy.linalg
     Ad = scipy.linalg.expm(A4 * T)
     # ZOH input matrix by the augmented-exponential trick
     M = np.zeros((6, 6))

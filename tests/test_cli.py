@@ -141,3 +141,34 @@ def test_the_help_walk_finds_an_empty_help():
     p.add_argument("--documented", help="text")
     p.add_argument("--bare")
     assert _empty_helps(p, "x") == ["x --bare"]
+
+
+HEAVY = ("numpy", "pydantic", "scipy", "matplotlib", "mcap", "tqdm")
+
+
+def _imported_after(code: str) -> list[str]:
+    """The heavy libraries a fresh interpreter has imported after running ``code``."""
+    probe = code + f"\nimport sys\nprint(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.split()
+
+
+def test_help_imports_no_heavy_library():
+    """``tdfh-rt --help`` builds every command's parser: none of them may import numpy, pydantic,
+    scipy, matplotlib, mcap or tqdm to do it (start-up time; issue: offline speed)."""
+    assert _imported_after("from tdfh_rt.cli import build_parser\nbuild_parser().format_help()") == []
+    r = tdfh("--help")
+    assert r.returncode == 0 and "identify" in r.stdout and "sim" in r.stdout
+
+
+def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
+    """What ``run`` builds before its first tick (config, FFC design, loop, backend): numpy and
+    pydantic are used, scipy and matplotlib are not (lqr imports scipy only to design an LQR)."""
+    code = ("from tdfh_rt import config as C\nfrom tdfh_rt.controllers import make_controller\n"
+            "from tdfh_rt import daemon, loop, sidecar, supervisor, record\n"
+            "from tdfh_rt.backends import open_backend\n"
+            "cfg, scen = C.load(None, 'paper')\nmake_controller('ffc', cfg)\n"
+            "make_controller('lqr-paper', cfg)")
+    got = _imported_after(code)
+    assert "scipy" not in got and "matplotlib" not in got, got
