@@ -19,7 +19,8 @@ Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file with
 copies its fixed-layout record into shared memory. Protobuf would be about 3x smaller on disk before
 compression, but needs a generated schema and another dependency; zstd chunks close most of the size
 gap. JSON has no NaN: a non-finite value is written as null and the tick's ``flags`` get
-``FLAG_NULLS`` (bit 8).
+``FLAG_NULLS`` (bit 8). The ticks are encoded with ``orjson`` (5-15x faster than ``json`` on a tick,
+the same values; docs/logging.md has the measurement).
 
 **Crash safety.** Chunks are small (``chunk_size``, 256 KiB uncompressed, about 0.4 s of ticks) and
 the writer also flushes at least every ``flush_interval`` seconds, so a crash loses at most about one
@@ -38,6 +39,8 @@ import socket
 import subprocess
 import time
 from pathlib import Path
+
+import orjson
 
 from tdfh_rt import __version__
 from tdfh_rt import record as R
@@ -195,8 +198,8 @@ class McapLogger:
         self._lost_pending = 0    # ... not reported in a 'link' event yet
         self._lost_since = 0.0    # t_loop of the last 'link' event
         self._last_sseq = None
-        self._encode = json.JSONEncoder(separators=(",", ":"), check_circular=False,
-                                        allow_nan=False).encode
+        # orjson, not json: 5-15x faster on a tick, the same JSON values (docs/logging.md)
+        self._encode = orjson.dumps
         self.stopped = ""
         self.stopped_t: float | None = None   # t_loop of the tick whose write failed
         self._event(0, 0.0, "log", f"logging to {os.path.basename(self.path)}")
@@ -287,7 +290,7 @@ class McapLogger:
                 self.nulls += 1
             d["state_name"] = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
             ns = t0 + int(r[i_tloop] * 1e9)
-            add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d).encode())
+            add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d))
             self.messages += 1
         now = time.monotonic()
         if now >= self._next_flush:

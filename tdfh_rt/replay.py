@@ -397,15 +397,17 @@ def load(path) -> RunLog:
     ticks: list[dict] = []
     events: list[dict] = []
     config = None
+    import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
+    loads = orjson.loads
     try:
         for cid, _, _, _, data in s.messages:
             topic = topics.get(cid)
             if topic == TICK_TOPIC:
-                ticks.append(json.loads(data))
+                ticks.append(loads(data))
             elif topic == EVENT_TOPIC:
-                events.append(json.loads(data))
+                events.append(loads(data))
             elif topic == CONFIG_TOPIC and config is None:
-                config = json.loads(data)
+                config = loads(data)
         if config is None or not ticks:
             raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
         ticks.sort(key=lambda d: d["seq"])
@@ -471,7 +473,9 @@ def verify(path) -> dict:
         log = RunLog(log.path, log.config, t[:cut], log.events, log.meta)
     for d, out in _run_open_loop(log, ctrl):
         n += 1
-        logged = tuple(d[k] for k in _COMPARED)
+        logged = (d["u_theta"], d["u_psi"], d["u_theta_raw"], d["u_psi_raw"])    # _COMPARED
+        if out == logged:      # the common case, every float equal: one tuple comparison
+            continue
         if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
             diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
                      zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}

@@ -395,3 +395,47 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     assert (log["gaps"], log["missing"], log["skipped"]) == (1, 1, 0)
     v = replay.verify(lost)
     assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
+
+
+def _reencode_ticks(src, dst, encode):
+    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes``."""
+    from mcap.writer import Writer
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        reader = make_reader(fin)
+        w = Writer(fout)
+        w.start()
+        ids = {}
+        for schema, channel, m in reader.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            data = m.data
+            if channel.topic == "/tdfh/tick":
+                data = encode(json.loads(data))
+            w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
+                          sequence=m.sequence, data=data)
+        for meta in reader.iter_metadata():
+            w.add_metadata(meta.name, dict(meta.metadata))
+        w.finish()
+
+
+def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
+    """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
+    stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
+    And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
+    from tdfh_rt.replay import load
+    path, _ = run20
+    old = tmp_path / "stdlib-encoded.mcap"
+    enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
+    _reencode_ticks(path, old, lambda d: enc(d).encode())
+    assert load(old).ticks == load(path).ticks
+    _, _, topics = read_all(path)
+    import orjson
+    for _, _, m in topics["/tdfh/tick"][:2000]:
+        assert json.loads(m.data) == orjson.loads(m.data)
+    r = tdfh("replay", str(old), "--verify")
+    assert r.returncode == 0 and "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout, r.stdout
+    r = tdfh("log", "info", str(old))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = tdfh("report", str(old), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stdout + r.stderr
