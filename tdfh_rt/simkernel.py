@@ -5,16 +5,21 @@ controller, references), a dozen method calls per tick. This kernel does the ver
 the same order, on local variables: the reference (Horner polynomial of ``tdfh_rt.reference.poly``),
 the servo (clamp and slew of ``actuation.Servo.step``), the controller (``FFC.step`` or ``LQR.step``
 with the output stage of ``Controller._output``), the actuation of ``SimBench.actuate`` and the RK4 of
-``model.Plant.step`` (end stops included). So its results are equal bit for bit to the object path,
-which stays the reference: ``simulate(..., kernel="reference")`` runs it, and
-``tests/test_sim.py`` checks the two equal on every controller, case and output average.
+``model.Plant.step`` with its end stops. Two products are formed once instead of twice, which keeps
+every bit: ``mL2 * sin * cos`` per RK4 stage (``2.0 * mL2 * s * c`` equals ``2.0 * (mL2 * s * c)``
+exactly: a power-of-two scaling) and the squared error (ideal sensing: measured error = true error).
+So its results are equal bit for bit to the object path, which stays the reference:
+``simulate(..., kernel="reference")`` runs it, and ``tests/test_sim.py`` checks the two equal on
+every controller, with end stops, rotor lag, slew, phi_known and trim feed-forward.
 
-Why: the method calls and attribute loads of the object path cost about half the tick
-(docs/results.md, the measurement). The object path stays what the daemon's loop runs.
+Why: the method calls and attribute loads of the object path cost a large part of the tick; the
+figures are in the README's performance section (``benchmarks/bench_offline.py``). The object path
+stays what the daemon's loop runs.
 
 It covers the ideal bench (no encoder quantization, no noise, no input delay, no ESC hold; any
 rotor lag) and the FFC and LQR controllers; ``supported`` says when, and ``simulate`` takes the
-object path otherwise. Offline only: it allocates nothing per tick, but it is not on the 1 kHz path.
+object path otherwise (the output average, realistic actuation). Offline only: it allocates
+nothing per tick, but it is not on the 1 kHz path.
 """
 
 from __future__ import annotations
@@ -288,10 +293,12 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
         # ---------------------------------------------------------------- bookkeeping (simulate)
         if not (lo < u1 < hi and lo < u2 < hi):
             saturated += 1
-        sq_th += e1 * e1
-        sq_ps += e2 * e2
-        sq_th_true += e1 * e1
-        sq_ps_true += e2 * e2
+        q1 = e1 * e1        # ideal sensing: the measured error is the true error
+        q2 = e2 * e2
+        sq_th += q1
+        sq_ps += q2
+        sq_th_true += q1
+        sq_ps_true += q2
         # ---------------------------------------------------------------- actuation and plant
         thrust1 += beta * (u_th - thrust1)
         thrust2 += beta * (u_ps - thrust2)
@@ -299,31 +306,31 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
         cp = cos(phi)
         t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2
         t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2
-        s = sin(th)
         c = cos(th)
-        a1 = (t1 - mL2 * s * c * psd * psd - Bt * thd - mgL * c) / d11
-        b1 = (t2 + 2.0 * mL2 * s * c * thd * psd - Bp * psd) / (Jp + mL2 * c * c)
+        msc = mL2 * sin(th) * c
+        a1 = (t1 - msc * psd * psd - Bt * thd - mgL * c) / d11
+        b1 = (t2 + 2.0 * msc * thd * psd - Bp * psd) / (Jp + mL2 * c * c)
         th2 = th + hh * thd
         thd2 = thd + hh * a1
         psd2 = psd + hh * b1
-        s = sin(th2)
         c = cos(th2)
-        a2 = (t1 - mL2 * s * c * psd2 * psd2 - Bt * thd2 - mgL * c) / d11
-        b2 = (t2 + 2.0 * mL2 * s * c * thd2 * psd2 - Bp * psd2) / (Jp + mL2 * c * c)
+        msc = mL2 * sin(th2) * c
+        a2 = (t1 - msc * psd2 * psd2 - Bt * thd2 - mgL * c) / d11
+        b2 = (t2 + 2.0 * msc * thd2 * psd2 - Bp * psd2) / (Jp + mL2 * c * c)
         th3 = th + hh * thd2
         thd3 = thd + hh * a2
         psd3 = psd + hh * b2
-        s = sin(th3)
         c = cos(th3)
-        a3 = (t1 - mL2 * s * c * psd3 * psd3 - Bt * thd3 - mgL * c) / d11
-        b3 = (t2 + 2.0 * mL2 * s * c * thd3 * psd3 - Bp * psd3) / (Jp + mL2 * c * c)
+        msc = mL2 * sin(th3) * c
+        a3 = (t1 - msc * psd3 * psd3 - Bt * thd3 - mgL * c) / d11
+        b3 = (t2 + 2.0 * msc * thd3 * psd3 - Bp * psd3) / (Jp + mL2 * c * c)
         th4 = th + T * thd3
         thd4 = thd + T * a3
         psd4 = psd + T * b3
-        s = sin(th4)
         c = cos(th4)
-        a4 = (t1 - mL2 * s * c * psd4 * psd4 - Bt * thd4 - mgL * c) / d11
-        b4 = (t2 + 2.0 * mL2 * s * c * thd4 * psd4 - Bp * psd4) / (Jp + mL2 * c * c)
+        msc = mL2 * sin(th4) * c
+        a4 = (t1 - msc * psd4 * psd4 - Bt * thd4 - mgL * c) / d11
+        b4 = (t2 + 2.0 * msc * thd4 * psd4 - Bp * psd4) / (Jp + mL2 * c * c)
         th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
         ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4)
         thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
