@@ -1,8 +1,8 @@
-"""Control-core figures: FFC step time, simulation speed, and the full Table-4 run.
+"""Control-core figures: the FFC and LQR step() time. Prints one JSON document.
 
-Prints one JSON document. Targets: FFC step <= 5 us median; one 150 s case >= 100x real time on one
-core (<= 1.5 s); the 15-run table <= 15 s wall on 2 cores. Not a test: nothing here asserts.
-Usage: python benchmarks/bench_core.py [--repeat N]
+Target: FFC step <= 5 us median. The simulation speed and the 15-run table, measured against the
+baseline closed loop, are in bench_offline.py. Not a test: nothing here asserts.
+Usage: python benchmarks/bench_core.py
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import time
 
@@ -37,30 +36,12 @@ def bench_step(name, cfg, n=200_000):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--repeat", type=int, default=3)
-    args = ap.parse_args()
+    argparse.ArgumentParser(description=__doc__).parse_args()
     from tdfh_rt import config as C
-    from tdfh_rt.sim import simulate
     cfg, scen = C.load(None, "paper")
     out = {"python": sys.version.split()[0]}
     out["step"] = {name: bench_step(name, cfg) for name in ("ffc", "lqr-paper")}
-    sims = {}
-    for ctrl in ("ffc", "lqr-paper"):
-        walls = [simulate(cfg, scen, 5, ctrl)["wall_seconds"] for _ in range(args.repeat)]
-        sims[ctrl] = {"case": 5, "sim_seconds": scen.duration, "wall_median_s": statistics.median(walls),
-                      "realtime_factor": scen.duration / statistics.median(walls)}
-    out["sim_150s"] = sims
-    walls = []
-    for _ in range(args.repeat):
-        t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "sim", "--case", "all", "--controller", "all",
-                            "--json", "--no-progress"], capture_output=True, text=True)
-        walls.append(time.perf_counter() - t0)
-        if r.returncode:
-            raise SystemExit(r.stderr)
-    out["table_all_all"] = {"runs": 15, "wall_median_s": statistics.median(walls), "wall_all_s": walls}
-    out["targets"] = {"ffc_step_median_us": 5.0, "realtime_factor": 100.0, "table_wall_s": 15.0}
+    out["targets"] = {"ffc_step_median_us": 5.0}
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")
 

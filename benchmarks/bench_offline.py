@@ -37,11 +37,11 @@ TARGETS = {"sim_case_realtime_factor": 150.0, "sim_case_ratio_to_baseline": 1.2,
            "run_startup_s": 0.3}
 
 
-def _cli(args, cwd=None, check=True):
+def _cli(args, cwd=None, check=True, ok=(0,)):
     t0 = time.perf_counter()
     r = subprocess.run([PY, "-m", "tdfh_rt", *args], capture_output=True, text=True, env=ENV, cwd=cwd)
     wall = time.perf_counter() - t0
-    if check and r.returncode:
+    if check and r.returncode not in ok:
         raise SystemExit(f"tdfh-rt {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
     return r, wall
 
@@ -66,13 +66,17 @@ def sim_table(repeat: int) -> dict:
 
 def lockstep_log(repeat: int, keep: str) -> dict:
     """``run --lockstep --case 3`` with its default log (``logs/`` of the working folder)."""
-    walls, loops, starts, sizes = [], [], [], []
+    walls, loops, starts, sizes, failsafes = [], [], [], [], []
     for i in range(repeat):
         d = tempfile.mkdtemp(dir=keep)
         t0 = time.time()
+        # exit 3: the run ended in FAILSAFE (on a heavily loaded machine, a stalled sidecar); its
+        # figures are kept, and the reasons printed
         r, wall = _cli(["run", "--lockstep", "--case", "3", "--json",
-                        "--ctl-socket", os.path.join(d, "c.sock")], cwd=d)
+                        "--ctl-socket", os.path.join(d, "c.sock")], cwd=d, ok=(0, 3))
         s = json.loads(r.stdout)
+        if r.returncode:
+            failsafes.append([e for e in s.get("events", []) if e.get("kind") in ("failsafe", "sidecar")])
         walls.append(wall)
         loops.append(s["wall_seconds"])
         if "loop_started_unix" in s:
@@ -86,7 +90,7 @@ def lockstep_log(repeat: int, keep: str) -> dict:
             "startup_median_s": statistics.median(starts) if starts else None,
             "realtime_factor_with_startup": ticks * 1e-3 / w,
             "realtime_factor_loop": ticks * 1e-3 / statistics.median(loops),
-            "log_bytes": sizes[0], "log": logs[0]}
+            "log_bytes": sizes[0], "log": logs[0], "failsafe_runs": failsafes}
 
 
 def replay_verify(repeat: int, log: str) -> dict:

@@ -93,15 +93,10 @@ def test_log_info(run20):
     assert "/tdfh/tick" in r.stdout and "drops during the run: 0" in r.stdout
 
 
-def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
-    path, _ = run20
-    r = tdfh("replay", str(path), "--verify")
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout
-    # rewrite the log with one command changed in the last bit: verify must name that tick
-    bad = tmp_path / "tampered.mcap"
+def _reencode_ticks(src, dst, encode):
+    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes``."""
     from mcap.writer import Writer
-    with open(path, "rb") as fin, open(bad, "wb") as fout:
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
         reader = make_reader(fin)
         w = Writer(fout)
         w.start()
@@ -112,13 +107,27 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
                 ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
             data = m.data
             if channel.topic == "/tdfh/tick":
-                d = json.loads(data)
-                if d["seq"] == 12345:
-                    d["u_theta"] = d["u_theta"] * (1 + 2 ** -52)
-                    data = json.dumps(d).encode()
+                data = encode(json.loads(data))
             w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
                           sequence=m.sequence, data=data)
+        for meta in reader.iter_metadata():
+            w.add_metadata(meta.name, dict(meta.metadata))
         w.finish()
+
+
+def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
+    path, _ = run20
+    r = tdfh("replay", str(path), "--verify")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout
+    # rewrite the log with one command changed in the last bit: verify must name that tick
+    bad = tmp_path / "tampered.mcap"
+
+    def tamper(d):
+        if d["seq"] == 12345:
+            d["u_theta"] = d["u_theta"] * (1 + 2 ** -52)
+        return json.dumps(d).encode()
+    _reencode_ticks(path, bad, tamper)
     r = tdfh("replay", str(bad), "--verify")
     assert r.returncode == 1
     assert "FAILED at tick 12345" in r.stdout and "u_theta" in r.stdout
@@ -395,28 +404,6 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     assert (log["gaps"], log["missing"], log["skipped"]) == (1, 1, 0)
     v = replay.verify(lost)
     assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
-
-
-def _reencode_ticks(src, dst, encode):
-    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes``."""
-    from mcap.writer import Writer
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        reader = make_reader(fin)
-        w = Writer(fout)
-        w.start()
-        ids = {}
-        for schema, channel, m in reader.iter_messages(log_time_order=False):
-            if channel.id not in ids:
-                sid = w.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
-            data = m.data
-            if channel.topic == "/tdfh/tick":
-                data = encode(json.loads(data))
-            w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
-                          sequence=m.sequence, data=data)
-        for meta in reader.iter_metadata():
-            w.add_metadata(meta.name, dict(meta.metadata))
-        w.finish()
 
 
 def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
