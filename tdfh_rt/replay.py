@@ -473,9 +473,7 @@ def verify(path) -> dict:
         log = RunLog(log.path, log.config, t[:cut], log.events, log.meta)
     for d, out in _run_open_loop(log, ctrl):
         n += 1
-        logged = (d["u_theta"], d["u_psi"], d["u_theta_raw"], d["u_psi_raw"])    # _COMPARED
-        if out == logged:      # the common case, every float equal: one tuple comparison
-            continue
+        logged = tuple(d[k] for k in _COMPARED)
         if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
             diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
                      zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}

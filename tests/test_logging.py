@@ -147,6 +147,28 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     assert r.returncode == 2 and "only --verify takes several" in r.stderr
 
 
+def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
+    """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
+    stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
+    And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
+    from tdfh_rt.replay import load
+    path, _ = run20
+    old = tmp_path / "stdlib-encoded.mcap"
+    enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
+    _reencode_ticks(path, old, lambda d: enc(d).encode())
+    assert load(old).ticks == load(path).ticks
+    _, _, topics = read_all(path)
+    import orjson
+    for _, _, m in topics["/tdfh/tick"][:2000]:
+        assert json.loads(m.data) == orjson.loads(m.data)
+    r = tdfh("replay", str(old), "--verify")
+    assert r.returncode == 0 and "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout, r.stdout
+    r = tdfh("log", "info", str(old))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = tdfh("report", str(old), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_what_if(run20, tmp_path):
     path, _ = run20
     r = tdfh("replay", str(path), "--controller", "lqr-paper", "--json")
@@ -405,24 +427,3 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     v = replay.verify(lost)
     assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
 
-
-def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
-    """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
-    stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
-    And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
-    from tdfh_rt.replay import load
-    path, _ = run20
-    old = tmp_path / "stdlib-encoded.mcap"
-    enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
-    _reencode_ticks(path, old, lambda d: enc(d).encode())
-    assert load(old).ticks == load(path).ticks
-    _, _, topics = read_all(path)
-    import orjson
-    for _, _, m in topics["/tdfh/tick"][:2000]:
-        assert json.loads(m.data) == orjson.loads(m.data)
-    r = tdfh("replay", str(old), "--verify")
-    assert r.returncode == 0 and "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout, r.stdout
-    r = tdfh("log", "info", str(old))
-    assert r.returncode == 0, r.stdout + r.stderr
-    r = tdfh("report", str(old), "--out", str(tmp_path / "rep"))
-    assert r.returncode == 0, r.stdout + r.stderr
