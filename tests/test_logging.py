@@ -426,4 +426,3 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     assert (log["gaps"], log["missing"], log["skipped"]) == (1, 1, 0)
     v = replay.verify(lost)
     assert not v["ok"] and "1 gap(s) (first after tick 2999: 1 missing)" in v["error"]
-
