@@ -397,15 +397,17 @@ def load(path) -> RunLog:
     ticks: list[dict] = []
     events: list[dict] = []
     config = None
+    import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
+    loads = orjson.loads
     try:
         for cid, _, _, _, data in s.messages:
             topic = topics.get(cid)
             if topic == TICK_TOPIC:
-                ticks.append(json.loads(data))
+                ticks.append(loads(data))
             elif topic == EVENT_TOPIC:
-                events.append(json.loads(data))
+                events.append(loads(data))
             elif topic == CONFIG_TOPIC and config is None:
-                config = json.loads(data)
+                config = loads(data)
         if config is None or not ticks:
             raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
         ticks.sort(key=lambda d: d["seq"])

@@ -94,15 +94,10 @@ def test_log_info(run20):
     assert "/tdfh/tick" in r.stdout and "drops during the run: 0" in r.stdout
 
 
-def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
-    path, _ = run20
-    r = tdfh("replay", str(path), "--verify")
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout
-    # rewrite the log with one command changed in the last bit: verify must name that tick
-    bad = tmp_path / "tampered.mcap"
+def _reencode_ticks(src, dst, encode):
+    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes``."""
     from mcap.writer import Writer
-    with open(path, "rb") as fin, open(bad, "wb") as fout:
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
         reader = make_reader(fin)
         w = Writer(fout)
         w.start()
@@ -113,13 +108,27 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
                 ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
             data = m.data
             if channel.topic == "/tdfh/tick":
-                d = json.loads(data)
-                if d["seq"] == 12345:
-                    d["u_theta"] = d["u_theta"] * (1 + 2 ** -52)
-                    data = json.dumps(d).encode()
+                data = encode(json.loads(data))
             w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
                           sequence=m.sequence, data=data)
+        for meta in reader.iter_metadata():
+            w.add_metadata(meta.name, dict(meta.metadata))
         w.finish()
+
+
+def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
+    path, _ = run20
+    r = tdfh("replay", str(path), "--verify")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout
+    # rewrite the log with one command changed in the last bit: verify must name that tick
+    bad = tmp_path / "tampered.mcap"
+
+    def tamper(d):
+        if d["seq"] == 12345:
+            d["u_theta"] = d["u_theta"] * (1 + 2 ** -52)
+        return json.dumps(d).encode()
+    _reencode_ticks(path, bad, tamper)
     r = tdfh("replay", str(bad), "--verify")
     assert r.returncode == 1
     assert "FAILED at tick 12345" in r.stdout and "u_theta" in r.stdout
@@ -137,6 +146,28 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     assert f"{path}: OK" in r.stdout and "1 of 2 file(s)" in r.stdout
     r = tdfh("replay", str(path), str(path), "--controller", "lqr")
     assert r.returncode == 2 and "only --verify takes several" in r.stderr
+
+
+def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
+    """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
+    stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
+    And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
+    from tdfh_rt.replay import load
+    path, _ = run20
+    old = tmp_path / "stdlib-encoded.mcap"
+    enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
+    _reencode_ticks(path, old, lambda d: enc(d).encode())
+    assert load(old).ticks == load(path).ticks
+    _, _, topics = read_all(path)
+    import orjson
+    for _, _, m in topics["/tdfh/tick"][:2000]:
+        assert json.loads(m.data) == orjson.loads(m.data)
+    r = tdfh("replay", str(old), "--verify")
+    assert r.returncode == 0 and "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout, r.stdout
+    r = tdfh("log", "info", str(old))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = tdfh("report", str(old), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_what_if(run20, tmp_path):
