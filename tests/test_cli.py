@@ -12,6 +12,7 @@ def tdfh(*args, **kw):
                           timeout=kw.pop("timeout", 120), **kw)
 
 
+@pytest.mark.slow  # a process: the full suite's, not the fast path's
 def test_sim_json_is_one_document_with_the_contract_keys(tmp_path):
     r = tdfh("sim", "--case", "1,3", "--controller", "ffc,lqr-paper", "--duration", "2", "--json")
     assert r.returncode == 0, r.stderr
@@ -59,6 +60,7 @@ def test_sim_table_and_plots(tmp_path):
     (["frobnicate"], "invalid choice"),
     (["bode", "--plot", "/nonexistent/dir/x.png"], "does not exist"),
 ])
+@pytest.mark.slow  # a process each: the full suite's, not the fast path's
 def test_bad_input_exits_2_with_a_clear_message(args, needle):
     r = tdfh(*args)
     assert r.returncode == 2

@@ -374,6 +374,7 @@ def test_a_refused_start_rotates_nothing_away(tmp_path):
 
 # -------------------------------------------------------------------------------- permissions
 
+@pytest.mark.slow  # processes that draw figures: the full suite's, not the fast path's
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
 def test_figures_and_atomic_files_follow_the_umask(tmp_path, umask):
     from tdfh_rt.fileio import write_atomic

@@ -242,7 +242,7 @@ def test_study_one_case_covers_and_is_accurate(tmp_path):
     assert sum(c["covered"].values()) >= 7, c
 
 
-@pytest.mark.slow
+@pytest.mark.study  # minutes of both cores: outside the default run (README, docs/identification.md)
 def test_study_small_coverage_claim(tmp_path):
     """A small seeded study (3 plants x 2 seeds, 40 s runs): the intervals cover the truth in at
     least 90 % of the parameter-cases, the accuracy bounds hold, and the chirp alone is never
