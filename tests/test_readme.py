@@ -237,6 +237,10 @@ def _kill_session(sid: int) -> None:
             pass
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_block(block: Block, tmp: Path, timeout: float = 900) -> dict:
     work = fresh_copy(tmp / "repo")
     results = tmp / "results.txt"
@@ -249,8 +253,11 @@ def run_block(block: Block, tmp: Path, timeout: float = 900) -> dict:
     env.update(PATH=f"{VENV_BIN}:{env.get('PATH', '/usr/bin:/bin')}", HOME=str(home),
                XDG_RUNTIME_DIR=str(home / "xdg"), PYTHONDONTWRITEBYTECODE="1")
     (tmp / "block.sh").write_text(_script(block, work, results))
+    # Ctrl-C as at a terminal: a runner started in the background of a script (nohup ... &) passes
+    # SIGINT on as ignored, and an ignored signal stays ignored in every child (`sleep` then ignores it)
     p = subprocess.Popen(["bash", str(tmp / "block.sh")], cwd=work, env=env, stdin=subprocess.DEVNULL,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=_default_sigint)
     try:
         out, err = p.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
