@@ -477,7 +477,9 @@ class Loop:
                 sup.disarm(k)
                 if not service:
                     break
-            if stop.set:
+            if stop.set and sup.state != ARMING and sup.state != ACTIVE:
+                # (a signal handler that set the flag after this tick's stop check: the next tick
+                # latches the operator stop and writes the zero command, then ends)
                 break
             if sup.state == FAILSAFE:
                 failsafe_ticks += 1

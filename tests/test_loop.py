@@ -174,6 +174,27 @@ def test_stop_flag_trips_operator_stop():
     assert out["ticks"] == 2501 and mb.acks == [(2500, 0, 0)]
 
 
+def test_a_signal_in_the_middle_of_an_active_tick_still_latches_operator_stop():
+    """SIGTERM/SIGINT set the stop flag from a signal handler, which runs between any two bytecodes:
+    a flag set after the tick's stop check (here: during the controller's step) must latch FAILSAFE
+    (operator stop) on the next tick, not end the loop in ACTIVE (seen under systemctl stop)."""
+    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    loop, _, ctrl = make_loop(cfg, scen, duration=10.0, auto_arm=True)
+    step, calls = ctrl.step, [0]
+
+    def step_then_signal(*a):
+        calls[0] += 1
+        if calls[0] == 500:
+            loop.stop.set = True
+            loop.stop.why = "SIGTERM"
+        step(*a)
+
+    ctrl.step = step_then_signal
+    out = loop.run()
+    assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == "operator stop", out
+    assert calls[0] == 500             # the controller never stepped again
+
+
 def test_rearm_resets_the_controller_and_never_jumps(ring):
     cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
     script = {2500: (DISARM, 0, 0.0, 0.0), 2501: (ARM, 0, 0.0, 0.0), 2502: (ARM, 0, 0.0, 0.0)}
