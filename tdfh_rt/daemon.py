@@ -137,9 +137,10 @@ def cmd_run(args) -> int:
                                force=args.force)
     from tdfh_rt import telemetry as TM
     telemetry = TM.prepare(args, cfg)
-    args.foxglove_at = prepare_foxglove(args.foxglove)
+    foxglove = prepare_foxglove(args.foxglove)
     return _run(args, cfg, scen, backend, auto_arm=auto_arm, service=service, duration=duration,
-                socket_path=sock, stats_path=stats_path, log_path=log_path, telemetry=telemetry)
+                socket_path=sock, stats_path=stats_path, log_path=log_path, telemetry=telemetry,
+                foxglove=foxglove)
 
 
 def prepare_foxglove(value):
@@ -194,7 +195,7 @@ def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
 
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,
-         log_path=None, telemetry=None) -> int:
+         log_path=None, telemetry=None, foxglove=None) -> int:
     from tdfh_rt import record as R
     from tdfh_rt import rtsetup, sdnotify
     from tdfh_rt.actuation import servo_from_config
@@ -233,10 +234,10 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             choices = TM.selectable(args, cfg, scen)
             consumers.append(TM.consumer_spec(cfg, telemetry, controller=controller, choices=choices,
                                               case=int(args.case)))
-        if getattr(args, "foxglove_at", None):
+        if foxglove is not None:
             from tdfh_rt import viz
             from tdfh_rt.supervisor import REASONS
-            consumers.append(viz.consumer_spec(*args.foxglove_at, period=cfg.loop.period,
+            consumers.append(viz.consumer_spec(*foxglove, period=cfg.loop.period,
                                                reasons=REASONS))
         if log_path is not None:   # the last consumer built: a refused start creates no log
             consumers.append(logger_spec(log_path, cfg, scen, controller=args.controller,

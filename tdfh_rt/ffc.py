@@ -329,29 +329,17 @@ class Controller:
         is the exact sum in ring order. Whether that tick was a wrap is for the caller to find out.
         """
         self.import_states(rec)
+        n = self.output_average
+        if n > 1:
+            if len(raws) < n:
+                raise ValueError(f"resume needs the raw commands of the last {n} steps, got {len(raws)}")
+            # the output stage itself, fed the N commands from a cleared ring, ends as just after a
+            # wrap: the ring in order, the index 0, the sum recomputed exactly
+            self._reset_output()
+            for a, b in raws[-n:]:
+                self._output(_NAN if a is None else a, _NAN if b is None else b)
         self.u_theta, self.u_psi = rec["u_theta"], rec["u_psi"]
         self.u_theta_raw, self.u_psi_raw = rec["u_theta_raw"], rec["u_psi_raw"]
-        n = self.output_average
-        if n == 1:
-            return
-        if len(raws) < n:
-            raise ValueError(f"resume needs the raw commands of the last {n} steps, got {len(raws)}")
-        lo, hi = self.u_min, self.u_max
-
-        def clamp(u):
-            if u is None or u - u != 0.0:
-                return _NAN
-            return lo if u < lo else (hi if u > hi else u)
-
-        s1 = s2 = 0.0
-        for j, (a, b) in enumerate(raws[-n:]):
-            self._avg_b1[j] = clamp(a)
-            self._avg_b2[j] = clamp(b)
-            s1 += self._avg_b1[j]
-            s2 += self._avg_b2[j]
-        self._avg_i = 0
-        self._avg_s1 = s1
-        self._avg_s2 = s2
 
     def import_states(self, rec) -> None:  # pragma: no cover - interface
         """The inverse of ``export_states``: the states from a logged tick (lifecycle side)."""
