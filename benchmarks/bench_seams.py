@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tdfh_rt.ctl import CtlError, request
+from tdfh_rt.cli.ctl import CtlError, request
 
 PY = sys.executable
 HIL_CONFIG = """\

@@ -32,11 +32,11 @@ def main() -> None:
     args = ap.parse_args()
 
     from tdfh_rt import config as C
-    from tdfh_rt.batch import RunSpec, simulate_batch
+    from tdfh_rt.sim.batch import RunSpec, simulate_batch
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.margins import Timing
-    from tdfh_rt.sim import simulate
-    from tdfh_rt.tune import Constraints, check_constraints
+    from tdfh_rt.design.margins import Timing
+    from tdfh_rt.sim.scalar import simulate
+    from tdfh_rt.design.tune import Constraints, check_constraints
 
     real = {"actuation": dict(C.REALISTIC), "plant": {"stops": True}}
     cfg, scen = C.load(None, "paper", real)

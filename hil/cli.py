@@ -82,7 +82,7 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
 
 
 def register(sub) -> None:
-    """``tdfh-rt hil ...`` (through tdfh_rt.cli.COMMAND_MODULES)."""
+    """``tdfh-rt hil ...`` (through tdfh_rt.cli.main.COMMAND_MODULES)."""
     h = sub.add_parser("hil", help="the hardware-in-the-loop emulator (serial pty or CAN)")
     _add_transports(h.add_subparsers(dest="hil_cmd", metavar="serial|can"))
     h.set_defaults(func=_missing)
@@ -98,12 +98,12 @@ def _add_transports(sub) -> None:
 
 
 def _missing(args):
-    from tdfh_rt.cli import UsageError
+    from tdfh_rt.cli.main import UsageError
     raise UsageError("hil: give a transport (serial --link PATH, or can)")
 
 
 def _check(args):
-    from tdfh_rt.cli import UsageError
+    from tdfh_rt.cli.main import UsageError
     from hil.faults import FaultSpecError, load_schedule, parse_flag
     for name in ("drop", "bitflip"):
         v = getattr(args, name)
@@ -151,7 +151,7 @@ def _check(args):
 def build(args, faults):
     from firmware_bridge import codec as C
     from tdfh_rt import config as Cfg
-    from tdfh_rt.cli import UsageError
+    from tdfh_rt.cli.main import UsageError
     from hil.emulator import CanEmulator, SerialEmulator
     cfg, scen = Cfg.load(args.config, args.scenario)
     kw = dict(seed=args.seed, wd_ms=args.watchdog_ms, enc_stuck_ms=args.enc_stuck_ms,
@@ -195,7 +195,7 @@ def build(args, faults):
 
 def _sitl(args, cfg, link, scen, kw):
     """The SITL emulator: the binary (built on demand), one counts-per-revolution for both axes."""
-    from tdfh_rt.cli import UsageError
+    from tdfh_rt.cli.main import UsageError
     from hil.sitl import SitlEmulator, SitlError, ensure_binary
     enc = cfg.encoder
     if args.counts_per_rev is None and enc.pitch.counts_per_rev != enc.yaw.counts_per_rev:
@@ -247,7 +247,7 @@ def _emit(args, summary: dict) -> None:
 
 
 def cmd_hil(args) -> int:
-    from tdfh_rt.cli import UsageError
+    from tdfh_rt.cli.main import UsageError
     faults = _check(args)
     rest = list(getattr(args, "daemon_args", None) or [])
     if rest and rest[0] == "--":
@@ -263,7 +263,7 @@ def cmd_hil(args) -> int:
     if in_process and any(a == "--backend" or a.startswith("--backend=") for a in rest):
         raise UsageError("hil can: the daemon's --backend is can://virtual/CHANNEL here; leave it out")
     if args.summary_json:
-        from tdfh_rt.cli import _writable_file
+        from tdfh_rt.cli.main import _writable_file
         _writable_file(args.summary_json, "--summary-json")
     cfg, emu = build(args, faults)
     if not in_process:
@@ -278,7 +278,7 @@ def cmd_hil(args) -> int:
         _emit(args, summary)
         return 0
     # one process: the emulator in a thread (SCHED_OTHER, sleeping), the daemon's loop in this one
-    from tdfh_rt import cli as tcli
+    from tdfh_rt.cli import main as tcli
     box = {}
     t = threading.Thread(target=lambda: box.setdefault("summary", emu.run(args.duration)),
                          name="hil-emulator", daemon=True)
@@ -296,7 +296,7 @@ def cmd_hil(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tdfh_rt.cli import _Parser, run_parser
+    from tdfh_rt.cli.main import _Parser, run_parser
     p = _Parser(prog="python -m hil", description="HIL emulator of the tdfh bench MCU (docs/hil.md)")
     sub = p.add_subparsers(dest="hil_cmd", metavar="serial|can", parser_class=_Parser)
     _add_transports(sub)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import random
 
-from tdfh_rt.model import Plant
+from tdfh_rt.control.model import Plant
 
 TWO_PI = 2.0 * math.pi
 

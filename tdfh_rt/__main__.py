@@ -1,3 +1,3 @@
-from tdfh_rt.cli import main
+from tdfh_rt.cli.main import main
 
 raise SystemExit(main())

@@ -39,7 +39,7 @@ from pathlib import Path
 
 from firmware_bridge import codec as C
 from tdfh_rt.backends.base import BackendError
-from tdfh_rt.cli import EXIT_OK, EXIT_USAGE, UsageError
+from tdfh_rt.cli.main import EXIT_OK, EXIT_USAGE, UsageError
 
 EXIT_FAILED = 1
 KEEPALIVE_S = 0.010          # well inside the MCU's 50 ms watchdogs
@@ -586,7 +586,7 @@ def _report_servo_fit(con: Console, fit: dict, args, cfg_path: str | None) -> in
 
 def cmd_calibrate_servo(args) -> int:
     if args.write:
-        from tdfh_rt.cli import _writable_file
+        from tdfh_rt.cli.main import _writable_file
         _writable_file(args.write, "--write")
     if args.points:
         if args.backend:

@@ -22,9 +22,9 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tdfh_rt import model as _model
+from tdfh_rt.control import model as _model
 from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
-from tdfh_rt.ffc import OUTPUT_AVERAGE_MAX
+from tdfh_rt.control.ffc import OUTPUT_AVERAGE_MAX
 
 _STRICT = ConfigDict(strict=True, frozen=True, extra="forbid")
 

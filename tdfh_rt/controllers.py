@@ -19,8 +19,8 @@ import functools
 from pathlib import Path
 
 from tdfh_rt.config import PITCH_POLES, YAW_POLES, Config
-from tdfh_rt.ffc import FFC, AxisDesign, Controller
-from tdfh_rt.lqr import LQR, PAPER_K, design_lqr
+from tdfh_rt.control.ffc import FFC, AxisDesign, Controller
+from tdfh_rt.control.lqr import LQR, PAPER_K, design_lqr
 
 #: names accepted by --controller; ``all`` expands to the first three
 NAMES = ("ffc", "lqr-paper", "lqr")

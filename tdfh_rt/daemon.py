@@ -1,4 +1,4 @@
-"""``tdfh-rt run``: the daemon that flies the bench (lifecycle side around ``tdfh_rt.loop``).
+"""``tdfh-rt run``: the daemon that flies the bench (lifecycle side around ``tdfh_rt.rt.loop``).
 
 Start-up order: validate everything -> open the backend -> create the record ring and mailbox ->
 start the sidecar process (before any real-time setup, so it inherits none) -> real-time setup of this
@@ -14,8 +14,8 @@ import signal
 import sys
 from pathlib import Path
 
-from tdfh_rt.cli import EXIT_OK, UsageError, _writable_dir, _writable_file
-from tdfh_rt.sidecar import ENV_SOCKET, SOCKET_RULE
+from tdfh_rt.cli.main import EXIT_OK, UsageError, _writable_dir, _writable_file
+from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE
 
 EXIT_FAILSAFE = 3
 
@@ -93,7 +93,7 @@ def _validate(args, cfg, scen):
 
 def cmd_run(args) -> int:
     from tdfh_rt import config as C
-    from tdfh_rt import sdnotify
+    from tdfh_rt.rt import sdnotify
     from tdfh_rt.backends import BackendURLError, open_backend
 
     cfg, scen = C.load(args.config, args.scenario)
@@ -124,7 +124,7 @@ def cmd_run(args) -> int:
         duration = 60.0 if args.excitation else scen.duration
     if args.lockstep and duration is None:
         raise UsageError("--lockstep needs a finite --duration (or the scenario mode)")
-    from tdfh_rt.sidecar import SocketPathError, default_socket
+    from tdfh_rt.sidecar.process import SocketPathError, default_socket
     try:
         sock = args.ctl_socket or default_socket(cfg.daemon.ctl_socket, create=True)
     except SocketPathError as e:
@@ -135,7 +135,7 @@ def cmd_run(args) -> int:
     if not args.no_log:
         log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case),
                                force=args.force)
-    from tdfh_rt import telemetry as TM
+    from tdfh_rt.sidecar import telemetry as TM
     telemetry = TM.prepare(args, cfg)
     foxglove = prepare_foxglove(args.foxglove)
     return _run(args, cfg, scen, backend, auto_arm=auto_arm, service=service, duration=duration,
@@ -148,7 +148,7 @@ def prepare_foxglove(value):
     server runs in the sidecar, never in this process). Lifecycle side."""
     if value is None:
         return None
-    from tdfh_rt import viz
+    from tdfh_rt.sidecar import foxglove as viz
     try:
         at = viz.parse_endpoint(value)
     except ValueError as e:
@@ -163,7 +163,7 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
     """Resolve and check the log path. An existing ``--log`` file is refused unless ``force``. The
     log folder is rotated once the run has started (``_run``), so a refused start deletes nothing
     either. Lifecycle side."""
-    from tdfh_rt.mcaplog import default_log_path
+    from tdfh_rt.sidecar.mcaplog import default_log_path
     if path:
         p = _writable_file(path, "--log")
         if p.suffix != ".mcap":
@@ -179,16 +179,16 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
 def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
                 excitation=None, replace=True, unique=False) -> tuple:
     """The sidecar consumer spec of the MCAP logger (``replace``/``unique``: see
-    ``tdfh_rt.mcaplog.create_log_file``). Lifecycle side."""
-    from tdfh_rt.mcaplog import run_metadata
-    from tdfh_rt.supervisor import REASONS
+    ``tdfh_rt.sidecar.mcaplog.create_log_file``). Lifecycle side."""
+    from tdfh_rt.sidecar.mcaplog import run_metadata
+    from tdfh_rt.rt.supervisor import REASONS
     meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
                         seed=seed)
     meta["lockstep"] = str(bool(lockstep))
     config = {"config": cfg.model_dump(mode="json"), "scenario": scen.model_dump(mode="json"),
               "controller": controller, "case": case, "seed": seed, "backend": backend,
               "lockstep": bool(lockstep), "excitation": excitation}
-    return ("tdfh_rt.mcaplog:McapLogger",
+    return ("tdfh_rt.sidecar.mcaplog:McapLogger",
             {"path": str(path), "config": config, "metadata": meta,
              "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS),
              "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})
@@ -196,16 +196,17 @@ def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,
          log_path=None, telemetry=None, foxglove=None) -> int:
-    from tdfh_rt import record as R
-    from tdfh_rt import rtsetup, sdnotify
-    from tdfh_rt.actuation import servo_from_config
+    from tdfh_rt.ipc import record as R
+    from tdfh_rt.rt import rtsetup
+    from tdfh_rt.rt import sdnotify
+    from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.base import BackendError
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.disturbance import phi_case
-    from tdfh_rt.loop import Loop, StopFlag
-    from tdfh_rt.sidecar import Sidecar, SidecarError
-    from tdfh_rt.supervisor import SidecarWatch, supervisor_from_config
-    from tdfh_rt.timing import RealClock, SimClock
+    from tdfh_rt.control.disturbance import phi_case
+    from tdfh_rt.rt.loop import Loop, StopFlag
+    from tdfh_rt.sidecar.process import Sidecar, SidecarError
+    from tdfh_rt.rt.supervisor import SidecarWatch, supervisor_from_config
+    from tdfh_rt.rt.timing import RealClock, SimClock
 
     controller = make_controller(args.controller, cfg)
     refused = False
@@ -227,16 +228,16 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         mailbox = R.Mailbox.create()
         consumers = ["counting"]
         if not args.quiet and not args.json:
-            consumers.append(("tdfh_rt.consumers:StatusLine", {"period": cfg.daemon.status_period}))
+            consumers.append(("tdfh_rt.sidecar.consumers:StatusLine", {"period": cfg.daemon.status_period}))
         choices = None
         if telemetry is not None:
-            from tdfh_rt import telemetry as TM
+            from tdfh_rt.sidecar import telemetry as TM
             choices = TM.selectable(args, cfg, scen)
             consumers.append(TM.consumer_spec(cfg, telemetry, controller=controller, choices=choices,
                                               case=int(args.case)))
         if foxglove is not None:
-            from tdfh_rt import viz
-            from tdfh_rt.supervisor import REASONS
+            from tdfh_rt.sidecar import foxglove as viz
+            from tdfh_rt.rt.supervisor import REASONS
             consumers.append(viz.consumer_spec(*foxglove, period=cfg.loop.period,
                                                reasons=REASONS))
         if log_path is not None:   # the last consumer built: a refused start creates no log
@@ -257,7 +258,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
                              f"--ctl-socket: {e}") from None
         if log_path is not None and not args.log:
             # after the start succeeded (a refused start deletes nothing); the run's own log is kept
-            from tdfh_rt.mcaplog import rotate
+            from tdfh_rt.sidecar.mcaplog import rotate
             rotate(log_path.parent, cfg.daemon.log_keep_files - 1, cfg.daemon.log_max_mb,
                    protect=log_path)
 
@@ -291,7 +292,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         notifier = sdnotify.Notifier()
         refs = None
         if args.excitation:
-            from tdfh_rt.reference import excitation
+            from tdfh_rt.control.reference import excitation
             refs = excitation(args.excitation, scen.theta0, scen.psi0, duration or 60.0)
         loop = Loop(cfg=cfg, scenario=scen, controller=controller, backend=backend,
                     supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
@@ -416,7 +417,7 @@ def _remove_log(side: dict, log_path) -> None:
 
 def remove_stale_socket(path: str) -> None:
     """Remove the control socket a lost sidecar left behind, if nobody answers on it. Lifecycle side."""
-    from tdfh_rt.sidecar import SidecarError, clear_stale_socket
+    from tdfh_rt.sidecar.process import SidecarError, clear_stale_socket
     try:
         clear_stale_socket(path)
     except (SidecarError, OSError):

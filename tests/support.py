@@ -100,10 +100,10 @@ def nonlinear_vs_linear(name, dx, *, th_r=0.2, ticks=3000, kappa=1.0, config=Non
     import numpy as np
 
     from tdfh_rt import config as C
-    from tdfh_rt import simplant
+    from tdfh_rt.sim import plant as simplant
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.margins import Timing, tick_model
-    from tdfh_rt.model import PlantParams, steady_input
+    from tdfh_rt.design.margins import Timing, tick_model
+    from tdfh_rt.control.model import PlantParams, steady_input
 
     cfg = C.validate_config(C.deep_merge(config or {}, {
         "actuation": dict(C.REALISTIC, counts_per_rev=0, noise_counts=0.0), "plant": {"stops": False}}))

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from tdfh_rt.actuation import Servo, pulse_to_u, pulse_us
+from tdfh_rt.control.actuation import Servo, pulse_to_u, pulse_us
 
 
 @pytest.mark.parametrize("u,pulse", [(-1.0, 800), (0.0, 800), (float("nan"), 800), (float("-inf"), 800),

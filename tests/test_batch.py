@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from tdfh_rt import config as C
-from tdfh_rt import sim as sim_mod
-from tdfh_rt.batch import (ControllerSpec, LocalExecutor, RunSpec, chunks, make_executor, parse_executor,
+from tdfh_rt.sim import scalar as sim_mod
+from tdfh_rt.sim.batch import (ControllerSpec, LocalExecutor, RunSpec, chunks, make_executor, parse_executor,
                            run_batches, simulate_batch)
-from tdfh_rt.lqr import PAPER_K
-from tdfh_rt.model import PlantParams, steady_input
-from tdfh_rt.simplant import SimBench
-from tdfh_rt.sim import simulate
+from tdfh_rt.control.lqr import PAPER_K
+from tdfh_rt.control.model import PlantParams, steady_input
+from tdfh_rt.sim.plant import SimBench
+from tdfh_rt.sim.scalar import simulate
 
 KEYS = ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true")
 NO_QUANT = dict(C.REALISTIC, counts_per_rev=0)   # hold + rounding, lag, delay, noise; no encoder counts

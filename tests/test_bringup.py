@@ -19,7 +19,7 @@ from firmware_bridge import codec as C
 from support import PY, Emu, env
 from tdfh_rt import bringup
 from tdfh_rt import config as CF
-from tdfh_rt.cli import UsageError
+from tdfh_rt.cli.main import UsageError
 
 CONFIG = """\
 # a short arming time keeps the motor check short
@@ -419,7 +419,7 @@ def test_a_late_service_call_counts_every_sample_it_takes_not_one(tmp_path, cfgf
 
 def test_calibrate_esc_over_can_in_one_process(monkeypatch, capsys):
     from hil.emulator import CanEmulator
-    from tdfh_rt.cli import main
+    from tdfh_rt.cli.main import main
     cfg, scen = CF.load(None, "paper")
     emu = CanEmulator(cfg, scen, "virtual", "bringup", nice=0)
     box = {}

@@ -121,7 +121,7 @@ def _empty_helps(parser, path):
 
 def test_every_option_of_every_command_has_help_text():
     from hil.cli import _add_transports
-    from tdfh_rt.cli import _Parser, build_parser
+    from tdfh_rt.cli.main import _Parser, build_parser
     main = build_parser()
     hil = _Parser(prog="python -m hil")
     _add_transports(hil.add_subparsers(dest="hil_cmd"))
@@ -138,7 +138,7 @@ def test_every_option_of_every_command_has_help_text():
 
 
 def test_the_help_walk_finds_an_empty_help():
-    from tdfh_rt.cli import _Parser
+    from tdfh_rt.cli.main import _Parser
     p = _Parser(prog="x")
     p.add_argument("--documented", help="text")
     p.add_argument("--bare")
@@ -159,7 +159,7 @@ def _imported_after(code: str) -> list[str]:
 def test_help_imports_no_heavy_library():
     """``tdfh-rt --help`` builds every command's parser: none of them may import numpy, pydantic,
     scipy, matplotlib, mcap or tqdm to do it (start-up time; issue: offline speed)."""
-    assert _imported_after("from tdfh_rt.cli import build_parser\nbuild_parser().format_help()") == []
+    assert _imported_after("from tdfh_rt.cli.main import build_parser\nbuild_parser().format_help()") == []
     r = tdfh("--help")
     assert r.returncode == 0 and "identify" in r.stdout and "sim" in r.stdout
 
@@ -168,7 +168,7 @@ def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
     """What ``run`` builds before its first tick (config, FFC design, loop, backend): numpy and
     pydantic are used, scipy and matplotlib are not (lqr imports scipy only to design an LQR)."""
     code = ("from tdfh_rt import config as C\nfrom tdfh_rt.controllers import make_controller\n"
-            "from tdfh_rt import daemon, loop, sidecar, supervisor, record\n"
+            "from tdfh_rt import daemon\nfrom tdfh_rt.rt import loop, supervisor\nfrom tdfh_rt.sidecar import process\nfrom tdfh_rt.ipc import record\n"
             "from tdfh_rt.backends import open_backend\n"
             "cfg, scen = C.load(None, 'paper')\nmake_controller('ffc', cfg)\n"
             "make_controller('lqr-paper', cfg)")

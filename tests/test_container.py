@@ -45,7 +45,7 @@ from pathlib import Path
 
 import pytest
 
-from tdfh_rt.actuation import ESC_ZERO_US
+from tdfh_rt.control.actuation import ESC_ZERO_US
 
 pytestmark = pytest.mark.container
 

@@ -3,7 +3,7 @@
 never an internal error); a recovery keeps every intact chunk and passes the readers. Also: a run
 never overwrites a log, a refused start writes none, and figures follow the umask.
 
-The fuzz runs the CLI in-process (``tdfh_rt.cli.main``) for speed; a few cases go through real
+The fuzz runs the CLI in-process (``tdfh_rt.cli.main.main``) for speed; a few cases go through real
 processes."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from tdfh_rt import cli
+from tdfh_rt.cli import main as cli
 
 FUZZ = settings(max_examples=20, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -57,7 +57,7 @@ def log(tmp_path_factory):
     """A 3 s lockstep run through the daemon's loop with 16 KiB chunks (a dozen chunks), and the
     layout of the intact file as the mcap library reads it: each chunk's byte range and its ticks."""
     from tdfh_rt import config as C
-    from tdfh_rt.runlog import simulate_logged
+    from tdfh_rt.sim.logged import simulate_logged
     d = tmp_path_factory.mktemp("damaged")
     cfg, scen = C.load(None, "paper", {"daemon": {"log_chunk_kib": 16}})
     r = simulate_logged(cfg, scen, 3, "ffc", seed=0, actuation="ideal", duration=2.0, log_dir=str(d))
@@ -294,7 +294,7 @@ def test_run_refuses_an_existing_log_unless_force(tmp_path):
 def test_auto_named_logs_never_collide(tmp_path):
     """Files already at the names of this second and the next few are left alone: the run takes
     the next free name."""
-    from tdfh_rt.mcaplog import create_log_file, default_log_path
+    from tdfh_rt.sidecar.mcaplog import create_log_file, default_log_path
     logs = tmp_path / "logs"
     logs.mkdir()
     now = time.time()
@@ -386,7 +386,7 @@ def test_figures_and_atomic_files_follow_the_umask(tmp_path, umask):
         # replacing a file keeps its permissions
         (tmp_path / "keep.png").write_bytes(b"x")
         os.chmod(tmp_path / "keep.png", 0o640)
-        from tdfh_rt.plots import _save, plt
+        from tdfh_rt.logs.plots import _save, plt
         _save(plt.figure(), tmp_path / "keep.png")
     finally:
         os.umask(old)

@@ -5,9 +5,9 @@ import pytest
 import scipy.signal
 
 from tdfh_rt.config import PITCH_POLES, YAW_POLES
-from tdfh_rt.ffc import (FFC, AxisDesign, FFCAxis, attenuation, continuous_ss, discrete_coefficients,
+from tdfh_rt.control.ffc import (FFC, AxisDesign, FFCAxis, attenuation, continuous_ss, discrete_coefficients,
                          gains_from_poles, nominal_closed_loop, poles_from_gains)
-from tdfh_rt.model import PlantParams, steady_input
+from tdfh_rt.control.model import PlantParams, steady_input
 
 T = 1e-3
 PITCH = [complex(a, b) for a, b in PITCH_POLES]

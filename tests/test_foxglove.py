@@ -267,7 +267,7 @@ def test_bad_foxglove_values_exit_2_naming_the_flag(tmp_path):
 
 
 def test_without_the_sdk_the_run_names_the_extra(tmp_path):
-    code = ("import sys; sys.modules['foxglove'] = None; from tdfh_rt.cli import main; "
+    code = ("import sys; sys.modules['foxglove'] = None; from tdfh_rt.cli.main import main; "
             "sys.exit(main(sys.argv[1:]))")
     r = subprocess.run([sys.executable, "-c", code, "run", "--lockstep", "--duration", "1",
                         "--no-log", "--foxglove", "8765", "--ctl-socket", str(tmp_path / "c.sock")],

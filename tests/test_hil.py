@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from support import PY, Emu, env
-from tdfh_rt import replay
+from tdfh_rt.logs import reader as replay
 
 CONFIG = """\
 # short arming and fast reconnects keep the fault runs short

@@ -105,8 +105,8 @@ def test_bad_arguments(tmp_path, args, needle):
 
 # ------------------------------------------------- realistic bench: output error, intervals, warnings
 
-from tdfh_rt.identify import PARAMS  # noqa: E402
-from tdfh_rt import identify_study as S  # noqa: E402
+from tdfh_rt.design.identify import PARAMS  # noqa: E402
+from tdfh_rt.design import identify_study as S  # noqa: E402
 
 REAL = ("--lag", "0.05", "--esc-hold-ticks", "20", "--delay-ticks", "1")
 

@@ -12,8 +12,8 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from tdfh_rt import record as R
-from tdfh_rt.mcaplog import FLAG_NULLS, McapLogger, rotate
+from tdfh_rt.ipc import record as R
+from tdfh_rt.sidecar.mcaplog import FLAG_NULLS, McapLogger, rotate
 
 
 def tdfh(*args, timeout=300, env=None):
@@ -152,7 +152,7 @@ def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tm
     """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
     stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
     And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
-    from tdfh_rt.replay import load
+    from tdfh_rt.logs.reader import load
     path, _ = run20
     old = tmp_path / "stdlib-encoded.mcap"
     enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
@@ -347,7 +347,7 @@ class _LateClock:
     """A simulated clock that wakes 2.5 periods late at the given deadlines (the loop skips two slots)."""
 
     def __init__(self, late_at_s):
-        from tdfh_rt.timing import SimClock
+        from tdfh_rt.rt.timing import SimClock
         self.c = SimClock()
         self.late = {int(round(t * 1e9)) for t in late_at_s}
 
@@ -379,14 +379,14 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes or lost
     records injected; the tuned output average on, so the controller carries history."""
     from tdfh_rt import config as C
-    from tdfh_rt.actuation import servo_from_config
+    from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.daemon import logger_spec
-    from tdfh_rt.disturbance import phi_case
-    from tdfh_rt.loop import Loop
-    from tdfh_rt.runlog import DirectSink
-    from tdfh_rt.supervisor import supervisor_from_config
+    from tdfh_rt.control.disturbance import phi_case
+    from tdfh_rt.rt.loop import Loop
+    from tdfh_rt.sim.logged import DirectSink
+    from tdfh_rt.rt.supervisor import supervisor_from_config
     cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
     backend = SimBackend(cfg, scen, seed=0)
     backend.url = "sim://?seed=0"
@@ -407,7 +407,7 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     """A late wake makes the loop skip its slots (no tick, no step, FLAG_OVERRUN on the next record):
     the log says 'overrun', not 'drop', and replay --verify checks every tick that ran. A record that
     was lost (the loop did tick) still ends the verification: the controller's history is gone."""
-    from tdfh_rt import replay
+    from tdfh_rt.logs import reader as replay
     path = tmp_path / "late.mcap"
     out, log = _logged_run(path, late_at_s=(0.3, 3.0))       # one while arming, one while ACTIVE
     assert out["overruns"] == 4 and out["final_state"] == "DISARMED"

@@ -5,9 +5,9 @@ import pytest
 import scipy.linalg
 
 from tdfh_rt.config import LQR_Q, LQR_R
-from tdfh_rt.lqr import (LQR, PAPER_K, PAPER_K_AS_PRINTED, augmented_linearization, closed_loop_eigs,
+from tdfh_rt.control.lqr import (LQR, PAPER_K, PAPER_K_AS_PRINTED, augmented_linearization, closed_loop_eigs,
                          design_lqr, discrete_closed_loop)
-from tdfh_rt.model import PlantParams, steady_input
+from tdfh_rt.control.model import PlantParams, steady_input
 
 P = PlantParams()
 
@@ -43,7 +43,7 @@ def test_implementation_matches_discrete_linear_model():
     K = np.asarray(PAPER_K)
     T = 1e-3
     F = discrete_closed_loop(P, K, T, 100.0)
-    from tdfh_rt.model import linearize
+    from tdfh_rt.control.model import linearize
     A4, B4 = linearize(P, 0.0)
     Ad = scipy.linalg.expm(A4 * T)
     M = np.zeros((6, 6)); M[:4, :4] = A4 * T; M[:4, 4:] = B4 * T

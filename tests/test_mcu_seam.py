@@ -138,7 +138,7 @@ def test_after_a_reset_with_the_counts_restarting_no_way_of_arming_flies_on_the_
     assert f["max_esc_us_after"] == 800 and f["armed_after"] is False, f
     assert not summary["mcu"]["armed"] and summary["mcu"]["outputs"]["mr_us"] == 800
     # (a long run on a loaded machine may drop records; what was logged is checked, gaps allowed)
-    from tdfh_rt import replay
+    from tdfh_rt.logs import reader as replay
     run = replay.load(tmp_path / "rearm.mcap")
     log = {"events": run.events, "ticks": run.ticks}
     arms = [e["detail"] for e in log["events"] if e["kind"] == "command" and ": arm: " in e["detail"]]

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from tdfh_rt.model import (Plant, PlantParams, accel, admissible_phi, det_K, linearize,
+from tdfh_rt.control.model import (Plant, PlantParams, accel, admissible_phi, det_K, linearize,
                            steady_input)
 
 P = PlantParams()

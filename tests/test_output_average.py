@@ -13,14 +13,14 @@ import pytest
 
 from support import nonlinear_vs_linear
 from tdfh_rt import config as C
-from tdfh_rt import simplant
-from tdfh_rt.batch import ControllerSpec, RunSpec, simulate_batch
+from tdfh_rt.sim import plant as simplant
+from tdfh_rt.sim.batch import ControllerSpec, RunSpec, simulate_batch
 from tdfh_rt.controllers import make_controller
-from tdfh_rt.ffc import FFC, AxisDesign
-from tdfh_rt.lqr import LQR, PAPER_K
-from tdfh_rt.margins import Timing, loop_margins, spectral_radius, tick_model
-from tdfh_rt.model import PlantParams, steady_input
-from tdfh_rt.sim import simulate
+from tdfh_rt.control.ffc import FFC, AxisDesign
+from tdfh_rt.control.lqr import LQR, PAPER_K
+from tdfh_rt.design.margins import Timing, loop_margins, spectral_radius, tick_model
+from tdfh_rt.control.model import PlantParams, steady_input
+from tdfh_rt.sim.scalar import simulate
 
 T = 1e-3
 P = PlantParams()
@@ -74,7 +74,7 @@ def test_n_1_is_the_plain_clamp():
 def test_an_infinite_or_nan_raw_command_trips_instead_of_saturating(n):
     """A clamp would turn +-inf into u_max/u_min, a valid-looking command: the stage makes it NaN, and
     the supervisor trips 'non-finite controller output'."""
-    from tdfh_rt.supervisor import ACTIVE, Supervisor
+    from tdfh_rt.rt.supervisor import ACTIVE, Supervisor
     for bad in (float("inf"), float("-inf"), float("nan")):
         c = _stage(n)
         c.feed(3.0, 3.0)
@@ -304,7 +304,7 @@ def test_daemon_log_replays_bit_for_bit_with_the_filter_and_flags_saturation_fro
     v = tdfh("replay", str(path), "--verify")
     assert v.returncode == 0, v.stdout + v.stderr
     assert "ffc-tuned reproduced bit for bit" in v.stdout
-    from tdfh_rt import replay
+    from tdfh_rt.logs import reader as replay
     log = replay.load(path)
     active = [d for d in log.ticks if d["state"] == 2]
     assert len(active) == 3000

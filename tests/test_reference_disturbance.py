@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from tdfh_rt.disturbance import case5_frequency, phi_case
-from tdfh_rt.reference import Move, Reference, poly
+from tdfh_rt.control.disturbance import case5_frequency, phi_case
+from tdfh_rt.control.reference import Move, Reference, poly
 
 
 def test_polynomial_is_rest_to_rest_and_derivatives_are_exact():

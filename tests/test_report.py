@@ -48,7 +48,7 @@ def test_report_writes_the_figures_and_the_summary(logged, tmp_path):
 
 
 def test_sim_plot_uses_the_same_panels(tmp_path):
-    # sim --plot and report draw with tdfh_rt.plots' panels: both produce valid figures
+    # sim --plot and report draw with tdfh_rt.logs.plots' panels: both produce valid figures
     r = tdfh("sim", "--case", "2", "--duration", "2", "--plot", str(tmp_path), "--no-progress")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "paper_case2_ffc.png").read_bytes()[:8] == PNG
@@ -92,7 +92,7 @@ def test_timing_histogram_bins_keep_the_tail():
     """The wake axis used to end at the 99.99th percentile: a 62 us outlier among 1 us ticks was
     clipped out of sight. Every value, the max included, now falls inside the bins."""
     import numpy as np
-    from tdfh_rt.report import tail_bins
+    from tdfh_rt.logs.report import tail_bins
     v = np.concatenate([np.full(100_000, 0.3), np.linspace(0.5, 1.2, 1000), [62.0]])
     edges = tail_bins(v)
     counts, _ = np.histogram(v, bins=edges)

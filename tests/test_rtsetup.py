@@ -1,4 +1,4 @@
-"""Real-time setup (tdfh_rt.rtsetup). Every apply_realtime() runs in a subprocess, so the test runner
+"""Real-time setup (tdfh_rt.rt.rtsetup). Every apply_realtime() runs in a subprocess, so the test runner
 itself never becomes real-time, never locks its memory and keeps its gc."""
 
 import json
@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from tdfh_rt import rtsetup
+from tdfh_rt.rt import rtsetup
 
 IS_ROOT = os.geteuid() == 0
 NOBODY = 65534
@@ -19,7 +19,7 @@ root_only = pytest.mark.skipif(not IS_ROOT, reason="needs root (CI runs as root)
 
 PRELUDE = """
 import gc, json, os, resource, sys
-from tdfh_rt import rtsetup
+from tdfh_rt.rt import rtsetup
 
 def status(key):
     for line in open("/proc/self/status"):

@@ -30,10 +30,10 @@ from hypothesis import strategies as st
 from support import PY, Emu
 from test_daemon import wait_for
 from tdfh_rt import config as C
-from tdfh_rt import record as R
-from tdfh_rt.ctl import request
-from tdfh_rt.sidecar import MAX_CLIENTS, SERVICE_DIR, Sidecar
-from tdfh_rt.supervisor import SidecarWatch
+from tdfh_rt.ipc import record as R
+from tdfh_rt.cli.ctl import request
+from tdfh_rt.sidecar.process import MAX_CLIENTS, SERVICE_DIR, Sidecar
+from tdfh_rt.rt.supervisor import SidecarWatch
 
 DROP = ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "TDFH_CTL_SOCKET",
         "XDG_RUNTIME_DIR", "TMPDIR")
@@ -134,7 +134,7 @@ def test_sigkill_of_the_sidecar_latches_failsafe_and_the_log_recovers(tmp_path):
     assert r.returncode == 0 and "no clean end" in r.stdout, r.stderr
     info = json.loads(tdfh("log", "info", "--json", str(fixed)).stdout)
     assert info["clean_end"] is False and info["channels"]["/tdfh/tick"]["messages"] > 500
-    from tdfh_rt import replay
+    from tdfh_rt.logs import reader as replay
     events = replay.load(fixed).events
     assert events[-1]["kind"] == "end" and "no clean end" in events[-1]["detail"]
     r = tdfh("replay", str(fixed), "--verify")
@@ -297,7 +297,7 @@ def test_run_then_ctl_arm_with_no_flags(shared_tmp, xdg):
 
 
 def test_help_of_run_and_ctl_state_the_same_default():
-    from tdfh_rt.sidecar import SOCKET_RULE
+    from tdfh_rt.sidecar.process import SOCKET_RULE
     for args in (["run", "--help"], ["ctl", "--help"]):
         text = " ".join(tdfh(*args, env_=env(COLUMNS="2000")).stdout.split())
         assert " ".join(SOCKET_RULE.split()) in text, args
@@ -564,7 +564,7 @@ def test_fuzzed_nested_toml_is_a_config_error_never_a_crash(doc):
 
 LEAK = """
 import time
-from tdfh_rt import record as R
+from tdfh_rt.ipc import record as R
 ring = R.RecordRing.create(capacity=64)
 mb = R.Mailbox.create()
 print(ring.name, mb.name, flush=True)

@@ -16,10 +16,12 @@ from pathlib import Path
 
 import pytest
 
-from tdfh_rt import sdnotify, service
+from tdfh_rt.rt import sdnotify
 
 
 # ================================================================================ sd_notify
+
+from tdfh_rt import service
 
 @pytest.fixture
 def path_socket(tmp_path):
@@ -179,7 +181,7 @@ def test_not_under_systemd():
 def test_not_under_systemd_in_a_real_process():
     env = {k: v for k, v in os.environ.items()
            if k not in ("NOTIFY_SOCKET", "INVOCATION_ID", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    code = ("from tdfh_rt import sdnotify as n; "
+    code = ("from tdfh_rt.rt import sdnotify as n; "
             "print(n.under_systemd(), n.ready(), n.watchdog_interval_s(), n.Notifier().enabled)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.split() == ["False", "False", "None", "False"], out.stderr
@@ -208,7 +210,7 @@ def test_a_child_process_sees_the_watchdog_as_not_its_own(path_socket):
     not ping on its behalf."""
     addr, s = path_socket
     env = dict(os.environ, NOTIFY_SOCKET=addr, WATCHDOG_USEC="2000000", WATCHDOG_PID=str(os.getpid()))
-    code = "from tdfh_rt import sdnotify as n; print(n.watchdog_interval_s(), n.Notifier().ping_interval_s)"
+    code = "from tdfh_rt.rt import sdnotify as n; print(n.watchdog_interval_s(), n.Notifier().ping_interval_s)"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.split() == ["None", "None"], out.stderr
 
@@ -547,7 +549,9 @@ def test_the_software_runs_under_memory_deny_write_execute():
         if libc.prctl(65, 1, 0, 0, 0) != 0:
             print("unsupported"); sys.exit(0)
         import numpy, scipy.linalg, scipy.signal
-        from tdfh_rt import cli, rtsetup, sdnotify
+        from tdfh_rt.cli import main as cli
+        from tdfh_rt.rt import rtsetup
+        from tdfh_rt.rt import sdnotify
         assert ctypes.CFUNCTYPE(ctypes.c_int)(lambda: 7)() == 7
         rc = cli.main(["sim", "--case", "1", "--controller", "ffc,lqr", "--duration", "2",
                        "--jobs", "1", "--no-progress", "--json"])

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import pytest
 
-from tdfh_rt import record as R
-from tdfh_rt.ctl import request
-from tdfh_rt.record import Mailbox, RecordRing, TickRecord
-from tdfh_rt.sidecar import CountingConsumer, Sidecar, SidecarError
+from tdfh_rt.ipc import record as R
+from tdfh_rt.cli.ctl import request
+from tdfh_rt.ipc.record import Mailbox, RecordRing, TickRecord
+from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
 
-CTL = ("import sys, tdfh_rt.cli as c\n"
-       "if 'tdfh_rt.ctl' not in c.COMMAND_MODULES: c.COMMAND_MODULES.append('tdfh_rt.ctl')\n"
+CTL = ("import sys, tdfh_rt.cli.main as c\n"
+       "if 'tdfh_rt.cli.ctl' not in c.COMMAND_MODULES: c.COMMAND_MODULES.append('tdfh_rt.cli.ctl')\n"
        "sys.exit(c.main(sys.argv[1:]))")
 
 
@@ -324,8 +324,8 @@ def test_sigterm_drains_reports_and_writes_the_summary_file(shm, tmp_path):
 
 PARENT_DIES = """
 import os, sys
-from tdfh_rt.record import Mailbox, RecordRing
-from tdfh_rt.sidecar import Sidecar
+from tdfh_rt.ipc.record import Mailbox, RecordRing
+from tdfh_rt.sidecar.process import Sidecar
 ring = RecordRing.create(capacity=64)
 mb = Mailbox.create()
 sc = Sidecar(ring, mb, socket_path=sys.argv[1]).start()
@@ -504,9 +504,9 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     (["status", "--timeout", "0"], "--timeout"),
 ])
 def test_ctl_bad_input_exits_2(args, needle, sock_path, capsys):
-    import tdfh_rt.cli as cli
-    if "tdfh_rt.ctl" not in cli.COMMAND_MODULES:
-        cli.COMMAND_MODULES.append("tdfh_rt.ctl")
+    import tdfh_rt.cli.main as cli
+    if "tdfh_rt.cli.ctl" not in cli.COMMAND_MODULES:
+        cli.COMMAND_MODULES.append("tdfh_rt.cli.ctl")
     assert cli.main(["ctl", *args, "--socket", sock_path]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err

@@ -5,9 +5,9 @@ import math
 import pytest
 
 from tdfh_rt import config as C
-from tdfh_rt.model import PlantParams, steady_input
-from tdfh_rt.sim import simulate
-from tdfh_rt.simplant import SimBench, pulse_us
+from tdfh_rt.control.model import PlantParams, steady_input
+from tdfh_rt.sim.scalar import simulate
+from tdfh_rt.sim.plant import SimBench, pulse_us
 
 
 @pytest.fixture(scope="module")
@@ -116,9 +116,9 @@ def _moving_scenario(scen):
     {"ffc": {"phi_known": True}, "servo": {"slew": 2.0}, "lqr": {"gravity_ff": "trim"}},
 ], ids=["paper", "stops-lag", "phi-known-slew-trim"])
 def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
-    """tdfh_rt.simkernel is the same arithmetic as the daemon's objects: every figure of the run
+    """tdfh_rt.sim.kernel is the same arithmetic as the daemon's objects: every figure of the run
     (ISE measured and true, saturation, final state) is equal as floats to the reference loop."""
-    from tdfh_rt import simkernel
+    from tdfh_rt.sim import kernel as simkernel
     cfg, scen = C.load(None, "paper", overrides)
     scen = _moving_scenario(scen)
     many = not overrides     # every controller on the paper config (and two cases), three on the rest
@@ -131,18 +131,18 @@ def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
             assert fused == ref, (ctrl, case)
     # the kernel really ran (not a fallback to the object loop) for the plain controllers
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim import references
-    from tdfh_rt.simplant import bench_from_config
+    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.sim.plant import bench_from_config
     th, ps = references(scen)
     assert simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
 
 
 def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
     """Noise, quantization, ESC hold, delay and the output average run the object loop."""
-    from tdfh_rt import simkernel
+    from tdfh_rt.sim import kernel as simkernel
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim import references
-    from tdfh_rt.simplant import bench_from_config
+    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.sim.plant import bench_from_config
     cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
     th, ps = references(scen)
     assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from tdfh_rt import config as C
-from tdfh_rt.batch import DaskExecutor, LocalExecutor
-from tdfh_rt.margins import ROBUST_PARAMS
-from tdfh_rt.study import draw_samples, format_table, robustness, run_held, run_stable, write_outputs
+from tdfh_rt.sim.batch import DaskExecutor, LocalExecutor
+from tdfh_rt.design.margins import ROBUST_PARAMS
+from tdfh_rt.design.study import draw_samples, format_table, robustness, run_held, run_stable, write_outputs
 
 CFG, SCEN = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
 
@@ -117,7 +117,7 @@ def test_dask_local_cluster_gives_the_local_results():
                                   dashboard_address=None) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
-        from tdfh_rt.batch import make_executor
+        from tdfh_rt.sim.batch import make_executor
         ex = make_executor("dask://" + address[len("tcp://"):])
         assert isinstance(ex, DaskExecutor)
         with ex:
@@ -152,7 +152,7 @@ def test_study_command(tmp_path):
     (["study", "robustness", "--seed", "-1"], "--seed"),
 ])
 def test_study_bad_input_exits_2(args, needle, capsys):
-    from tdfh_rt.cli import main
+    from tdfh_rt.cli.main import main
     assert main([*args, "--no-progress"] if len(args) > 1 and args[1] == "robustness" else args) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
@@ -161,7 +161,7 @@ def test_study_bad_input_exits_2(args, needle, capsys):
 # ------------------------------------------------------------------------------- ISE against effort
 
 def test_equal_effort_interpolates_the_lqr_curve_in_log_log():
-    from tdfh_rt.study import equal_effort
+    from tdfh_rt.design.study import equal_effort
     # an LQR curve ISE = 2 / effort (a power law is a straight line in log-log, so exact)
     lqr = [{"feasible": True, "effort": e, "ise": 2.0 / e} for e in (1.0, 4.0, 16.0)]
     ffc = [{"feasible": True, "effort": 2.0, "ise": 0.5}, {"feasible": True, "effort": 8.0, "ise": 0.1},
@@ -174,8 +174,8 @@ def test_equal_effort_interpolates_the_lqr_curve_in_log_log():
 
 
 def test_effort_curve_points_are_the_designs_tune_chooses_at_each_weight():
-    from tdfh_rt.study import effort_curve
-    from tdfh_rt.tune import Objective, tune
+    from tdfh_rt.design.study import effort_curve
+    from tdfh_rt.design.tune import Objective, tune
     kw = dict(budget=8, popsize=4, seed=3, duration=0.3, progress=False)
     with LocalExecutor(2) as ex:
         res = effort_curve(CFG, SCEN, [0.001, 0.05], executor=ex, **kw)

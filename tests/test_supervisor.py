@@ -2,7 +2,7 @@
 
 import pytest
 
-from tdfh_rt.supervisor import ACTIVE, ARMING, DISARMED, FAILSAFE, Supervisor
+from tdfh_rt.rt.supervisor import ACTIVE, ARMING, DISARMED, FAILSAFE, Supervisor
 
 
 def armed(**kw):
@@ -152,7 +152,7 @@ def test_link_loss_trips_only_while_armed():
 
 def test_mcu_reset_and_link_degraded_have_their_own_reason_codes():
     from tdfh_rt.backends.base import BackendError, McuResetError
-    from tdfh_rt.supervisor import LINK_DEGRADED, MCU_RESET, REASONS
+    from tdfh_rt.rt.supervisor import LINK_DEGRADED, MCU_RESET, REASONS
     assert (MCU_RESET, LINK_DEGRADED) == ("MCU reset", "link degraded")
     assert len(set(REASONS)) == len(REASONS) and {MCU_RESET, LINK_DEGRADED} <= set(REASONS)
     assert len(REASONS) <= 64                      # bits 10-15 of the record's flags
@@ -167,7 +167,7 @@ def test_an_mcu_reset_locks_arming_for_good_and_disarm_does_not_clear_it(before)
     """After an MCU reset the encoder zero is unverified: disarm clears the failsafe, never the lock,
     whatever the state was when the reset came (a failsafe already latched for another reason, or
     disarmed)."""
-    from tdfh_rt.supervisor import MCU_RESET
+    from tdfh_rt.rt.supervisor import MCU_RESET
     s = armed() if before != "disarmed" else Supervisor(1e-3, arm_time=0.005)
     if before == "failsafe":
         s.trip(2, "stale sample")
@@ -183,7 +183,7 @@ def test_an_mcu_reset_locks_arming_for_good_and_disarm_does_not_clear_it(before)
 
 
 def test_no_other_failsafe_reason_locks_arming():
-    from tdfh_rt.supervisor import MCU_RESET, REASONS
+    from tdfh_rt.rt.supervisor import MCU_RESET, REASONS
     for reason in REASONS[1:]:
         if reason == MCU_RESET:
             continue

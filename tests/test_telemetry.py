@@ -18,16 +18,16 @@ import pytest
 
 from support import ScriptMailbox
 from tdfh_rt import config as C
-from tdfh_rt.actuation import servo_from_config
+from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.backends import open_backend
 from tdfh_rt.controllers import make_controller
-from tdfh_rt.disturbance import phi_case
-from tdfh_rt.loop import Loop
-from tdfh_rt.record import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
+from tdfh_rt.control.disturbance import phi_case
+from tdfh_rt.rt.loop import Loop
+from tdfh_rt.ipc.record import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
                             SET_GAIN)
-from tdfh_rt.sim import simulate
-from tdfh_rt.supervisor import supervisor_from_config
-from tdfh_rt.timing import SimClock
+from tdfh_rt.sim.scalar import simulate
+from tdfh_rt.rt.supervisor import supervisor_from_config
+from tdfh_rt.rt.timing import SimClock
 
 mavlink2 = pytest.importorskip("pymavlink.dialects.v20.common")
 
@@ -75,7 +75,7 @@ def test_select_while_disarmed_is_the_same_as_starting_with_that_selection():
 
 def test_set_gain_while_disarmed_runs_the_new_design():
     cfg, scen = C.load(None, "paper")
-    from tdfh_rt.gains import gain_table
+    from tdfh_rt.control.gains import gain_table
     table = gain_table(make_controller("ffc", cfg))
     k_pitch = [v for n, v in table if n.startswith("FFC_P_")]
     k_pitch[2] *= 1.2
@@ -101,7 +101,7 @@ def test_keygen_writes_the_mavproxy_key_with_mode_0600(tmp_path):
     r = tdfh("keygen", str(key_file), input=PASSPHRASE + "\n")
     assert r.returncode == 0, r.stderr
     assert stat.S_IMODE(key_file.stat().st_mode) == 0o600
-    from tdfh_rt.telemetry import load_key
+    from tdfh_rt.sidecar.telemetry import load_key
     assert load_key(key_file) == KEY        # SHA-256 of the passphrase, as MAVProxy's signing key
     again = tdfh("keygen", str(key_file), input=PASSPHRASE + "\n")
     assert again.returncode == 2 and "--force" in again.stderr
@@ -240,7 +240,7 @@ def test_live_telemetry_and_the_signed_command_channel(bench):
         gcs.tx["unsigned"].param_request_list_send(SYSID, 1)
         got = gcs.drain(1.0)
         params = {m.param_id: m.param_value for m in got if m.get_type() == "PARAM_VALUE"}
-        from tdfh_rt.gains import gain_table
+        from tdfh_rt.control.gains import gain_table
         expect = gain_table(make_controller("ffc", C.load(str(cfg), "paper")[0]))
         assert set(params) == {n for n, _ in expect}
         assert all(params[n] == pytest.approx(v, rel=1e-6) for n, v in expect)
@@ -291,7 +291,7 @@ def test_live_telemetry_and_the_signed_command_channel(bench):
         assert any(t.startswith(f"tdfh-rt: {state}") for t in texts), texts
 
     # ATTITUDE at about 50 Hz while the loop ran, and equal to the logged ticks
-    from tdfh_rt.replay import load
+    from tdfh_rt.logs.reader import load
     run = load(log)
     by_seq = {d["seq"]: d for d in run.ticks}
     att = [m for m in gcs.log if m.get_type() == "ATTITUDE"]
@@ -337,7 +337,7 @@ def test_signed_param_set_changes_the_gain_when_allowed(bench):
     # the loop ran the new gain: the logged commands are not those of the logged config's gains
     v = tdfh("replay", str(log), "--verify", "--json")
     assert v.returncode == 1 and json.loads(v.stdout)["first_difference"] is not None
-    from tdfh_rt.replay import load
+    from tdfh_rt.logs.reader import load
     assert any(e["kind"] == "command" and "FFC_P_K2 = 95: accepted" in e["detail"] for e in load(log).events)
 
 

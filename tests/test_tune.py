@@ -10,14 +10,14 @@ import pytest
 
 from support import nonlinear_vs_linear
 from tdfh_rt import config as C
-from tdfh_rt import simplant
-from tdfh_rt.batch import LocalExecutor
+from tdfh_rt.sim import plant as simplant
+from tdfh_rt.sim.batch import LocalExecutor
 from tdfh_rt.controllers import make_controller
-from tdfh_rt.ffc import discrete_coefficients, nominal_closed_loop
-from tdfh_rt.margins import (Timing, gain_margins, loop_margins, phase_margin, robust_stability,
+from tdfh_rt.control.ffc import discrete_coefficients, nominal_closed_loop
+from tdfh_rt.design.margins import (Timing, gain_margins, loop_margins, phase_margin, robust_stability,
                              spectral_radius, tick_model)
-from tdfh_rt.model import PlantParams
-from tdfh_rt.tune import (Constraints, DifferentialEvolution, FFCSpace, Objective,
+from tdfh_rt.control.model import PlantParams
+from tdfh_rt.design.tune import (Constraints, DifferentialEvolution, FFCSpace, Objective,
                           evaluate_candidates, result_toml, tune)
 
 T = 1e-3
@@ -55,7 +55,7 @@ def test_conditionally_stable_loop_gets_both_margins_as_the_root_locus_says():
     Acl, Bcl, _ = nominal_closed_loop(c, alpha, T)
     # the loop broken at e_v: the plant input is kappa * (controller output)
     n = Acl.shape[0]
-    from tdfh_rt.ffc import discrete_ss
+    from tdfh_rt.control.ffc import discrete_ss
     Phi_c, Gam_c, H, J = discrete_ss(c, alpha, T)
     Ap = np.array([[1.0, T], [0.0, 1.0]]); Bp = np.array([[0.5 * T * T], [T]])
     Phi = np.zeros((n, n)); Phi[:2, :2] = Ap; Phi[2:, :2] = Gam_c @ np.array([[1.0, 0.0]]); Phi[2:, 2:] = Phi_c
@@ -282,7 +282,7 @@ def test_tune_command_writes_a_config_and_reports(tmp_path):
     (["--out", "/nonexistent/dir/t.toml"], "does not exist"),
 ])
 def test_tune_bad_input_exits_2_with_a_clear_message(args, needle, capsys):
-    from tdfh_rt.cli import main
+    from tdfh_rt.cli.main import main
     assert main(["tune", *args, "--no-progress"]) == 2
     cap = capsys.readouterr()
     assert needle in cap.err
@@ -297,7 +297,7 @@ def test_tune_bad_input_in_a_real_process():
 def test_tune_progress_moves_per_few_designs_not_per_generation(capsys):
     """'tune 0/64, ETA ?' for most of a minute: a generation was one task per controller. Now each
     task holds PROGRESS_CHUNK designs, and the bar moves as each task ends."""
-    from tdfh_rt import tune as T
+    from tdfh_rt.design import tune as T
 
     class Counting(LocalExecutor):
         tasks: list[int] = []

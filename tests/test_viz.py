@@ -1,4 +1,4 @@
-"""The Foxglove topics built from records (tdfh_rt.viz): decimation, the block's worst timing, the
+"""The Foxglove topics built from records (tdfh_rt.sidecar.foxglove): decimation, the block's worst timing, the
 state and failsafe lines, lost records, the run's last record, the bench's transforms, and the
 --foxglove value."""
 
@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from tdfh_rt import record as R
-from tdfh_rt import viz
+from tdfh_rt.ipc import record as R
+from tdfh_rt.sidecar import foxglove as viz
 
 
 def rec(seq, state=R.STATE_ACTIVE, flags=0, wake_ns=1000, completion_ns=20000, **kw):

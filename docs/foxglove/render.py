@@ -74,7 +74,7 @@ def to_world(tfs: list[dict], frame: str, p):
 
 
 def draw_bench(ax, tfs: list[dict]) -> None:
-    from tdfh_rt import viz
+    from tdfh_rt.sidecar import foxglove as viz
     ax.plot([0, 0], [0, 0], [-viz.STAND, 0], color="grey", lw=3)
     a, b = to_world(tfs, "pitch", (viz.ARM, 0, 0)), to_world(tfs, "pitch", (-viz.ARM, 0, 0))
     ax.plot(*zip(a, b), color="grey", lw=4)

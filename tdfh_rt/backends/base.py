@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 
 class BackendError(Exception):
     """The bench I/O failed (device gone, bus error, bad frame stream). The loop trips FAILSAFE with
-    ``reason`` (a ``tdfh_rt.supervisor`` reason)."""
+    ``reason`` (a ``tdfh_rt.rt.supervisor`` reason)."""
 
     reason = "backend error"
 

@@ -43,7 +43,7 @@ import time
 
 from firmware_bridge import codec as C
 from tdfh_rt.backends.base import Backend, BackendError, McuResetError
-from tdfh_rt.timing import LatencyHist
+from tdfh_rt.rt.timing import LatencyHist
 
 TWO_PI = 2.0 * math.pi
 _F_INVALID = C.F_ENC_FAULT | C.F_ARM_REFUSED    # a sample with either flag is not valid

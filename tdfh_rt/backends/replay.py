@@ -37,7 +37,7 @@ class ReplayBackend(Backend):
     @classmethod
     def from_url(cls, location: str, opts: dict, cfg, scenario, **kw):
         """Lifecycle side: load the whole log first (``replay://run.mcap``)."""
-        from tdfh_rt.replay import LogError, load
+        from tdfh_rt.logs.reader import LogError, load
         if opts:
             raise BackendURLError(f"--backend: replay:// takes no options, got {sorted(opts)}")
         if not location:

@@ -1,0 +1,213 @@
+"""``tdfh-rt ctl``: talk to a running daemon over its control socket.
+
+    tdfh-rt ctl arm | disarm | stop | status | mode scenario | mode hold | mode setpoint THETA PSI
+
+If the socket does not exist yet, ``ctl`` waits up to ``--timeout`` (15 s) for a daemon that is
+starting. The socket is ``--socket PATH``, else the default that ``tdfh-rt run`` uses too
+(``tdfh_rt.sidecar.process.default_socket``: ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock`` when that
+folder exists, else a private per-user folder). The protocol is one JSON object per line each way
+(see ``tdfh_rt.sidecar.process``). ``status`` prints the status as a readable block on stdout (``--json``:
+the status JSON). Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad
+input or no daemon answering at the socket.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import sys
+import time
+
+from tdfh_rt.cli.main import EXIT_OK, UsageError
+from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
+EXIT_REFUSED = 1
+ACTIONS = ("arm", "disarm", "stop", "status", "mode")
+#: default --timeout: how long ctl waits for a daemon that is starting (its socket does not exist
+#: yet), so that ``tdfh-rt run ... & tdfh-rt ctl arm`` works on a loaded machine, and for a reply
+TIMEOUT_S = 15.0
+MODES = ("scenario", "hold", "setpoint")
+
+
+class CtlError(Exception):
+    """No daemon answers at the socket, or it answered something that is not a reply."""
+
+
+def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0) -> dict:
+    """Send one request object and return the reply object. Raises CtlError.
+
+    ``wait_start``: while the socket does not exist, retry for this long (a daemon starting)."""
+    give_up = time.monotonic() + wait_start
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    try:
+        try:
+            while True:
+                try:
+                    s.connect(path)
+                    break
+                except FileNotFoundError:
+                    if time.monotonic() >= give_up:
+                        raise
+                    time.sleep(0.05)
+        except FileNotFoundError:
+            raise CtlError(f"no daemon at '{path}': the socket does not exist "
+                           f"(is tdfh-rt running? see --socket or ${ENV_SOCKET})") from None
+        except ConnectionRefusedError:
+            raise CtlError(f"no daemon at '{path}': connection refused (a stale socket?)") from None
+        except PermissionError:
+            raise CtlError(f"cannot connect to '{path}': permission denied "
+                           "(the socket is 0660: run as its owner or group)") from None
+        except TimeoutError:
+            raise CtlError(f"no answer from the daemon at '{path}' within {timeout:g} s") from None
+        except OSError as e:
+            raise CtlError(f"cannot connect to '{path}': {e.strerror or e}") from None
+        try:
+            s.sendall((json.dumps(obj) + "\n").encode())
+            buf = b""
+            while b"\n" not in buf:
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                buf += chunk
+        except TimeoutError:
+            raise CtlError(f"no answer from the daemon at '{path}' within {timeout:g} s") from None
+        except OSError as e:
+            raise CtlError(f"connection to '{path}' failed: {e.strerror or e}") from None
+    finally:
+        s.close()
+    line = buf.split(b"\n", 1)[0]
+    if not line:
+        raise CtlError(f"the daemon at '{path}' closed the connection without a reply")
+    try:
+        reply = json.loads(line)
+    except ValueError:
+        raise CtlError(f"the daemon at '{path}' sent a reply that is not JSON: {line[:200]!r}") from None
+    if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
+        raise CtlError(f"the daemon at '{path}' sent an unexpected reply: {line[:200]!r}")
+    return reply
+
+
+def _angle(text: str, name: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise UsageError(f"ctl mode setpoint: {name} '{text}' is not a number (rad)") from None
+    if not math.isfinite(v):
+        raise UsageError(f"ctl mode setpoint: {name} '{text}' is not finite")
+    return v
+
+
+def build_request(action: str, args: list[str]) -> dict:
+    """The request object for an action and its arguments. Raises UsageError."""
+    if action not in ACTIONS:
+        raise UsageError(f"ctl: unknown action '{action}' (allowed: {', '.join(ACTIONS)})")
+    if action != "mode":
+        if args:
+            raise UsageError(f"ctl {action}: takes no arguments, got {' '.join(args)}")
+        return {"cmd": action}
+    if not args:
+        raise UsageError(f"ctl mode: give a mode ({', '.join(MODES)}); setpoint also takes THETA PSI")
+    mode, rest = args[0], args[1:]
+    if mode not in MODES:
+        raise UsageError(f"ctl mode: '{mode}' is not a mode (allowed: {', '.join(MODES)})")
+    if mode != "setpoint":
+        if rest:
+            raise UsageError(f"ctl mode {mode}: takes no THETA PSI (only setpoint does)")
+        return {"cmd": "mode", "mode": mode}
+    if len(rest) != 2:
+        raise UsageError(f"ctl mode setpoint: needs THETA PSI in rad, got {len(rest)} value(s)")
+    return {"cmd": "mode", "mode": "setpoint", "theta": _angle(rest[0], "THETA"),
+            "psi": _angle(rest[1], "PSI")}
+
+
+#: what the daemon's loop takes for ``mode setpoint`` (tdfh_rt.rt.loop: the pitch stops of its config)
+SETPOINT_RANGE = ("allowed: plant.theta_min <= THETA <= plant.theta_max of the daemon's config, "
+                  "-0.9 to 0.9 rad by default, the stops; |PSI| < 1000 rad")
+
+
+def _num(v, fmt: str) -> str:
+    return "-" if not isinstance(v, (int, float)) or isinstance(v, bool) else format(v, fmt)
+
+
+def format_status(st: dict) -> str:
+    """The status reply as a block for a terminal; the time is scenario time (0 at the first
+    ACTIVE tick), and before it the state says ARMING or DISARMED instead of a time."""
+    state = st.get("state") or "no record yet"
+    if state == "ACTIVE" or (state == "FAILSAFE" and st.get("t")):
+        when = f"t {_num(st.get('t'), '.3f')} s (scenario time)"
+    else:
+        when = f"loop time {_num(st.get('t_loop'), '.3f')} s (the scenario starts at ACTIVE)"
+    lines = [f"state     {state}   mode {st.get('mode') or '-'}   {when}   tick {st.get('seq', '-')}"]
+    if st.get("theta") is not None:
+        for ax in ("theta", "psi"):
+            lines.append(f"{ax:<9} {_num(st.get(ax), '+.4f')} rad   ref {_num(st.get(ax + '_ref'), '+.4f')}"
+                         f"   error {_num(st.get('e_' + ax), '+.4f')}")
+        lines.append(f"U         theta {_num(st.get('u_theta'), '.2f')}   psi {_num(st.get('u_psi'), '.2f')} "
+                     f"% PWM   phi {_num(st.get('phi'), '+.3f')} rad")
+        lines.append(f"pulses    main {_num(st.get('pulse_mr'), '.0f')} us   tail "
+                     f"{_num(st.get('pulse_tr'), '.0f')} us   servo {_num(st.get('pulse_servo'), '.0f')} us")
+        lines.append(f"flags     {', '.join(st.get('flags') or []) or 'none'}")
+        lines.append(f"tick us   wake {_num(st.get('wake_us'), '.1f')}   compute {_num(st.get('compute_us'), '.1f')}"
+                     f"   completion {_num(st.get('completion_us'), '.1f')}   sample age "
+                     f"{_num(st.get('sample_age_us'), '.1f')}")
+    lines.append(f"records   {st.get('ticks', '-')} written, {st.get('dropped', '-')} dropped, "
+                 f"{st.get('pending', '-')} pending; consumers {', '.join(st.get('consumers') or []) or 'none'}")
+    errors = st.get("consumer_errors") or {}
+    for name, err in errors.items():
+        lines.append(f"error     {name}: {err}")
+    lines.append(f"sidecar   pid {st.get('sidecar_pid', '-')}, up {_num(st.get('uptime_s'), '.1f')} s, "
+                 f"last record {_num(st.get('record_age_s'), '.3f')} s ago   (--json: every field)")
+    return "\n".join(lines)
+
+
+def socket_path(arg: str | None) -> str:
+    """``--socket``, else the daemon's own default (one rule, ``sidecar.default_socket``)."""
+    if arg:
+        return arg
+    try:
+        return default_socket()
+    except SocketPathError as e:
+        raise UsageError(f"ctl: {e}") from None
+
+
+def cmd_ctl(args) -> int:
+    req = build_request(args.action, list(args.args))
+    if not (args.timeout > 0):
+        raise UsageError(f"--timeout: {args.timeout} (allowed: > 0 s)")
+    path = socket_path(args.socket)
+    try:
+        reply = request(path, req, timeout=args.timeout, wait_start=args.timeout)
+    except CtlError as e:
+        raise UsageError(str(e)) from None
+    if not reply["ok"]:
+        reason = reply.get("error", "no reason given")
+        if req.get("mode") == "setpoint" and "range" in reason:
+            reason += f" ({SETPOINT_RANGE})"
+        print(f"ctl {args.action}: refused: {reason}", file=sys.stderr)
+        return EXIT_REFUSED
+    if args.action == "status" and args.json:
+        json.dump(reply.get("status", {}), sys.stdout)
+        sys.stdout.write("\n")
+    elif args.action == "status":
+        print(format_status(reply.get("status", {})))
+    else:
+        print(f"{' '.join([args.action, *args.args])}: ok")
+    return EXIT_OK
+
+
+def register(subparsers) -> None:
+    """Add ``ctl`` to the ``tdfh-rt`` command line."""
+    p = subparsers.add_parser("ctl", help="command a running daemon: arm, disarm, stop, status, mode",
+                              description="Talk to a running tdfh-rt daemon over its control socket.")
+    p.add_argument("action", choices=ACTIONS, metavar="ACTION",
+                   help="arm | disarm | stop | status | mode MODE [THETA PSI]")
+    p.add_argument("args", nargs="*", metavar="ARG",
+                   help="for mode: scenario, hold, or setpoint THETA PSI (rad)")
+    p.add_argument("--socket", metavar="PATH", default=None,
+                   help=f"control socket (default: {SOCKET_RULE}; as tdfh-rt run)")
+    p.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
+                   help="seconds to wait for a daemon that is starting (its socket does not exist "
+                   f"yet), and for its reply (default {TIMEOUT_S:g})")
+    p.add_argument("--json", action="store_true", help="status: the status as one JSON line")
+    p.set_defaults(func=cmd_ctl)

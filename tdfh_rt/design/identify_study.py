@@ -1,0 +1,295 @@
+"""``tdfh-rt study identify``: do the intervals of ``identify`` mean what they say? (design side)
+
+For each plant and seed, the operator guide's two runs are recorded the way a user records them,
+``tdfh-rt run --lockstep --excitation chirp --case 3`` and ``--excitation steps``, with
+``--backend 'sim://?actuation=realistic&seed=N'`` and ``--log``, and identified with the actuator
+model of the realistic bench (rotor lag, ESC hold, input delay). Each case counts, per parameter,
+whether the 95 % interval covers the true value and how far the estimate is from it. The chirp run
+is also identified alone (the one-run case): there every parameter must be either accurate or named
+as not determined.
+
+The plants are Table 1 and two plants with every constant moved by 15-30 %, fixed in ``PLANTS``
+(chosen before any result was seen; changing them to improve the table would defeat the study).
+The simulated bench flies with the controller's model equal to the plant it simulates: the config
+holds one plant for both.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# tdfh_rt.design.identify (numpy) is imported where it is used: `tdfh-rt --help` registers this command
+# and should not pay for numpy
+
+#: factors on Table 1; each perturbed plant moves every constant by 15-30 %, in mixed directions
+PLANTS: dict[str, dict[str, float]] = {
+    "table1": {},
+    "plus": dict(J_theta=1.25, J_psi=0.80, B_theta=1.30, B_psi=0.75, k_tt=1.15, k_pt=0.70,
+                 k_pp=1.20, k_tp=0.75),
+    "minus": dict(J_theta=0.75, J_psi=1.30, B_theta=0.70, B_psi=1.25, k_tt=0.85, k_pt=1.30,
+                  k_pp=0.80, k_tp=1.30),
+}
+COVERAGE_MIN = 0.90
+MEDIAN_MAX = 3.0    # % median error per parameter and plant
+WORST_MAX = 5.0     # % worst error
+
+
+def true_plant(name: str) -> dict[str, float]:
+    from tdfh_rt.design.identify import PARAMS
+    from tdfh_rt.control.model import PlantParams
+    base = PlantParams()
+    f = PLANTS[name]
+    return {k: getattr(base, k) * f.get(k, 1.0) for k in PARAMS}
+
+
+def record(kind: str, plant: str, seed: int, duration: float, folder: Path) -> Path:
+    """One logged run through ``tdfh-rt run``, as the operator records it (kept if already there)."""
+    log = folder / f"{plant}-s{seed}-{kind}-{duration:g}s.mcap"
+    if log.exists():
+        return log
+    cfg = folder / f"plant-{plant}.toml"
+    if not cfg.exists():
+        cfg.write_text("[plant]\n" + "".join(f"{k} = {v!r}\n" for k, v in true_plant(plant).items()))
+    case = "3" if kind == "chirp" else "1"
+    noise_seed = seed if kind == "chirp" else seed + 10000
+    part = log.with_name(log.stem + ".part.mcap")
+    with tempfile.TemporaryDirectory(prefix="tdfh-study-") as sock_dir:
+        env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "run", "--lockstep", "--config", str(cfg),
+                            "--excitation", kind, "--case", case, "--duration", f"{duration:g}",
+                            "--backend", f"sim://?actuation=realistic&seed={noise_seed}",
+                            "--log", str(part), "--json", "--ctl-socket", str(Path(sock_dir) / "ctl.sock")],
+                           capture_output=True, text=True, timeout=30 * duration + 120, env=env)
+    if r.returncode != 0:
+        part.unlink(missing_ok=True)
+        raise RuntimeError(f"tdfh-rt run {kind} for plant {plant}, seed {seed} failed: {r.stderr.strip()}")
+    part.rename(log)
+    return log
+
+
+def actuator_model() -> dict:
+    """The actuator flags matching ``sim://?actuation=realistic`` (the config's REALISTIC set)."""
+    from tdfh_rt.config import REALISTIC, Config
+    return dict(lag=REALISTIC["rotor_lag"], hold=Config().actuation.esc_period_ticks,
+                delay=REALISTIC["input_delay"])
+
+
+def _score(res, truth: dict) -> dict:
+    from tdfh_rt.design.identify import PARAMS
+    err = {k: 100.0 * (res.values[k] - truth[k]) / abs(truth[k]) for k in PARAMS}
+    cover = {k: bool(abs(res.values[k] - truth[k]) <= res.ci95[k]) for k in PARAMS}
+    return {"values": res.values, "ci95": res.ci95, "error_percent": err, "covered": cover,
+            "undetermined": res.undetermined, "warnings": res.warnings,
+            "validation": {k: list(v) for k, v in res.validation.items()}}
+
+
+def one_case(plant: str, seed: int, duration: float, folder: str, one_run: bool = True) -> dict:
+    """Record (or reuse) the two runs of one plant and seed, identify, and score against the truth."""
+    from tdfh_rt.design.identify import PARAMS, REL_CI_WARN, IdentifyError, identify
+    from tdfh_rt.control.model import PlantParams
+    from tdfh_rt.logs.reader import load
+    folder = Path(folder)
+    act = actuator_model()
+    truth = true_plant(plant)
+    base = PlantParams()
+    m, L, g = base.m, base.L, base.g
+    table1 = {k: getattr(base, k) for k in PARAMS}
+    logs = [load(record(kind, plant, seed, duration, folder)) for kind in ("chirp", "steps")]
+    t0 = time.perf_counter()
+    res = identify(logs, m, L, g, compare=table1, names=["chirp", "steps"], **act)
+    wall = time.perf_counter() - t0
+    out = {"plant": plant, "seed": seed, "identify_seconds": wall, **_score(res, truth)}
+    if one_run:
+        try:
+            r1 = identify(logs[:1], m, L, g, compare=table1, names=["chirp"], **act)
+            one = _score(r1, truth)
+            one["refused"] = None
+        except IdentifyError as e:
+            one = {"refused": str(e), "undetermined": list(PARAMS), "error_percent": {}}
+        # confident and wrong: not named as undetermined, yet off by more than the warning bound
+        one["confident_wrong"] = [k for k, e in one["error_percent"].items()
+                                  if k not in one["undetermined"] and abs(e) > 100 * REL_CI_WARN]
+        out["one_run"] = one
+    return out
+
+
+def _method_tag() -> str:
+    """A short hash of the identification code as imported: a case result kept in the folder is
+    reused only when it was computed by the same ``identify.py``."""
+    import hashlib
+    return hashlib.sha256((Path(__file__).parent / "identify.py").read_bytes()).hexdigest()[:10]
+
+
+METHOD_TAG = _method_tag()
+
+
+def cached_case(plant: str, seed: int, duration: float, folder: str, one_run: bool) -> dict:
+    """``one_case``, its result kept as JSON beside the logs (reused by the next study)."""
+    f = Path(folder) / f"{plant}-s{seed}-{duration:g}s-{'one' if one_run else 'two'}-{METHOD_TAG}.json"
+    if f.exists():
+        return json.loads(f.read_text())
+    c = one_case(plant, seed, duration, folder, one_run)
+    from tdfh_rt.fileio import write_atomic
+    write_atomic(f, json.dumps(c))
+    return c
+
+
+def study(seeds: int, plants: list[str], duration: float, folder: str, jobs: int = 1,
+          one_run: int = 0, first_seed: int = 1, progress=None) -> dict:
+    """Every (plant, seed) case, in ``jobs`` processes; the chirp run is also identified alone for
+    the first ``one_run`` seeds of each plant. Returns the cases and the summary."""
+    # seed by seed across the plants, so that a study cut short still covers every plant
+    tasks = [(p, s, s < first_seed + one_run) for s in range(first_seed, first_seed + seeds) for p in plants]
+    cases = []
+    if jobs <= 1:
+        for i, (p, s, one) in enumerate(tasks):
+            cases.append(cached_case(p, s, duration, folder, one))
+            if progress:
+                progress(i + 1, len(tasks))
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(jobs) as ex:
+            futs = [ex.submit(cached_case, p, s, duration, folder, one) for p, s, one in tasks]
+            for i, f in enumerate(futs):
+                cases.append(f.result())
+                if progress:
+                    progress(i + 1, len(tasks))
+    return {"plants": plants, "seeds": seeds, "first_seed": first_seed, "duration": duration,
+            "cases": cases, "summary": summarize(cases, plants)}
+
+
+def summarize(cases: list[dict], plants: list[str]) -> dict:
+    from tdfh_rt.design.identify import PARAMS
+    import numpy as np
+    cov, acc = {}, {}
+    for k in PARAMS:
+        cov[k] = {}
+        acc[k] = {}
+        for p in plants + ["all"]:
+            cs = [c for c in cases if p in ("all", c["plant"])]
+            if not cs:
+                continue
+            e = np.abs([c["error_percent"][k] for c in cs])
+            cov[k][p] = [sum(c["covered"][k] for c in cs), len(cs)]
+            acc[k][p] = {"median": float(np.median(e)), "worst": float(e.max())}
+    one = {}
+    for p in plants:
+        cs = [c["one_run"] for c in cases if c["plant"] == p and "one_run" in c]
+        if cs:
+            one[p] = {"cases": len(cs),
+                      "all_determined": sum(not c["undetermined"] for c in cs),
+                      "named_undetermined": sum(bool(c["undetermined"]) for c in cs),
+                      "confident_wrong": sum(bool(c["confident_wrong"]) for c in cs),
+                      "undetermined_counts": {k: sum(k in c["undetermined"] for c in cs) for k in PARAMS}}
+    walls = [c["identify_seconds"] for c in cases]
+    verdict = {
+        "coverage": all(cov[k]["all"][0] >= COVERAGE_MIN * cov[k]["all"][1] for k in PARAMS),
+        "coverage_each_plant": all(cov[k][p][0] >= COVERAGE_MIN * cov[k][p][1]
+                                   for k in PARAMS for p in plants),
+        "accuracy": all(acc[k][p]["median"] <= MEDIAN_MAX and acc[k][p]["worst"] <= WORST_MAX
+                        for k in PARAMS for p in plants),
+        "one_run_never_confident_wrong": all(o["confident_wrong"] == 0 for o in one.values()),
+    }
+    return {"coverage": cov, "accuracy": acc, "one_run": one, "verdict": verdict,
+            "identify_seconds_median": float(np.median(walls)) if walls else math.nan}
+
+
+def format_tables(res: dict) -> str:
+    from tdfh_rt.design.identify import PARAMS
+    s = res["summary"]
+    plants = res["plants"]
+    cols = plants + ["all"]
+    out = [f"identification study: {res['seeds']} seeds x {len(plants)} plants, chirp (case 3) + steps "
+           f"runs of {res['duration']:g} s, sim://?actuation=realistic",
+           "", "95 % interval covers the truth (cases):",
+           "| parameter | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for k in PARAMS:
+        cells = []
+        for p in cols:
+            a, n = s["coverage"][k][p]
+            cells.append(f"{a}/{n} ({100 * a / n:.0f} %)")
+        out.append(f"| {k} | " + " | ".join(cells) + " |")
+    out += ["", "error of the estimate, |%|, median / worst:",
+            "| parameter | " + " | ".join(plants) + " |", "|---" * (len(plants) + 1) + "|"]
+    for k in PARAMS:
+        out.append(f"| {k} | " + " | ".join(f"{s['accuracy'][k][p]['median']:.3f} / "
+                                           f"{s['accuracy'][k][p]['worst']:.3f}" for p in plants) + " |")
+    if s["one_run"]:
+        out += ["", "chirp run alone (case 3):",
+                "| plant | all determined | named undetermined | confident and wrong | most often named |",
+                "|---|---|---|---|---|"]
+        for p, o in s["one_run"].items():
+            named = ", ".join(f"{k} {n}" for k, n in sorted(o["undetermined_counts"].items(),
+                                                              key=lambda kv: -kv[1]) if n)
+            out.append(f"| {p} | {o['all_determined']}/{o['cases']} | {o['named_undetermined']}/{o['cases']} "
+                       f"| {o['confident_wrong']}/{o['cases']} | {named or '-'} |")
+    v = s["verdict"]
+    out += ["", f"identify on the two runs: median {s['identify_seconds_median']:.1f} s wall",
+            "verdict: " + ", ".join(f"{k} {'yes' if ok else 'NO'}" for k, ok in v.items())]
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------- CLI
+
+def register(ss) -> None:
+    """``study identify`` under the ``study`` command (called by tune_cli.register)."""
+    p = ss.add_parser("identify", help="coverage and accuracy of identify over seeded runs on several plants")
+    p.add_argument("--seeds", type=int, default=20, help="noise seeds per plant (default 20)")
+    p.add_argument("--first-seed", type=int, default=1, help="the first seed (default 1)")
+    p.add_argument("--plants", default=",".join(PLANTS), metavar="NAME[,NAME...]",
+                   help=f"plants (default {','.join(PLANTS)})")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each run (default 60)")
+    p.add_argument("--one-run-seeds", type=int, default=5, metavar="N",
+                   help="also identify the chirp run alone for the first N seeds of each plant (default 5)")
+    p.add_argument("--jobs", type=int, default=1, help="cases in parallel (default 1)")
+    p.add_argument("--out", metavar="DIR", help="keep the logs and each case's result there (reused by "
+                   "the next study with the same code) and write results.json and table.md")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    p.set_defaults(func=cmd_study_identify)
+
+
+def cmd_study_identify(args) -> int:
+    from tdfh_rt.cli.main import UsageError, _writable_dir
+    from tdfh_rt.fileio import write_atomic
+    plants = [p for p in args.plants.split(",") if p]
+    bad = [p for p in plants if p not in PLANTS]
+    if bad or not plants:
+        raise UsageError(f"--plants: {','.join(bad) or 'empty'} (allowed: {', '.join(PLANTS)})")
+    if not 1 <= args.seeds <= 1000:
+        raise UsageError(f"--seeds: {args.seeds} (allowed: 1-1000)")
+    if not 0 <= args.first_seed <= 10 ** 6:
+        raise UsageError(f"--first-seed: {args.first_seed} (allowed: 0-1000000)")
+    if not 20 <= args.duration <= 600:
+        raise UsageError(f"--duration: {args.duration} s (allowed: 20-600)")
+    if not 0 <= args.one_run_seeds <= args.seeds:
+        raise UsageError(f"--one-run-seeds: {args.one_run_seeds} (allowed: 0-{args.seeds}, the --seeds)")
+    if not 1 <= args.jobs <= 64:
+        raise UsageError(f"--jobs: {args.jobs} (allowed: 1-64)")
+
+    def progress(i, n):
+        print(f"\rstudy identify: {i}/{n} cases", end="" if i < n else "\n", file=sys.stderr, flush=True)
+
+    def go(folder):
+        return study(args.seeds, plants, args.duration, folder, args.jobs, args.one_run_seeds,
+                     args.first_seed, progress)
+
+    if args.out:
+        d = _writable_dir(args.out, "--out")
+        res = go(str(d))
+        write_atomic(d / "results.json", json.dumps(res, indent=1))
+        write_atomic(d / "table.md", format_tables(res) + "\n")
+    else:
+        with tempfile.TemporaryDirectory(prefix="tdfh-study-identify-") as tmp:
+            res = go(tmp)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(format_tables(res))
+    return 0

@@ -1,0 +1,783 @@
+"""Reading run logs back: ``tdfh-rt log info|recover`` and ``tdfh-rt replay`` (lifecycle side).
+
+- ``log info FILE``: channels, message counts, time range, the drops counted during the run, whether
+  the run ended cleanly (its end-of-run summary is in the file), and a check of every chunk's CRC
+  (exit 1 on damage; ``--no-check`` reads only the summary).
+- ``log recover IN OUT``: rewrite a truncated, unfinished or damaged file into a valid one, keeping
+  every message of the intact chunks, and report how many ticks were lost and where; nothing is
+  written when nothing can be saved. A run that did not end cleanly gets a last ``end`` event saying
+  so, at the time of the last tick that survived.
+- ``replay FILE --verify``: re-run the logged controller config on the logged measurements and
+  references and check every logged command bit for bit; exit 0, or exit 1 naming the first tick that
+  differs and its fields.
+- ``replay FILE --controller NAME | --config FILE``: the same data open-loop through other gains (the
+  command differences), plus a closed-loop re-simulation from the logged initial state and disturbance
+  schedule (the ISE change).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
+from tdfh_rt.logs.scan import MAGIC
+from tdfh_rt.ipc.record import FLAG_HELD, FLAG_OVERRUN
+
+
+class LogError(Exception):
+    """A missing, truncated or foreign log file; the message says what to do."""
+
+
+def _open(path: str | Path):
+    p = Path(path)
+    if not p.exists():
+        raise LogError(f"{p}: no such file")
+    if p.is_dir():
+        raise LogError(f"{p}: is a folder, not an MCAP file")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(9)
+    except OSError as e:
+        raise LogError(f"{p}: cannot be read: {e.strerror or e}") from None
+    magic = head[:8]
+    if magic != MAGIC:
+        if len(magic) < 8 and MAGIC.startswith(magic):
+            raise LogError(f"{p}: cut to {len(magic)} byte(s), shorter than the MCAP magic; "
+                           "nothing in it can be recovered")
+        if len(head) == 9 and head[8] == 1 and sum(a != b for a, b in zip(magic, MAGIC)) <= 2:
+            # a Header record follows: an MCAP file whose first bytes are damaged
+            raise LogError(f"{p}: damaged MCAP magic; {_hint(p)}")
+        raise LogError(f"{p}: not an MCAP file (bad magic)")
+    return p
+
+
+def _hint(p: Path) -> str:
+    return f"rewrite it with: tdfh-rt log recover {p} FIXED.mcap"
+
+
+def _summary_or_hint(p: Path):
+    from mcap.reader import make_reader
+    from tdfh_rt.logs.scan import footer_of
+    with open(p, "rb") as f:
+        if footer_of(f) is None:
+            raise LogError(f"{p}: unfinished or cut MCAP (no footer at its end); {_hint(p)}")
+        f.seek(0)
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+        # the library's parser raises many types on damaged bytes (OSError on a seek before the
+        # start of a tiny file, UnicodeDecodeError, its own McapError, struct.error...): all of them
+        # mean the file is cut or damaged here, not a fault of this program
+        except Exception as e:
+            raise LogError(f"{p}: unfinished, truncated or damaged MCAP ({type(e).__name__}); "
+                           f"{_hint(p)}") from None
+    if summary is None:
+        raise LogError(f"{p}: no summary section (unfinished file); {_hint(p)}")
+    return summary
+
+
+def _metadata(reader) -> dict[str, dict]:
+    return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+
+NO_CLEAN_END = "no clean end: the log stops without its end-of-run summary (the daemon or its sidecar " \
+               "was killed)"
+
+
+def clean_end(meta: dict) -> bool:
+    """Whether the run's log was finished by the daemon (metadata of ``load`` or ``info``)."""
+    return SUMMARY_META in meta
+
+
+def info(path, *, check: bool = False) -> dict:
+    """Channels, counts, time range and the writer's drop counters; with ``check``, every record of
+    the file is read and every chunk's CRC checked (``out["check"]``)."""
+    from mcap.reader import make_reader
+    p = _open(path)
+    summary = _summary_or_hint(p)
+    st = summary.statistics
+    channels = {}
+    for cid, ch in summary.channels.items():
+        sch = summary.schemas.get(ch.schema_id)
+        channels[ch.topic] = {"messages": st.channel_message_counts.get(cid, 0) if st else None,
+                              "encoding": ch.message_encoding, "schema": sch.name if sch else None}
+    with open(p, "rb") as f:
+        try:
+            meta = _metadata(make_reader(f))
+        except Exception:  # damaged metadata records: the rest of the answer stands (see --check)
+            meta = {}
+    run = meta.get("tdfh-rt", {})
+    end = meta.get(SUMMARY_META, {})
+    try:
+        drops = {k: int(end.get(k, 0)) for k in ("gaps", "missing", "skipped", "skipped_ticks",
+                                                  "nulls")} if end else None
+    except ValueError:
+        drops = None
+    out = {"file": str(p), "bytes": p.stat().st_size, "channels": channels,
+           "messages": st.message_count if st else None,
+           "start_ns": st.message_start_time if st else None,
+           "end_ns": st.message_end_time if st else None,
+           "duration_s": ((st.message_end_time - st.message_start_time) / 1e9) if st else None,
+           "run": run, "clean_end": clean_end(meta), "drops": drops}
+    if "tdfh-rt-recovered" in meta:
+        out["recovered"] = meta["tdfh-rt-recovered"]
+    if TICK_TOPIC not in channels:
+        raise LogError(f"{p}: an MCAP file, but not a tdfh-rt run log (no {TICK_TOPIC} channel)")
+    if check:
+        out["check"] = check_file(p)
+    return out
+
+
+def check_file(path) -> dict:
+    """Read every record of a file, decompress every chunk and check its CRC, the data section's
+    CRC and the summary's; ``ok`` is True when nothing is damaged."""
+    from tdfh_rt.logs import scan as mcapscan
+    p = Path(path)
+    s = mcapscan.read(p, messages=False)
+    damage = [{"offset": d.offset, "bytes": d.length, "what": d.what, "chunk": d.chunk}
+              for d in s.damage]
+    problems = [f"byte {d['offset']}: {d['what']}" for d in damage]
+    if not s.magic_ok:
+        problems.insert(0, "byte 0: bad magic")
+    if not s.finished:
+        problems.append("no valid footer and closing magic (unfinished or cut)")
+    if s.data_crc == "bad":
+        problems.append("the data section's CRC does not match (damage outside the chunks: "
+                        "the header, metadata or message indexes)")
+    if s.summary_crc == "bad":
+        problems.append("the summary section's CRC does not match (counts and indexes are damaged)")
+    return {"ok": s.intact, "chunks": s.chunks, "chunks_ok": s.chunks_ok,
+            "data_crc": s.data_crc, "summary_crc": s.summary_crc, "unchecked_chunks": s.unchecked,
+            "damage": damage, "problems": problems}
+
+
+def _t(ns, t0) -> str:
+    return "?" if ns is None or t0 is None else f"{(ns - t0) / 1e9:.3f}"
+
+
+class _Copy:
+    """The ``mcapscan.scan`` sink of ``recover``: writes the messages of each intact chunk as they
+    are read, and notes the last tick before and the first tick after each damaged stretch."""
+
+    def __init__(self, writer) -> None:
+        self.w = writer
+        self.schema_map: dict[int, int] = {}
+        self.chan_map: dict[int, int] = {}
+        self.saved = self.ticks = self.unknown = self.undecodable = 0
+        self.config = None            # (log_time, data) of the first config message
+        self.last_tick = None         # (seq, log_time)
+        self.last_tick_data = None    # the last tick's JSON, for the end marker of an unclean run
+        self.event_channel = None     # the output channel of the events, once one was copied
+        self.last_saved_tick = None
+        self.losses: list[dict] = []
+        self._open: list[dict] = []   # losses still waiting for the tick after them
+        self._seen = 0                # damage records of the scan taken into account
+        self._since = 0               # messages since the last damaged chunk
+
+    def _channel(self, s, cid: int):
+        ch = s.channels.get(cid) or s.summary_channels.get(cid)
+        if ch is None:
+            return None
+        if cid not in self.chan_map:
+            topic, enc, sid, meta = ch
+            sch = s.schemas.get(sid) or s.summary_schemas.get(sid)
+            if sid and sid not in self.schema_map and sch is not None:
+                self.schema_map[sid] = self.w.register_schema(*sch)
+            self.chan_map[cid] = self.w.register_channel(topic, enc, self.schema_map.get(sid, 0),
+                                                         dict(meta))
+        return ch
+
+    def damage(self, s) -> None:
+        for d in s.damage[self._seen:]:
+            if not d.chunk:            # a record between chunks: no message is in it
+                continue
+            if self.losses and self._since == 0:     # no message between: one stretch
+                o = self.losses[-1]
+                o["bytes"] += d.length
+                o["what"] += f"; byte {d.offset}: {d.what}"
+                o["end_ns"] = d.end_ns if d.end_ns is not None else o["end_ns"]
+                continue
+            o = {"offset": d.offset, "bytes": d.length, "what": f"byte {d.offset}: {d.what}",
+                 "after_seq": self.last_tick[0] if self.last_tick else None,
+                 "after_ns": self.last_tick[1] if self.last_tick else None,
+                 "before_seq": None, "before_ns": None, "end_ns": d.end_ns}
+            self.losses.append(o)
+            self._open.append(o)
+            self._since = 0
+        self._seen = len(s.damage)
+
+    def __call__(self, s, msgs) -> None:
+        self.damage(s)
+        check = s.unchecked > 0      # a chunk without CRC: make sure its JSON decodes
+        for cid, seq, lt, pt, data in msgs:
+            ch = self._channel(s, cid)
+            if ch is None:
+                self.unknown += 1
+                continue
+            if check and ch[1] == "json":
+                try:
+                    json.loads(data)
+                except ValueError:   # UnicodeDecodeError and JSONDecodeError are ValueErrors
+                    self.undecodable += 1
+                    continue
+            self.w.add_message(self.chan_map[cid], log_time=lt, publish_time=pt, sequence=seq, data=data)
+            self.saved += 1
+            self._since += 1
+            if ch[0] == TICK_TOPIC:
+                self.ticks += 1
+                self.last_tick = (seq, lt)
+                self.last_tick_data = data
+                for o in self._open:
+                    o["before_seq"], o["before_ns"] = seq, lt
+                self._open = []
+            elif ch[0] == CONFIG_TOPIC and self.config is None:
+                self.config = (lt, data)
+            elif ch[0] == EVENT_TOPIC:
+                self.event_channel = self.chan_map[cid]
+
+    def end_marker(self) -> None:
+        """A last ``end`` event at the last tick that survived: the run did not end cleanly."""
+        if self.last_tick is None or self.event_channel is None:
+            return
+        seq, lt = self.last_tick
+        try:
+            d = json.loads(self.last_tick_data)
+            where = f" at tick {d['seq']} (t_loop {d['t_loop']:.3f} s, {d.get('state_name')})"
+            ev = {"t": d["t_loop"], "seq": d["seq"], "kind": "end", "detail": NO_CLEAN_END + where}
+        except (ValueError, KeyError, TypeError):
+            ev = {"t": None, "seq": None, "kind": "end", "detail": NO_CLEAN_END}
+        self.w.add_message(self.event_channel, log_time=lt, publish_time=lt, sequence=0xFFFFFFFF,
+                           data=json.dumps(ev).encode())
+
+    def finish(self, s) -> list[dict]:
+        """The losses, with their tick counts and run times."""
+        self.damage(s)
+        t0 = self.config[0] if self.config else None
+        rate = None
+        try:
+            rate = float(json.loads(self.config[1])["config"]["loop"]["rate_hz"])
+        except (ValueError, KeyError, TypeError):
+            pass
+        for o in self.losses:
+            a, b = o["after_seq"], o["before_seq"]
+            o["lost_ticks"] = (b - a - 1) if a is not None and b is not None else None
+            if a is None and b is not None:
+                o["lost_ticks"] = b          # the ticks from seq 0 on
+            if (b is None and a is not None and o["end_ns"] is not None and rate
+                    and o["end_ns"] >= o["after_ns"]):
+                # the end of the run: the chunk's header gives the time of its last message
+                o["lost_ticks"] = round((o["end_ns"] - o["after_ns"]) / 1e9 * rate)
+            o["t_from"] = _t(o["after_ns"], t0)
+            o["t_to"] = _t(o["before_ns"] if o["before_ns"] is not None else o["end_ns"], t0)
+        return self.losses
+
+
+def _describe_loss(o: dict) -> str:
+    if o["before_seq"] is not None:
+        n = o["lost_ticks"]
+        if n == 0:
+            return f"no tick lost ({o['what']})"
+        first = 0 if o["after_seq"] is None else o["after_seq"] + 1
+        return (f"{n} tick(s) lost, seq {first}-{o['before_seq'] - 1}, between t = {o['t_from']} s and "
+                f"t = {o['t_to']} s; {o['what']}")
+    if o["after_seq"] is None:
+        return f"every tick lost; {o['what']}"
+    tail = f"the ticks after seq {o['after_seq']} (t = {o['t_from']} s) are lost"
+    if o["lost_ticks"] is not None:
+        tail += f", about {o['lost_ticks']} by the time span of the chunk (to t = {o['t_to']} s)"
+    return f"{tail}; {o['what']}"
+
+
+def recover(src, dst) -> dict:
+    """Copy every message of the intact chunks of ``src`` into a new, finished file ``dst``; a
+    damaged chunk is skipped, and the result says how many ticks were lost and where. Nothing is
+    written when no tick and no config survive (LogError)."""
+    from mcap.writer import CompressionType, Writer
+    from tdfh_rt.logs import scan as mcapscan
+    p = _open_for_recovery(src)
+    out = Path(dst)
+    if out.resolve() == p.resolve():
+        raise LogError("log recover: OUT must differ from IN (nothing already written is overwritten)")
+    if out.exists():
+        raise LogError(f"log recover: {out} exists; choose a new file name")
+    tmp = out.with_name(out.name + ".partial")
+    try:
+        with open(tmp, "wb") as fout:
+            w = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD,
+                       **mcapscan.writer_crcs(Writer))
+            w.start(profile="", library="tdfh-rt recover")
+            copy = _Copy(w)
+            s = mcapscan.read(p, sink=copy)
+            losses = copy.finish(s)
+            if not copy.ticks or copy.config is None:
+                missing = " and ".join(x for x, n in (("no complete tick", copy.ticks),
+                                                      ("no config", copy.config)) if not n)
+                raise LogError(f"log recover: {p} holds {missing} that can be read ({copy.saved} "
+                               f"message(s) intact); nothing to recover, no file written")
+            lost = [_describe_loss(o) for o in losses]
+            clean = any(name == SUMMARY_META for name, _ in s.metadata)
+            if not clean:
+                copy.end_marker()
+            for name, data in s.metadata:
+                if name != "tdfh-rt-recovered":
+                    w.add_metadata(name, data)
+            w.add_metadata("tdfh-rt-recovered", {
+                "from": p.name, "messages": str(copy.saved), "ticks": str(copy.ticks),
+                "damaged": str(len(losses)),
+                "lost_ticks": str(sum(o["lost_ticks"] or 0 for o in losses)),
+                "losses": json.dumps(lost), "clean_end": str(clean).lower()})
+            w.finish()
+            fout.flush()
+            os.fsync(fout.fileno())
+        tmp.replace(out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    last = s.damage[-1] if s.damage else None
+    cut_chunk = last is not None and last.chunk and last.offset + last.length >= s.size
+    notes = [f"byte {d.offset}: {d.what} (a record between chunks: no message in it)"
+             for d in s.damage if not d.chunk and d.offset + d.length < s.size]
+    if not s.data_end and not cut_chunk:
+        seq, lt = copy.last_tick
+        notes.append(f"the file ends at byte {s.size}, between chunks (cut or unfinished): the ticks "
+                     f"after seq {seq} (t = {_t(lt, copy.config[0])} s), if the run wrote more, are lost")
+    elif s.data_end and not s.finished:
+        notes.append("the summary at the end of the file is cut or missing: every message was saved")
+    return {"in": str(p), "out": str(out), "saved": copy.saved, "ticks": copy.ticks, "notes": notes,
+            "chunks": s.chunks, "chunks_damaged": s.chunks - s.chunks_ok,
+            "dropped_unknown_channel": copy.unknown, "dropped_undecodable": copy.undecodable,
+            "losses": losses, "lost": lost, "clean_end": clean,
+            "finished": s.finished, "stopped_at": "end of file" if s.intact else
+            (losses[-1]["what"] if losses else "damage outside the chunks")}
+
+
+def _open_for_recovery(src) -> Path:
+    """``_open``, but a file whose magic alone is damaged is still worth a recovery."""
+    try:
+        return _open(src)
+    except LogError as e:
+        if "damaged MCAP magic" not in str(e):
+            raise
+        return Path(src)
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+@dataclass
+class RunLog:
+    path: Path
+    config: dict
+    ticks: list[dict]
+    events: list[dict]
+    meta: dict
+
+
+def load(path) -> RunLog:
+    """Read a whole run log (ticks in sequence order). Every chunk is decompressed and its CRC
+    checked (``tdfh_rt.logs.scan``): an unfinished, cut or damaged file raises LogError with the
+    ``log recover`` hint instead of yielding wrong data."""
+    from tdfh_rt.logs import scan as mcapscan
+    p = _open(path)
+    s = mcapscan.read(p)
+    if s.damage:
+        d = s.damage[0]
+        more = f" and {len(s.damage) - 1} more damaged record(s)" if len(s.damage) > 1 else ""
+        cut = "cut" if not s.finished else "damaged"
+        raise LogError(f"{p}: {cut} at byte {d.offset} ({d.what}){more}; {_hint(p)}")
+    if not s.finished:
+        raise LogError(f"{p}: no summary section (unfinished file); {_hint(p)}")
+    channels = dict(s.summary_channels)
+    channels.update(s.channels)
+    topics = {cid: ch[0] for cid, ch in channels.items()}
+    ticks: list[dict] = []
+    events: list[dict] = []
+    config = None
+    import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
+    loads = orjson.loads
+    try:
+        for cid, _, _, _, data in s.messages:
+            topic = topics.get(cid)
+            if topic == TICK_TOPIC:
+                ticks.append(loads(data))
+            elif topic == EVENT_TOPIC:
+                events.append(loads(data))
+            elif topic == CONFIG_TOPIC and config is None:
+                config = loads(data)
+        if config is None or not ticks:
+            raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
+        ticks.sort(key=lambda d: d["seq"])
+    except (ValueError, KeyError, TypeError) as e:    # JSON that does not decode, a tick without seq
+        raise LogError(f"{p}: a message does not decode ({type(e).__name__}); {_hint(p)}") from None
+    return RunLog(p, config, ticks, events, dict(s.metadata))
+
+
+def _config_of(log: RunLog):
+    from tdfh_rt.config import ConfigError, ScenarioConfig, validate_config
+    try:
+        cfg = validate_config(log.config["config"], source=f"{log.path} {CONFIG_TOPIC}")
+        scen = ScenarioConfig.model_validate(log.config["scenario"])
+    except ConfigError:
+        raise
+    except Exception as e:
+        raise LogError(f"{log.path}: the logged config does not validate: {e}") from None
+    return cfg, scen
+
+
+_COMPARED = ("u_theta", "u_psi", "u_theta_raw", "u_psi_raw")
+
+
+def _run_open_loop(ticks, controller, prev_state=None):
+    """Feed the logged measurements through ``controller`` tick by tick; yields (tick, outputs).
+    ``prev_state`` is the state before the first tick (None: none; 2 goes on without a reset)."""
+    step = controller.step
+    for d in ticks:
+        active = d["state"] == 2
+        if active and prev_state != 2:
+            controller.reset()
+        prev_state = d["state"]
+        if not active:
+            continue
+        if (d.get("flags") or 0) & FLAG_HELD:
+            # no new MCU sample on that tick: the controller did not step, the command was held
+            yield d, (controller.u_theta, controller.u_psi, controller.u_theta_raw, controller.u_psi_raw)
+            continue
+        if d["theta"] is None or d["psi"] is None:
+            yield d, None
+            continue
+        step(d["theta"], d["psi"], d["theta_ref"], d["theta_ref_d"], d["theta_ref_dd"], d["psi_ref"],
+             d["psi_ref_d"], d["psi_ref_dd"], d["phi"])
+        yield d, (controller.u_theta, controller.u_psi, controller.u_theta_raw, controller.u_psi_raw)
+
+
+def _first_difference(ticks, controller, prev_state=None):
+    """(ACTIVE ticks checked, the first one whose commands differ from the logged ones, or None)."""
+    n = 0
+    for d, out in _run_open_loop(ticks, controller, prev_state):
+        n += 1
+        logged = tuple(d[k] for k in _COMPARED)
+        if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
+            diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
+                     zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
+            return n, {"seq": d["seq"], "t": d["t"], "fields": diffs}
+    return n, None
+
+
+def _stepped(d) -> bool:
+    """The controller stepped on this logged tick (ACTIVE, a new sample, both angles)."""
+    return (d["state"] == 2 and not (d.get("flags") or 0) & FLAG_HELD
+            and d["theta"] is not None and d["psi"] is not None)
+
+
+def _resume(seg, make):
+    """Take up the check after a gap in the middle of an ACTIVE stretch.
+
+    The logged tick holds the controller's states after its step (``export_states``), so the
+    controller is resumed from one tick and checked from the next. With an output average of N
+    ticks the ring needs the last N raw commands and the phase of its wrap, which the log does not
+    hold: each of the N candidate ticks is tried as the wrap, and the one that reproduces the
+    following 2N ticks bit for bit is taken (the window doubles while several do). Returns (index in ``seg`` of the first checked tick,
+    resumed controller) or None when no candidate reproduces. An ACTIVE stretch of fewer than 2N
+    steps after the gap is left unchecked (the next arm resets the controller anyway).
+    """
+    n = make().output_average
+    idx = []                       # indices in seg of the stepped ticks of the leading ACTIVE stretch
+    end = len(seg)
+    for i, d in enumerate(seg):
+        if d["state"] != 2:
+            end = i
+            break
+        if _stepped(d):
+            idx.append(i)
+    if len(idx) < 2 * n:           # too short a stretch to find the wrap: it goes unchecked
+        return end, make()
+    def resumed(c):
+        ctrl = make()
+        ctrl.resume(seg[idx[c]], [(seg[j]["u_theta_raw"], seg[j]["u_psi_raw"]) for j in idx[c - n + 1:c + 1]])
+        return ctrl
+
+    # Candidates that reproduce the window; while saturated (clamped, equal) commands leave more than
+    # one, the window doubles, up to the end of the stretch.
+    cands = list(range(n - 1, min(len(idx), 2 * n - 1)))
+    span = 2 * n
+    while True:
+        cands = [c for c in cands
+                 if _first_difference(seg[idx[c] + 1:idx[c] + 1 + span], resumed(c), prev_state=2)[1] is None]
+        if len(cands) <= 1 or idx[cands[0]] + 1 + span >= end:
+            break
+        span *= 2
+    return (idx[cands[0]] + 1, resumed(cands[0])) if cands else None
+
+
+def verify(path) -> dict:
+    """Bit-for-bit check of every logged ACTIVE command against a re-run of the logged controller.
+
+    A lost record (a gap in the tick sequence: a full ring, or a chunk that ``log recover`` could not
+    save) ends the controller's known history; the check takes up again from the states logged after
+    the gap (``_resume``), and the result says how many ticks were lost and how many could not be
+    checked for it.
+    """
+    from tdfh_rt.controllers import make_controller
+    log = load(path)
+    cfg, _ = _config_of(log)
+    name = log.config["controller"]
+    # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
+    # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
+    # record.
+    t = log.ticks
+    cuts = [i + 1 for i, (a, b) in enumerate(zip(t, t[1:]))
+            if b["seq"] != a["seq"] + 1 and not (b["seq"] > a["seq"] and (b.get("flags") or 0) & FLAG_OVERRUN)]
+    segments = [t[i:j] for i, j in zip([0] + cuts, cuts + [len(t)])]
+    ctrl = make_controller(name, cfg)
+    checked = 0
+    gaps = []
+    for k, seg in enumerate(segments):
+        start, prev_state = 0, None
+        if k:
+            before = segments[k - 1][-1]
+            gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
+                   "unchecked": 0}
+            gaps.append(gap)
+            if seg[0]["state"] == 2:          # ACTIVE across the gap: resume from the logged states
+                got = _resume(seg, lambda: make_controller(name, cfg))
+                if got is None:
+                    lost = " (ticks log recover could not save)" if "tdfh-rt-recovered" in log.meta else ""
+                    return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
+                            "error": f"after the gap after tick {gap['after_seq']} ({gap['missing']} "
+                                     f"missing{lost}) the controller could not be taken up from the "
+                                     f"logged states; the {checked} ACTIVE ticks before it reproduced "
+                                     "bit for bit"}
+                start, ctrl = got
+                prev_state = 2
+                gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
+        n, diff = _first_difference(seg[start:], ctrl, prev_state)
+        if diff is not None:
+            return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}
+        checked += n
+    return {"ok": True, "ticks": checked, "controller": name, "first_difference": None,
+            "clean_end": clean_end(log.meta), "gaps": gaps}
+
+
+def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
+    """Open-loop command differences with other gains, and the closed-loop ISE change."""
+    from tdfh_rt.config import deep_merge, read_toml, validate_config
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.sim.scalar import simulate
+    log = load(path)
+    cfg, scen = _config_of(log)
+    base_name = log.config["controller"]
+    new_cfg = cfg
+    if config_file:
+        new_cfg = validate_config(deep_merge(cfg.model_dump(mode="json"), read_toml(config_file)),
+                                  source=str(config_file))
+    new_name = controller or base_name
+    ctrl = make_controller(new_name, new_cfg)
+    sq = [0.0, 0.0]
+    mx = [0.0, 0.0]
+    n = 0
+    for d, out in _run_open_loop(log.ticks, ctrl):
+        if out is None:
+            continue
+        for i, key in enumerate(("u_theta", "u_psi")):
+            diff = out[i] - d[key]
+            sq[i] += diff * diff
+            mx[i] = max(mx[i], abs(diff))
+        n += 1
+    open_loop = {"ticks": n,
+                 "rms_diff_u_theta": math.sqrt(sq[0] / n) if n else None,
+                 "rms_diff_u_psi": math.sqrt(sq[1] / n) if n else None,
+                 "max_diff_u_theta": mx[0], "max_diff_u_psi": mx[1]}
+    case = int(log.config.get("case", 1))
+    seed = int(log.config.get("seed", 0))
+    active = sum(1 for d in log.ticks if d["state"] == 2)
+    duration = active * cfg.loop.period
+    base = simulate(cfg, scen, case, base_name, seed=seed, duration=duration)
+    new = simulate(new_cfg, scen, case, new_name, seed=seed, duration=duration)
+    closed = {"duration_s": duration, "case": case,
+              "ise_theta": {"logged_controller": base["ise_theta"], "new": new["ise_theta"]},
+              "ise_psi": {"logged_controller": base["ise_psi"], "new": new["ise_psi"]}}
+    return {"logged_controller": base_name, "controller": new_name,
+            "config": str(config_file) if config_file else None,
+            "open_loop": open_loop, "closed_loop_resim": closed}
+
+
+# ---------------------------------------------------------------------------------------- CLI
+
+def register(sub) -> None:
+    lg = sub.add_parser("log", help="inspect and repair run logs (MCAP)")
+    lsub = lg.add_subparsers(dest="log_cmd", metavar="info|recover")
+    i = lsub.add_parser("info", help="channels, counts, time range, drops")
+    i.add_argument("file", metavar="FILE", help="run log (MCAP)")
+    i.add_argument("--json", action="store_true", help="the figures as one JSON document")
+    i.add_argument("--no-check", dest="check", action="store_false",
+                   help="read only the summary at the end of the file; by default every chunk is "
+                   "also decompressed and its CRC checked, and damage exits 1")
+    i.set_defaults(func=cmd_info)
+    r = lsub.add_parser("recover", help="rewrite a truncated or unfinished log into a valid one")
+    r.add_argument("src", metavar="IN", help="the damaged or unfinished log")
+    r.add_argument("dst", metavar="OUT", help="the new file (never overwritten)")
+    r.set_defaults(func=cmd_recover)
+    lg.set_defaults(func=lambda a: _missing(lg))
+
+    rp = sub.add_parser("replay", help="re-run a logged run: --verify, or what-if with other gains")
+    rp.add_argument("files", nargs="+", metavar="FILE",
+                    help="run log(s); --verify takes several and reports each")
+    g = rp.add_mutually_exclusive_group()
+    g.add_argument("--verify", action="store_true", help="check every logged command bit for bit")
+    rp.add_argument("--controller", metavar="NAME", help="what-if: another controller")
+    rp.add_argument("--config", metavar="FILE", help="what-if: config overrides (TOML)")
+    rp.add_argument("--json", action="store_true",
+                    help="the result as JSON (with --verify and several files: one line per file)")
+    rp.set_defaults(func=cmd_replay)
+
+
+def _missing(parser):
+    from tdfh_rt.cli.main import UsageError
+    raise UsageError("log: give a subcommand (info FILE, recover IN OUT)")
+
+
+def _guard(fn):
+    from tdfh_rt.cli.main import UsageError
+    try:
+        return fn()
+    except LogError as e:
+        raise UsageError(str(e)) from None
+
+
+def cmd_info(args) -> int:
+    out = _guard(lambda: info(args.file, check=args.check))
+    chk = out.get("check")
+    if args.json:
+        print(json.dumps(out))
+        return 1 if chk and not chk["ok"] else 0
+    dur = "?" if out["duration_s"] is None else f"{out['duration_s']:.3f}"
+    print(f"{out['file']}: {out['bytes'] / 1e6:.2f} MB, {out['messages']} messages, {dur} s")
+    for topic, c in out["channels"].items():
+        print(f"  {topic:<14} {c['messages']:>9} messages  ({c['encoding']}, {c['schema']})")
+    run = out["run"]
+    if run:
+        print("  run: " + ", ".join(f"{k} {run[k]}" for k in ("scenario", "case", "controller", "backend",
+                                                              "git", "host") if k in run))
+    d = out["drops"]
+    print(f"  drops during the run: {d['missing']} record(s) in {d['gaps']} gap(s); "
+          f"{d['skipped_ticks']} slot(s) skipped by the loop after late wakes" if d
+          else "  drops: unknown (no end-of-run summary: the run did not finish cleanly)")
+    if not out["clean_end"]:
+        print(f"  end: {NO_CLEAN_END}")
+    rec = out.get("recovered")
+    if rec:
+        print(f"  recovered from {rec.get('from')}: {rec.get('lost_ticks', '?')} tick(s) lost "
+              f"in {rec.get('damaged', '?')} damaged stretch(es)")
+    if chk is None:
+        return 0
+    if chk["ok"]:
+        print(f"  check: OK, {chk['chunks']} chunk(s) decompressed and their CRCs match; "
+              f"data CRC {chk['data_crc']}, summary CRC {chk['summary_crc']}")
+        return 0
+    print(f"  check: DAMAGED, {chk['chunks'] - chk['chunks_ok']} of {chk['chunks']} chunk(s) unreadable")
+    for line in chk["problems"]:
+        print(f"    {line}")
+    print(f"  {_hint(Path(out['file']))}")
+    return 1
+
+
+def cmd_recover(args) -> int:
+    from tdfh_rt.cli.main import UsageError
+    try:
+        out = recover(args.src, args.dst)
+    except LogError as e:
+        raise UsageError(str(e)) from None
+    except OSError as e:
+        raise UsageError(f"log recover: {e.strerror}: {e.filename}") from None
+    print(f"recovered {out['saved']} messages ({out['ticks']} ticks) into {out['out']}"
+          + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
+    if not out["lost"] and not out["notes"]:
+        print("  no damage found: every chunk was intact")
+    for line in out["lost"] + out["notes"]:
+        print(f"  {line}")
+    dropped = out["dropped_unknown_channel"] + out["dropped_undecodable"]
+    if dropped:
+        print(f"  {dropped} message(s) of intact chunks left out (a channel defined only in a lost "
+              f"chunk, or data that does not decode)")
+    if any(o["before_seq"] is not None and o["lost_ticks"] for o in out["losses"]):
+        print("  replay --verify checks every tick kept: after a gap it takes the controller up "
+              "from the logged states")
+    return 0
+
+
+def _gap_note(gaps) -> str:
+    """What a verification did across lost records, for the OK line ('' when none were lost)."""
+    if not gaps:
+        return ""
+    missing = sum(g["missing"] for g in gaps)
+    unchecked = sum(g["unchecked"] for g in gaps)
+    return (f" across {len(gaps)} gap(s) ({missing} tick(s) lost; the check took up again from the "
+            f"logged controller states, {unchecked} ACTIVE tick(s) after the gaps used for that)")
+
+
+def _verify_one(path: str, as_json: bool, named: bool) -> bool:
+    """Verify one log and print its result (prefixed with its name when several are given)."""
+    out = _guard(lambda: verify(path))
+    head = f"{path}: " if named else ""
+    if as_json:
+        print(json.dumps({"file": path, **out} if named else out))
+    elif out["ok"]:
+        print(f"{head}OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit"
+              + _gap_note(out["gaps"]) + ("" if out["clean_end"] else f"; {NO_CLEAN_END}"))
+    elif out.get("error"):
+        print(f"{head}FAILED: {out['error']}")
+    else:
+        fd = out["first_difference"]
+        fields = ", ".join(f"{k} logged {v['logged']!r} replayed {v['replayed']!r}"
+                           for k, v in fd["fields"].items())
+        print(f"{head}FAILED at tick {fd['seq']} (t = {fd['t']:.3f} s): {fields}")
+    return bool(out["ok"])
+
+
+def cmd_replay(args) -> int:
+    from tdfh_rt.cli.main import UsageError
+    if args.verify and (args.controller or args.config):
+        raise UsageError("replay: --verify re-runs the logged controller; drop --controller/--config")
+    if not args.verify and not (args.controller or args.config):
+        raise UsageError("replay: give --verify, or --controller NAME / --config FILE for a what-if")
+    if args.controller:
+        from tdfh_rt.controllers import ALL_NAMES
+        if args.controller not in ALL_NAMES:
+            raise UsageError(f"--controller: unknown controller '{args.controller}' "
+                             f"(allowed: {', '.join(ALL_NAMES)})")
+    if args.verify:
+        if len(args.files) == 1:
+            return 0 if _verify_one(args.files[0], args.json, False) else 1
+        failed = unreadable = 0
+        for path in args.files:      # every file gets its answer, even after a bad one
+            try:
+                failed += not _verify_one(path, args.json, True)
+            except UsageError as e:
+                unreadable += 1
+                print(f"{path}: error: {e}", file=sys.stderr)
+        if not args.json:
+            print(f"{len(args.files) - failed - unreadable} of {len(args.files)} file(s) "
+                  "reproduced bit for bit")
+        return 2 if unreadable else 1 if failed else 0
+    if len(args.files) > 1:
+        raise UsageError(f"replay: a what-if takes one file ({len(args.files)} given); "
+                         "only --verify takes several")
+    args.file = args.files[0]
+    out = _guard(lambda: what_if(args.file, args.controller, args.config))
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    ol, cl = out["open_loop"], out["closed_loop_resim"]
+    print(f"what-if: {out['logged_controller']} -> {out['controller']}"
+          + (f" with {out['config']}" if out["config"] else ""))
+    print(f"  open loop on the logged data ({ol['ticks']} ticks): U difference rms "
+          f"{ol['rms_diff_u_theta']:.4g} / {ol['rms_diff_u_psi']:.4g}, max {ol['max_diff_u_theta']:.4g} / "
+          f"{ol['max_diff_u_psi']:.4g} % PWM (theta / psi)")
+    print(f"  closed-loop re-simulation, case {cl['case']}, {cl['duration_s']:.1f} s: ISE theta "
+          f"{cl['ise_theta']['logged_controller']:.4g} -> {cl['ise_theta']['new']:.4g}, psi "
+          f"{cl['ise_psi']['logged_controller']:.4g} -> {cl['ise_psi']['new']:.4g}")
+    return 0

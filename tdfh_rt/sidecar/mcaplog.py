@@ -1,0 +1,363 @@
+"""One MCAP file per run, written in the sidecar process (never on the real-time path).
+
+Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file without plugins):
+
+- ``/tdfh/tick``: every 1 kHz record, the fields of ``tdfh_rt.ipc.record.RECORD_FIELDS`` plus
+  ``state_name``; log time = run start (wall clock) + ``t_loop``.
+- ``/tdfh/events``: state changes, failsafe reasons, dropped records, slots the loop skipped after a
+  late wake (``overrun``: no tick ran, so no record is missing), logging start and stop, and every
+  command forwarded to the loop (ctl or MAVLink) with its answer. MCU samples lost on the link (jumps
+  of the records' ``sample_seq``) are ``link`` events with their counts, at most one every
+  ``LINK_EVENT_EVERY`` s of loop time, not one per frame.
+- ``/tdfh/config``: the full validated config and the scenario, once, at the start.
+- ``/tdfh/signals``, ``/tdfh/log``, ``/tdfh/tf``, ``/tdfh/scene``: the Foxglove topics of
+  ``tdfh_rt.sidecar.foxglove`` (100 Hz signals, Foxglove log lines, the 3D bench), the same as ``run --foxglove``
+  serves live, so that one layout serves both.
+- metadata ``tdfh-rt``: version, git describe, host, scenario, case, controller, backend, seed.
+- metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing, skipped slots and nulls counted
+  by the writer.
+
+**Why JSON and not protobuf.** Measured on this machine, ``json.dumps`` of one tick (42 fields) plus
+``add_message`` costs about 25 us, i.e. 2.5 % of one core at 1 kHz, in the sidecar; the loop only
+copies its fixed-layout record into shared memory. Protobuf would be about 3x smaller on disk before
+compression, but needs a generated schema and another dependency; zstd chunks close most of the size
+gap. JSON has no NaN: a non-finite value is written as null and the tick's ``flags`` get
+``FLAG_NULLS`` (bit 8). The ticks are encoded with ``orjson`` (5-15x faster than ``json`` on a tick,
+the same values; docs/logging.md has the measurement).
+
+**Crash safety.** Chunks are small (``chunk_size``, 256 KiB uncompressed, about 0.4 s of ticks) and
+the writer also flushes at least every ``flush_interval`` seconds, so a crash loses at most about one
+second; ``tdfh-rt log recover`` rewrites what survives into a valid file.
+
+**Full disk.** A write error stops the logging and raises ``LogStopped``; the sidecar disables this
+consumer, reports the error in ``status`` and in the run summary, and the loop carries on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import orjson
+
+from tdfh_rt import __version__
+from tdfh_rt.ipc import record as R
+from tdfh_rt.sidecar.process import SidecarError
+
+TICK_TOPIC = "/tdfh/tick"
+EVENT_TOPIC = "/tdfh/events"
+CONFIG_TOPIC = "/tdfh/config"
+#: metadata record written when a run's log is finished; without it the run did not end cleanly
+SUMMARY_META = "tdfh-rt-summary"
+FLAG_NULLS = 256
+LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples) events at most
+#: the loop puts the index of the failsafe reason (tdfh_rt.rt.supervisor.REASONS) in flags bits 10-15
+REASON_SHIFT = 10
+
+_INT = set("BHIQq")
+
+
+def tick_schema() -> dict:
+    props = {}
+    for name, code in R.RECORD_FIELDS:
+        props[name] = {"type": "integer"} if code in _INT else {"type": ["number", "null"]}
+    props["state_name"] = {"type": "string"}
+    return {"type": "object", "title": "tdfh.Tick", "properties": props}
+
+
+EVENT_SCHEMA = {"type": "object", "title": "tdfh.Event",
+                "properties": {"t": {"type": "number"}, "seq": {"type": "integer"},
+                               "kind": {"type": "string"}, "detail": {"type": "string"}}}
+CONFIG_SCHEMA = {"type": "object", "title": "tdfh.Config",
+                 "properties": {"config": {"type": "object"}, "scenario": {"type": "object"},
+                                "controller": {"type": "string"}, "case": {"type": "integer"}}}
+
+
+class LogStopped(Exception):
+    """Logging had to stop (for example a full disk); the run goes on."""
+
+
+def git_describe() -> str:
+    """``git describe`` of the source tree when it is a checkout, else the package version."""
+    here = Path(__file__).resolve().parent.parent
+    try:
+        r = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty", "--tags"],
+                           capture_output=True, text=True, timeout=5)
+        if r.returncode == 0 and r.stdout.strip():
+            return r.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return f"v{__version__}"
+
+
+def run_metadata(*, scenario: str, case: int, controller: str, backend: str, seed: int) -> dict:
+    return {"version": __version__, "git": git_describe(), "host": socket.gethostname(),
+            "scenario": scenario, "case": str(case), "controller": controller, "backend": backend,
+            "seed": str(seed), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def default_log_path(log_dir: str, scenario: str, controller: str, case: int) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path(log_dir) / f"tdfh-{stamp}-{scenario}-{controller}-case{case}.mcap"
+
+
+def rotate(log_dir: str | Path, keep_files: int, max_total_mb: float, protect: Path | None = None) -> list[Path]:
+    """Delete the oldest ``*.mcap`` in ``log_dir`` beyond ``keep_files`` or ``max_total_mb``.
+    Returns what was deleted. Lifecycle side (before the loop starts)."""
+    d = Path(log_dir)
+    files = sorted((p for p in d.glob("*.mcap") if p.is_file() and p != protect),
+                   key=lambda p: p.stat().st_mtime)
+    deleted = []
+    total = sum(p.stat().st_size for p in files)
+    while files and (len(files) > keep_files or total > max_total_mb * 1e6):
+        victim = files.pop(0)
+        total -= victim.stat().st_size
+        try:
+            victim.unlink()
+            deleted.append(victim)
+        except OSError:
+            pass
+    return deleted
+
+
+class LogFileExists(SidecarError):
+    """The run's log file exists and may not be replaced."""
+
+
+def create_log_file(path, *, replace: bool, unique: bool):
+    """Open the run's log file for writing; returns (file, path). Lifecycle side.
+
+    ``replace`` truncates an existing file (``--force``). Otherwise the file must be new: with
+    ``unique`` (auto-named logs) the name gets ``-2``, ``-3``... until it is, else LogFileExists.
+    The file is created exclusively, so two daemons started at once never share a file."""
+    p = Path(path)
+    if replace:
+        return open(p, "wb"), p
+    for k in range(1, 10000 if unique else 2):
+        cand = p if k == 1 else p.with_name(f"{p.stem}-{k}{p.suffix}")
+        try:
+            return open(cand, "xb"), cand
+        except FileExistsError:
+            continue
+    raise LogFileExists(f"--log: '{p}' exists (the log of an earlier run); choose another name, "
+                        "or add --force to overwrite it")
+
+
+class McapLogger:
+    """Sidecar consumer writing the run's MCAP file. ``consume`` and ``close`` run in the sidecar."""
+
+    name = "mcap"
+
+    def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
+                 compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
+                 replace: bool = True, unique: bool = False, period: float = 0.001) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        from tdfh_rt.sidecar import foxglove as viz
+
+        self.reasons = tuple(reasons)
+        self._f, p = create_log_file(path, replace=replace, unique=unique)
+        self.path = str(p)
+        self._created = not replace
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}[compression]
+        from tdfh_rt.logs.scan import writer_crcs
+        # the data section's CRC lets ``log info`` see damage outside the chunks too
+        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
+        self.w.start(profile="", library=f"tdfh-rt {__version__}")
+        tick = self.w.register_schema("tdfh.Tick", "jsonschema", json.dumps(tick_schema()).encode())
+        ev = self.w.register_schema("tdfh.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
+        cf = self.w.register_schema("tdfh.Config", "jsonschema", json.dumps(CONFIG_SCHEMA).encode())
+        self.ch_tick = self.w.register_channel(TICK_TOPIC, "json", tick)
+        self.ch_event = self.w.register_channel(EVENT_TOPIC, "json", ev)
+        self.ch_config = self.w.register_channel(CONFIG_TOPIC, "json", cf)
+        self._viz_ch = {}
+        for topic, (sname, schema, meta) in viz.topics(viz.decimation_for(period)).items():
+            sid = self.w.register_schema(sname, "jsonschema", json.dumps(schema).encode())
+            self._viz_ch[topic] = [self.w.register_channel(topic, "json", sid, metadata=meta), 0]
+        self.w.add_metadata("tdfh-rt", {k: str(v) for k, v in metadata.items()})
+        self.t0_ns = time.time_ns()
+        self.viz = viz.VizTopics(self._viz_emit, period=period, t0_ns=self.t0_ns,
+                                 reasons=self.reasons)
+        self.w.add_message(self.ch_config, log_time=self.t0_ns, publish_time=self.t0_ns, sequence=0,
+                           data=json.dumps(config, allow_nan=False).encode())
+        self._flush_every = flush_interval
+        self._next_flush = time.monotonic() + flush_interval
+        self.messages = 0
+        self.events = 0
+        self.nulls = 0
+        self.gaps = 0
+        self.missing = 0
+        self.skipped = 0          # jumps into a FLAG_OVERRUN record: the loop skipped late slots
+        self.skipped_ticks = 0
+        self._last_seq = None
+        self._last_tloop = 0.0
+        self._last_state = None
+        self._names = R.FIELD_NAMES
+        self._float_idx = [i for i, (_, code) in enumerate(R.RECORD_FIELDS) if code not in _INT]
+        self._i_seq = R.FIELD_INDEX["seq"]
+        self._i_state = R.FIELD_INDEX["state"]
+        self._i_flags = R.FIELD_INDEX["flags"]
+        self._i_tloop = R.FIELD_INDEX["t_loop"]
+        self._i_sseq = R.FIELD_INDEX["sample_seq"]
+        self.samples_lost = 0     # MCU samples the link lost (sample_seq jumps)
+        self._lost_pending = 0    # ... not reported in a 'link' event yet
+        self._lost_since = 0.0    # t_loop of the last 'link' event
+        self._last_sseq = None
+        # orjson, not json: 5-15x faster on a tick, the same JSON values (docs/logging.md)
+        self._encode = orjson.dumps
+        self.stopped = ""
+        self.stopped_t: float | None = None   # t_loop of the tick whose write failed
+        self._event(0, 0.0, "log", f"logging to {os.path.basename(self.path)}")
+
+    # ------------------------------------------------------------------ sidecar side
+    def _viz_emit(self, topic: str, ns: int, data: bytes) -> None:
+        ch = self._viz_ch[topic]
+        self.w.add_message(ch[0], log_time=ns, publish_time=ns, sequence=ch[1], data=data)
+        ch[1] += 1
+
+    def _event(self, seq: int, t_loop: float, kind: str, detail: str) -> None:
+        ns = self.t0_ns + int(t_loop * 1e9)
+        self.w.add_message(self.ch_event, log_time=ns, publish_time=ns, sequence=self.events,
+                           data=json.dumps({"t": t_loop, "seq": seq, "kind": kind, "detail": detail}).encode())
+        self.events += 1
+
+    def on_note(self, kind: str, detail: str) -> None:
+        """A note from the sidecar (a command and its answer, a selection, a gain change): one
+        ``/tdfh/events`` message at the latest tick's time. Sidecar side."""
+        if self.stopped:
+            return
+        try:
+            self._event(self._last_seq or 0, self._last_tloop, kind, detail)
+            self.viz.note(kind, detail)
+        except OSError as e:
+            self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
+            self.stopped_t = self._last_tloop
+            raise LogStopped(self.stopped) from None
+
+    def consume(self, records) -> None:
+        if self.stopped:
+            return
+        try:
+            self._consume(records)
+            self.viz.feed(records)
+        except OSError as e:
+            self.stopped = f"logging stopped: {e.strerror or e} ({self.path})"
+            self.stopped_t = self._last_tloop
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            raise LogStopped(self.stopped) from None
+
+    def _consume(self, records) -> None:
+        names = self._names
+        fidx = self._float_idx
+        i_seq, i_state, i_flags, i_tloop = self._i_seq, self._i_state, self._i_flags, self._i_tloop
+        add = self.w.add_message
+        ch = self.ch_tick
+        t0 = self.t0_ns
+        dumps = self._encode
+        isfinite = math.isfinite
+        for r in records:
+            seq = r[i_seq]
+            if self._last_seq is not None and seq != self._last_seq + 1:
+                n = seq - self._last_seq - 1
+                if n > 0 and r[i_flags] & R.FLAG_OVERRUN:
+                    # the loop woke late and skipped these slots: no tick ran, nothing is missing
+                    self.skipped += 1
+                    self.skipped_ticks += n
+                    self._event(seq, r[i_tloop], "overrun", f"{n} slot(s) skipped after a late wake")
+                else:
+                    self.gaps += 1
+                    self.missing += n
+                    self._event(seq, r[i_tloop], "drop", f"{n} record(s) missing")
+            self._last_seq = seq
+            self._last_tloop = r[i_tloop]
+            ss = r[self._i_sseq]
+            if self._last_sseq is not None and ss != self._last_sseq:
+                d = (ss - self._last_sseq) & 0xFFFFFFFF
+                if 1 < d < 0x10000:          # not a restart of the MCU's counters
+                    self._lost_pending += d - 1
+                    self.samples_lost += d - 1
+            self._last_sseq = ss
+            if self._lost_pending and r[i_tloop] - self._lost_since >= LINK_EVENT_EVERY:
+                self._link_event(seq, r[i_tloop])
+            state = r[i_state]
+            if state != self._last_state:
+                name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
+                if state == R.STATE_FAILSAFE:
+                    code = r[i_flags] >> REASON_SHIFT
+                    why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
+                    self._event(seq, r[i_tloop], "failsafe", why)
+                self._event(seq, r[i_tloop], "state", name)
+                self._last_state = state
+            d = dict(zip(names, r))
+            bad = False
+            for i in fidx:
+                if not isfinite(r[i]):
+                    d[names[i]] = None
+                    bad = True
+            if bad:
+                d["flags"] = r[i_flags] | FLAG_NULLS
+                self.nulls += 1
+            d["state_name"] = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
+            ns = t0 + int(r[i_tloop] * 1e9)
+            add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d))
+            self.messages += 1
+        now = time.monotonic()
+        if now >= self._next_flush:
+            self.w.flush()
+            self._next_flush = now + self._flush_every
+
+    def _link_event(self, seq: int, t_loop: float) -> None:
+        """MCU samples lost since the last such event, with the run's total. Sidecar side."""
+        self._event(seq, t_loop, "link", f"{self._lost_pending} MCU sample(s) lost in the last "
+                    f"{t_loop - self._lost_since:.1f} s ({self.samples_lost} in the run)")
+        self._lost_pending = 0
+        self._lost_since = t_loop
+
+    def discard(self) -> None:
+        """The run was refused before its first tick: close the file and remove it if this logger
+        created it (a refused start writes nothing). Sidecar side."""
+        try:
+            self._f.close()
+        except OSError:
+            pass
+        if self._created:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        self.stopped = "discarded: the run was refused"
+
+    def close(self) -> dict:
+        out = {"path": self.path, "messages": self.messages, "events": self.events, "gaps": self.gaps,
+               "missing": self.missing, "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
+               "nulls": self.nulls, "samples_lost": self.samples_lost, "stopped": self.stopped,
+               "stopped_t": self.stopped_t}
+        if self.stopped:
+            return out
+        try:
+            if self._lost_pending:
+                self._link_event(self._last_seq or 0, self._last_tloop)
+            self.viz.finish()
+            self._event(self._last_seq or 0, self._last_tloop, "log", "logging finished")
+            self.w.add_metadata(SUMMARY_META, {k: str(v) for k, v in out.items()})
+            self.w.finish()
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+        except OSError as e:
+            out["stopped"] = f"logging stopped at finish: {e.strerror or e}"
+            out["stopped_t"] = self._last_tloop
+        try:
+            out["bytes"] = os.path.getsize(self.path)
+        except OSError:
+            pass
+        return out

@@ -1,0 +1,81 @@
+"""Offline runs that write the same MCAP file as the daemon: ``tdfh-rt sim --log DIR``.
+
+The run goes through the daemon's own loop in lockstep (which reproduces ``tdfh-rt sim`` bit for bit),
+with the records handed straight to the MCAP writer in the same process: offline there is no real-time
+path to protect.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from tdfh_rt.ipc import record as R
+
+
+class DirectSink:
+    """Stands in for the record ring offline: packs each record and feeds a consumer in batches."""
+
+    capacity = 1 << 30
+
+    def __init__(self, consumer, batch: int = 1024) -> None:
+        self.consumer = consumer
+        self.batch = batch
+        self._buf: list[tuple] = []
+        self._get = R.RECORD_STRUCT  # the same packing as the ring, so values round-trip identically
+        import operator
+        self._attrs = operator.attrgetter(*R.FIELD_NAMES)
+        self.written = 0
+
+    def pending(self) -> int:
+        return 0
+
+    def push(self, rec) -> bool:
+        self._buf.append(self._get.unpack(self._get.pack(*self._attrs(rec))))
+        self.written += 1
+        if len(self._buf) >= self.batch:
+            self.flush()
+        return True
+
+    def flush(self) -> None:
+        if self._buf:
+            self.consumer.consume(self._buf)
+            self._buf = []
+
+
+def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuation: str,
+                    duration: float | None, log_dir: str) -> dict:
+    """One run through the lockstep loop, logged to ``log_dir``; returns the ``sim --json`` run dict."""
+    from tdfh_rt.control.actuation import servo_from_config
+    from tdfh_rt.backends.sim import SimBackend
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.daemon import logger_spec
+    from tdfh_rt.control.disturbance import phi_case
+    from tdfh_rt.rt.loop import Loop
+    from tdfh_rt.sidecar.mcaplog import McapLogger
+    from tdfh_rt.rt.supervisor import supervisor_from_config
+    from tdfh_rt.rt.timing import SimClock
+
+    dur = scen.duration if duration is None else duration
+    path = Path(log_dir) / f"{scen.name}_case{case}_{controller}_{actuation}_seed{seed}.mcap"
+    backend = SimBackend(cfg, scen, seed=seed)
+    backend.url = f"sim://?seed={seed}"
+    _, kw = logger_spec(path, cfg, scen, controller=controller, case=case, backend=backend.url,
+                        seed=seed, lockstep=True)
+    logger = McapLogger(**kw)
+    sink = DirectSink(logger)
+    loop = Loop(cfg=cfg, scenario=scen, controller=make_controller(controller, cfg), backend=backend,
+                supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
+                phi_of=phi_case(case), clock=SimClock(), ring=sink, record=R.TickRecord(),
+                duration=dur, auto_arm=True)
+    t0 = time.perf_counter()
+    s = loop.run()
+    wall = time.perf_counter() - t0
+    sink.flush()
+    log = logger.close()
+    return {"scenario": scen.name, "case": case, "controller": controller, "actuation": actuation,
+            "seed": seed, "ise_theta": s["ise_theta"], "ise_psi": s["ise_psi"],
+            "ise_theta_true": s["ise_theta_true"], "ise_psi_true": s["ise_psi_true"],
+            "saturated_fraction": s["saturated_fraction"], "sim_seconds": s["sim_seconds"],
+            "wall_seconds": wall, "ticks": s["active_ticks"], "diverged": s["final_state"] == "FAILSAFE",
+            "final_state": s["final_state"], "log": str(path), "log_messages": log["messages"]}
