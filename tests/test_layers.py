@@ -82,10 +82,10 @@ ONLY = [
 CLI_ONLY = ("tdfh_rt.cli", "tdfh_rt.__main__", "hil")
 
 
-def _violations():
+def _violations(modules=None):
     out = []
-    for name, path in MODULES.items():
-        rel = path.relative_to(ROOT)
+    for name, path in (modules or MODULES).items():
+        rel = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path.name
         for line, target, in_function, src in _imports(name, path):
             top = target.split(".")[0]
             for bound, banned, why in FORBIDDEN:
@@ -165,10 +165,8 @@ def test_only_the_command_line_parses_arguments_or_prints():
     ("from tdfh_rt import config\n", "tdfh_rt.config"),
     ("def f():\n    import json\n", "inside a function"),
 ])
-def test_the_checker_sees_a_violation(tmp_path, monkeypatch, bad, rule):
+def test_the_checker_sees_a_violation(tmp_path, bad, rule):
     """The rules are not vacuous: a forbidden import planted in the real-time folder is reported."""
     path = tmp_path / "planted.py"
     path.write_text(bad)
-    monkeypatch.setitem(MODULES, "tdfh_rt.rt.planted", path)
-    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
-    assert any(rule in v for v in _violations())
+    assert any(rule in v for v in _violations({"tdfh_rt.rt.planted": path}))
