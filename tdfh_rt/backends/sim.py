@@ -23,7 +23,7 @@ from __future__ import annotations
 from tdfh_rt.backends import BackendURLError
 from tdfh_rt.backends.base import Backend, BackendError, Command, Sample
 from tdfh_rt.sim.plant import bench_from_config
-from tdfh_rt.rt.supervisor import ACTIVE
+from tdfh_rt.states import ACTIVE
 
 
 FAULTS = ("stale", "nan", "invalid", "estop", "watchdog", "error", "jump", "range")

@@ -56,6 +56,15 @@ import time
 import zlib
 from multiprocessing import resource_tracker, shared_memory
 
+# the states, modes and refusal reasons live in tdfh_rt.states; these names stay importable from here
+from tdfh_rt.states import (ACTIVE, ARMING, DISARMED, FAILSAFE, MODE_HOLD, MODE_NAMES, MODE_SCENARIO,  # noqa: F401
+                            MODE_SETPOINT, REASON_NONE, REFUSAL_REASONS, REFUSED_ARMED, REFUSED_BACKEND,
+                            REFUSED_BAD_GAIN, REFUSED_BAD_MODE, REFUSED_BAD_SELECTION,
+                            REFUSED_BAD_SETPOINT, REFUSED_EXPIRED, REFUSED_FAILSAFE_LATCHED,
+                            REFUSED_MCU_RESET, REFUSED_NOT_ACTIVE, REFUSED_NOT_DISARMED,
+                            REFUSED_SHUTTING_DOWN, REFUSED_SYSTEMD_ARM, REFUSED_UNKNOWN_COMMAND,
+                            STATE_NAMES, refusal_text)
+
 # --------------------------------------------------------------------------------------------------
 # the record layout
 # --------------------------------------------------------------------------------------------------
@@ -108,10 +117,7 @@ FIELD_NAMES: tuple[str, ...] = tuple(name for name, _ in RECORD_FIELDS)
 #: position of each field in a decoded tuple
 FIELD_INDEX: dict[str, int] = {name: i for i, name in enumerate(FIELD_NAMES)}
 
-STATE_NAMES = ("DISARMED", "ARMING", "ACTIVE", "FAILSAFE")
-STATE_DISARMED, STATE_ARMING, STATE_ACTIVE, STATE_FAILSAFE = range(4)
-MODE_NAMES = ("scenario", "hold", "setpoint")
-MODE_SCENARIO, MODE_HOLD, MODE_SETPOINT = range(3)
+STATE_DISARMED, STATE_ARMING, STATE_ACTIVE, STATE_FAILSAFE = DISARMED, ARMING, ACTIVE, FAILSAFE
 
 FLAG_STALE = 1
 FLAG_INVALID = 2
@@ -485,46 +491,9 @@ COMMAND_NAMES = {ARM: "arm", DISARM: "disarm", STOP: "stop", MODE: "mode", SELEC
 ACK_OK = 0
 ACK_REFUSED = 1
 
-REASON_NONE = 0
-REFUSED_FAILSAFE_LATCHED = 1
-REFUSED_NOT_DISARMED = 2
-REFUSED_SYSTEMD_ARM = 3
-REFUSED_BAD_MODE = 4
-REFUSED_ARMED = 5
-REFUSED_NOT_ACTIVE = 6
-REFUSED_BAD_SETPOINT = 7
-REFUSED_BACKEND = 8
-REFUSED_UNKNOWN_COMMAND = 9
-REFUSED_SHUTTING_DOWN = 10
-REFUSED_EXPIRED = 11
-REFUSED_BAD_SELECTION = 12
-REFUSED_BAD_GAIN = 13
-REFUSED_MCU_RESET = 14
-#: reason code -> text, for the operator
-REASONS: dict[int, str] = {
-    REASON_NONE: "",
-    REFUSED_FAILSAFE_LATCHED: "the failsafe is latched: disarm first to clear it",
-    REFUSED_NOT_DISARMED: "not DISARMED: arm is accepted only from DISARMED",
-    REFUSED_SYSTEMD_ARM: "arming this way is not allowed when started by systemd",
-    REFUSED_BAD_MODE: "unknown mode",
-    REFUSED_ARMED: "not allowed while armed: disarm first",
-    REFUSED_NOT_ACTIVE: "not ACTIVE",
-    REFUSED_BAD_SETPOINT: "setpoint outside the allowed range",
-    REFUSED_BACKEND: "the backend is not healthy",
-    REFUSED_UNKNOWN_COMMAND: "unknown command code",
-    REFUSED_SHUTTING_DOWN: "the daemon is shutting down",
-    REFUSED_EXPIRED: "the command expired before the loop took it",
-    REFUSED_BAD_SELECTION: "no such scenario or disturbance case",
-    REFUSED_BAD_GAIN: "gain refused: unknown index, not finite, or the design would not be stable",
-    REFUSED_MCU_RESET: ("the MCU rebooted under this daemon (MCU reset), so the encoder zero is not "
-                        "verified: arming stays refused until the daemon is restarted. Stop it, let "
-                        "the body rest on its lower stop, reset the MCU there, check the rest angle "
-                        "with 'tdfh-rt check sensors', then start the daemon again"),
-}
-
-
-def reason_text(reason: int) -> str:
-    return REASONS.get(reason) or f"refused (reason code {reason})"
+#: refusal code -> text, for the operator (``tdfh_rt.states.REFUSAL_REASONS``)
+REASONS = REFUSAL_REASONS
+reason_text = refusal_text
 
 
 _ACK_GRACE_NS = 50_000_000

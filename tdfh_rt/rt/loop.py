@@ -24,7 +24,7 @@ import math
 from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.control.reference import Move, Reference
-from tdfh_rt.rt.supervisor import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, SIDECAR,
+from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, SIDECAR,
                                  STATE_NAMES)
 from tdfh_rt.rt.timing import LatencyHist
 
@@ -473,7 +473,7 @@ class Loop:
             if active and n_active is not None and self.k_active >= n_active:
                 self.completed = True
                 self.t_end = self.k_active * T
-                sup._event(k, "complete", f"run complete after {self.t_end:.3f} s")
+                sup.note(k, "complete", f"run complete after {self.t_end:.3f} s")
                 sup.disarm(k)
                 if not service:
                     break
@@ -501,7 +501,7 @@ class Loop:
         self.sidecar_lost_ns = perf_counter_ns()
         self.sup.trip(k, SIDECAR, why)
         if self.sup.state != FAILSAFE or self.sup.reason != SIDECAR:
-            self.sup._event(k, "sidecar", f"{SIDECAR}: {why}")
+            self.sup.note(k, "sidecar", f"{SIDECAR}: {why}")
 
     def _final_record(self, k: int) -> None:
         """One last record after the loop: the final state and the zero command. Lifecycle side."""

@@ -1,51 +1,30 @@
-"""Supervisor: the latched failsafe state machine DISARMED -> ARMING -> ACTIVE -> FAILSAFE.
-
-- ``arm`` is accepted only in DISARMED; ARMING holds the zero command for ``esc.arm_time`` and then
-  becomes ACTIVE. ``disarm`` returns to DISARMED from any state. It is the only way out of FAILSAFE.
-- Every trigger latches FAILSAFE with a reason: stale sample, invalid or non-finite sample, theta
-  outside the safety window, excessive rates, non-finite controller output, a streak of overruns, a
-  backend error, the MCU's e-stop or watchdog, an operator stop, an MCU reset (the backend's
-  ``McuResetError``), a degraded link (more MCU samples lost over a sliding window than
-  ``bridge.link_loss_max``; ``check_link``), and the loss of the sidecar process (``SidecarWatch``:
-  dead, stopped, or no longer draining the record ring).
-- In every state except ACTIVE, the zero command goes out on every channel.
-- An MCU reset also locks arming for the rest of the process (``arm_lock``): the rebooted MCU's
-  encoder counts may have restarted away from the rest stop, so the angles' zero is no longer
-  verified. ``disarm`` clears the failsafe but not the lock; only a new daemon (a fresh handshake, on
-  an MCU booted with the body on its stop) arms again. ``arm`` is the one place every way of arming
-  goes through (``--arm``, ``ctl arm``, MAVLink).
-
-``check`` and the transition methods are real-time side: scalar comparisons, no allocation except
-the rare event tuple appended on a state change.
+"""Supervisor: the latched failsafe state machine DISARMED -> ARMING -> ACTIVE -> FAILSAFE, and the
+sidecar's liveness watch. ``arm`` is the one way to arm and is accepted only in DISARMED; every trigger
+latches FAILSAFE with a reason (``tdfh_rt.states``) until ``disarm``; an MCU reset also locks arming
+for the rest of the process. ``check_*`` and the transitions are real-time side (scalar comparisons;
+only the rare event tuple of a state change allocates). The triggers and their defaults:
+docs/daemon.md ("Lifecycle and states", "Failsafe triggers").
 """
 
 from __future__ import annotations
 
 import math
+import os
+import signal
 
-DISARMED, ARMING, ACTIVE, FAILSAFE = 0, 1, 2, 3
-STATE_NAMES = ("DISARMED", "ARMING", "ACTIVE", "FAILSAFE")
+# the states and reasons live in tdfh_rt.states; these names stay importable from here
+from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, ESTOP, FAILSAFE, FAILSAFE_CODE,
+                            FAILSAFE_REASONS, INVALID, LINK_DEGRADED, MCU_RESET, NONFINITE, OPERATOR,
+                            OUTPUT, OVERRUNS, PSI_RATE, SIDECAR, STALE, STATE_NAMES, THETA_RANGE,
+                            THETA_RATE, WATCHDOG)
 
-# failsafe reasons
-STALE = "stale sample"
-INVALID = "invalid sample"
-NONFINITE = "non-finite sample"
-THETA_RANGE = "theta out of range"
-THETA_RATE = "theta rate too high"
-PSI_RATE = "psi rate too high"
-OUTPUT = "non-finite controller output"
-OVERRUNS = "overrun streak"
-BACKEND = "backend error"
-ESTOP = "MCU e-stop"
-WATCHDOG = "MCU watchdog"
-OPERATOR = "operator stop"
-MCU_RESET = "MCU reset"
-LINK_DEGRADED = "link degraded"
-SIDECAR = "sidecar lost"
-#: reason index -> text; the index travels in the per-tick record's flags (bits 10-15)
-REASONS = ("", STALE, INVALID, NONFINITE, THETA_RANGE, THETA_RATE, PSI_RATE, OUTPUT, OVERRUNS, BACKEND,
-           ESTOP, WATCHDOG, OPERATOR, MCU_RESET, LINK_DEGRADED, SIDECAR)
-_REASON_CODE = {r: i for i, r in enumerate(REASONS)}
+#: failsafe reason code -> text (``tdfh_rt.states.FAILSAFE_REASONS``)
+REASONS = FAILSAFE_REASONS
+
+__all__ = ["ACTIVE", "ARMING", "BACKEND", "DISARMED", "ESTOP", "FAILSAFE", "INVALID", "LINK_DEGRADED",
+           "MCU_RESET", "NONFINITE", "OPERATOR", "OUTPUT", "OVERRUNS", "PSI_RATE", "REASONS", "SIDECAR",
+           "STALE", "STATE_NAMES", "THETA_RANGE", "THETA_RATE", "WATCHDOG", "Supervisor", "SidecarWatch",
+           "supervisor_from_config"]
 
 
 class Supervisor:
@@ -88,7 +67,10 @@ class Supervisor:
         self.link_samples = 0          # samples received
 
     # ------------------------------------------------------------------ transitions
-    def _event(self, tick: int, kind: str, detail: str) -> None:
+    def note(self, tick: int, kind: str, detail: str) -> None:
+        """Add an event (tick, kind, detail) to the run's event list: the supervisor's own state
+        changes, and what the loop reports (the run's completion, a lost sidecar). Rare path (appends
+        one tuple)."""
         self.events.append((tick, kind, detail))
 
     def arm(self, tick: int) -> str:
@@ -102,7 +84,7 @@ class Supervisor:
         self.state = ARMING
         self._arming_left = self.arm_ticks
         self.arm_count += 1
-        self._event(tick, "state", "ARMING")
+        self.note(tick, "state", "ARMING")
         return ""
 
     def disarm(self, tick: int) -> None:
@@ -111,7 +93,7 @@ class Supervisor:
             self.state = DISARMED
             self.reason = ""
             self.reason_code = 0
-            self._event(tick, "state", "DISARMED")
+            self.note(tick, "state", "DISARMED")
 
     def trip(self, tick: int, reason: str, detail: str = "") -> None:
         """Latch FAILSAFE (the first reason is kept). An MCU reset also locks arming, even when a
@@ -121,8 +103,8 @@ class Supervisor:
         if self.state != FAILSAFE:
             self.state = FAILSAFE
             self.reason = reason
-            self.reason_code = _REASON_CODE.get(reason, 0)
-            self._event(tick, "failsafe", reason + (f": {detail}" if detail else ""))
+            self.reason_code = FAILSAFE_CODE.get(reason, 0)
+            self.note(tick, "failsafe", reason + (f": {detail}" if detail else ""))
 
     def advance_arming(self, tick: int) -> bool:
         """Count down ARMING; returns True on the tick that becomes ACTIVE. Real-time side."""
@@ -132,7 +114,7 @@ class Supervisor:
             self._arming_left -= 1
             return False
         self.state = ACTIVE
-        self._event(tick, "state", "ACTIVE")
+        self.note(tick, "state", "ACTIVE")
         return True
 
     # ------------------------------------------------------------------ checks
@@ -240,7 +222,6 @@ class SidecarWatch:
     """
 
     def __init__(self, pid: int, ring, *, every: int = 4, stall_ms: float = 5000.0) -> None:
-        import os
         self.pid = pid
         self.ring = ring
         self.every = every
@@ -272,12 +253,9 @@ class SidecarWatch:
 
 def _child_fate(info) -> str:
     """Text of a ``waitid`` result (rare path)."""
-    import os
-    import signal as S
-
     def name(n):
         try:
-            return S.Signals(n).name
+            return signal.Signals(n).name
         except ValueError:
             return f"signal {n}"
     code = info.si_code
