@@ -9,7 +9,7 @@ are forward-Euler sums at the loop period. All states start at 0; the difference
 the first sample so the first derivative estimate is 0 rather than a spike.
 
 The command is clamped, then averaged over ``output_average`` ticks (the output stage shared with
-the FFC, ``ffc.Controller._output``; 1 = off).
+the FFC, ``tdfh_rt.control.base.Controller._output``; 1 = off).
 
 Design functions use numpy/scipy; ``LQR.step`` is real-time side: scalar code.
 """
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from tdfh_rt.control.ffc import Controller
+from tdfh_rt.control.base import Controller
 from tdfh_rt.control.model import PlantParams, K_matrix, linearize
 
 #: Eq. (41) as printed, except the last entry: the paper prints +0.5, which makes the linearized loop
@@ -48,7 +48,7 @@ def design_lqr(p: PlantParams, Q_diag, R_diag) -> np.ndarray:
     A, B = augmented_linearization(p)
     Q = np.diag(np.asarray(Q_diag, dtype=float))
     R = np.diag(np.asarray(R_diag, dtype=float))
-    import scipy.linalg   # here, not at the top: the run path (an FFC run) never imports scipy
+    import scipy.linalg  # lazy: scipy, kept off the run path (an FFC run never imports it)
     P = scipy.linalg.solve_continuous_are(A, B, Q, R)
     return np.linalg.solve(R, B.T @ P)
 
@@ -66,7 +66,7 @@ def discrete_closed_loop(p: PlantParams, K, T: float, deriv_cutoff: float) -> np
     Design side.
     """
     A4, B4 = linearize(p, 0.0)
-    import scipy.linalg
+    import scipy.linalg  # lazy: scipy, kept off the run path (an FFC run never imports it)
     Ad = scipy.linalg.expm(A4 * T)
     # ZOH input matrix by the augmented-exponential trick
     M = np.zeros((6, 6))
