@@ -11,6 +11,7 @@
 The output average (``output_average``, the ESC anti-alias filter) comes from the config's ``[ffc]``
 or ``[lqr]`` section for ``ffc``, ``ffc-paper``, ``lqr``, ``lqr-paper`` (default 1 = off), and from
 the preset file for the tuned two: it is part of the tuned design, whose margins were checked with it.
+``loop_settings`` turns the config into the loop's ``LoopSettings``.
 """
 
 from __future__ import annotations
@@ -18,9 +19,11 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from tdfh_rt.config import PITCH_POLES, YAW_POLES, Config
-from tdfh_rt.control.ffc import FFC, AxisDesign, Controller
+from tdfh_rt.config import PITCH_POLES, YAW_POLES, Config, read_toml, validate_config
+from tdfh_rt.control.base import Controller
+from tdfh_rt.control.ffc import FFC, AxisDesign
 from tdfh_rt.control.lqr import LQR, PAPER_K, design_lqr
+from tdfh_rt.rt.loop import LoopSettings
 
 #: names accepted by --controller; ``all`` expands to the first three
 NAMES = ("ffc", "lqr-paper", "lqr")
@@ -36,7 +39,6 @@ TUNED_FILE = PRESET_DIR / "tuned.toml"
 @functools.lru_cache(maxsize=1)
 def tuned_preset() -> Config:
     """The shipped tuned gains, a config file written by ``tdfh-rt tune`` (lifecycle side)."""
-    from tdfh_rt.config import read_toml, validate_config
     return validate_config(read_toml(TUNED_FILE), source=str(TUNED_FILE.name))
 
 
@@ -81,6 +83,16 @@ def make_controller(name: str, cfg: Config) -> Controller:
                    u_max=sat.u_max, name=name, gravity_ff=cfg.lqr.gravity_ff,
                    output_average=cfg.lqr.output_average)
     raise ValueError(f"unknown controller '{name}' (allowed: {', '.join(ALL_NAMES)}, all)")
+
+
+def loop_settings(cfg: Config) -> LoopSettings:
+    """What the loop reads of a validated config, once, before the run (lifecycle side)."""
+    return LoopSettings(period=cfg.loop.period, u_min=cfg.saturation.u_min, u_max=cfg.saturation.u_max,
+                        theta_min=cfg.plant.theta_min, theta_max=cfg.plant.theta_max,
+                        failsafe_linger=cfg.safety.failsafe_linger,
+                        stale_margin_us=cfg.realtime.stale_margin_us,
+                        setpoint_speed=cfg.daemon.setpoint_speed,
+                        setpoint_min_time=cfg.daemon.setpoint_min_time)
 
 
 def expand(spec: str) -> list[str]:

@@ -201,7 +201,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
     from tdfh_rt.rt import sdnotify
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.base import BackendError
-    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.controllers import loop_settings, make_controller
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.rt.loop import Loop, StopFlag
     from tdfh_rt.sidecar.process import Sidecar, SidecarError
@@ -294,7 +294,8 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
         if args.excitation:
             from tdfh_rt.control.reference import excitation
             refs = excitation(args.excitation, scen.theta0, scen.psi0, duration or 60.0)
-        loop = Loop(cfg=cfg, scenario=scen, controller=controller, backend=backend,
+        loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=controller,
+                    backend=backend,
                     supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                     phi_of=phi_case(int(args.case)), clock=clock, ring=ring, record=R.TickRecord(),
                     mailbox=mailbox, notifier=notifier, duration=duration, mode=args.mode,
@@ -325,7 +326,7 @@ def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, 
             traceback.print_exc()
     finally:
         if loop is not None:
-            loop._send_zero()
+            loop.send_zero()
         else:
             _zero(backend)
         try:

@@ -381,7 +381,7 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     from tdfh_rt import config as C
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
-    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.controllers import loop_settings, make_controller
     from tdfh_rt.daemon import logger_spec
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.rt.loop import Loop
@@ -394,7 +394,8 @@ def _logged_run(path, *, late_at_s=(), lose=()):
                         lockstep=True)
     logger = McapLogger(**kw)
     direct = DirectSink(logger)
-    loop = Loop(cfg=cfg, scenario=scen, controller=make_controller("ffc", cfg), backend=backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=make_controller("ffc", cfg),
+                backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg), phi_of=phi_case(3),
                 clock=_LateClock(late_at_s), ring=_Losing(direct, lose), record=R.TickRecord(),
                 duration=4.0, auto_arm=True)

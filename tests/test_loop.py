@@ -9,7 +9,9 @@ from support import ScriptMailbox
 from tdfh_rt import config as C
 from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.backends import BackendURLError, open_backend, parse_url
-from tdfh_rt.controllers import make_controller
+from tdfh_rt.backends.base import Backend
+from tdfh_rt.control.base import Controller
+from tdfh_rt.controllers import loop_settings, make_controller
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.rt.loop import Loop
 from tdfh_rt.ipc.record import ARM, DISARM, MODE, STOP, RecordRing, TickRecord
@@ -21,7 +23,7 @@ from tdfh_rt.rt.timing import SimClock
 def make_loop(cfg, scen, *, url="sim://", case=1, ctrl="ffc", seed=0, clock=None, ring=None, **kw):
     backend = open_backend(url, cfg, scen, seed=seed)
     controller = make_controller(ctrl, cfg)
-    loop = Loop(cfg=cfg, scenario=scen, controller=controller, backend=backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=controller, backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                 phi_of=phi_case(case), clock=clock or SimClock(), ring=ring,
                 record=TickRecord() if ring is not None else None, **kw)
@@ -137,7 +139,7 @@ def test_overruns_are_counted_and_a_streak_trips():
     assert out["overruns"] >= 10 and out["failsafe_reason"] == "overrun streak"
 
 
-class NaNController:
+class NaNController(Controller):
     """Wraps a real controller and turns its output to NaN after n steps."""
 
     def __init__(self, inner, n):
@@ -281,7 +283,7 @@ def test_an_exception_in_the_loop_still_sends_the_zero_command():
 
 # ----------------------------------------------------------------------------- time follows the MCU
 
-class LossyMcu:
+class LossyMcu(Backend):
     """A device-paced backend whose MCU sequence follows ``pattern`` tick by tick: the sequence step
     of each wait, 0 for a wait that times out (no sample), 2 or more for lost samples. The attitude is
     at rest; the sample is always valid."""
@@ -322,7 +324,7 @@ class LossyMcu:
         return {}
 
 
-class CountingController:
+class CountingController(Controller):
     def __init__(self, inner):
         self.inner, self.steps, self.times = inner, 0, []
         self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
@@ -346,7 +348,7 @@ def test_scenario_time_follows_the_mcu_sequence_and_a_tick_without_a_sample_hold
     clock = SimClock()
     backend = LossyMcu([1, 1, 2, 0, 2], clock)
     ctrl = CountingController(make_controller("ffc", cfg))
-    loop = Loop(cfg=cfg, scenario=scen, controller=ctrl, backend=backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=ctrl, backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                 phi_of=phi_case(3), clock=clock, ring=ring, record=TickRecord(), duration=1.0,
                 auto_arm=True)
@@ -377,7 +379,7 @@ def test_a_lossy_link_beyond_the_limit_trips_link_degraded():
     clock = SimClock()
     backend = LossyMcu([1, 2, 2, 3], clock)          # 4 lost in 8 periods: 50 %
     ctrl = make_controller("ffc", cfg)
-    loop = Loop(cfg=cfg, scenario=scen, controller=ctrl, backend=backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=ctrl, backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                 phi_of=phi_case(3), clock=clock, duration=5.0, auto_arm=True)
     out = loop.run()

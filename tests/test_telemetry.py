@@ -20,7 +20,7 @@ from support import ScriptMailbox
 from tdfh_rt import config as C
 from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.backends import open_backend
-from tdfh_rt.controllers import make_controller
+from tdfh_rt.controllers import loop_settings, make_controller
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.rt.loop import Loop
 from tdfh_rt.ipc.record import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
@@ -50,7 +50,7 @@ def clean_env():
 
 def _loop(cfg, scen, mailbox, choices, ctrl="ffc"):
     controller = make_controller(ctrl, cfg)
-    return Loop(cfg=cfg, scenario=scen, controller=controller,
+    return Loop(settings=loop_settings(cfg), scenario=scen, controller=controller,
                 backend=open_backend("sim://", cfg, scen), supervisor=supervisor_from_config(cfg),
                 servo=servo_from_config(cfg), phi_of=phi_case(1), clock=SimClock(), mailbox=mailbox,
                 duration=2.0, choices=choices, case=1), controller

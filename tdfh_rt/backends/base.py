@@ -1,8 +1,10 @@
 """The backend seam: one small abstract class between the loop and the bench I/O.
 
 A backend gives the latest sample, takes a command, and reports its health. Lifecycle methods
-(``open``, ``close``, ``health``, ``on_state``) run outside the real-time path; ``wait``, ``read`` and
-``write`` run inside it and must not allocate, log or block beyond their timeout.
+(``open``, ``close``, ``health``, ``bind_clock``, ``on_scenario``, ``on_state``) run outside the
+real-time path, and the hooks among them default to doing nothing, so a backend overrides only what
+it needs; ``wait``, ``read`` and ``write`` run inside it and must not allocate, log or block beyond
+their timeout.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from abc import ABC, abstractmethod
 
 class BackendError(Exception):
     """The bench I/O failed (device gone, bus error, bad frame stream). The loop trips FAILSAFE with
-    ``reason`` (a ``tdfh_rt.rt.supervisor`` reason)."""
+    ``reason`` (a ``tdfh_rt.states`` failsafe reason)."""
 
     reason = "backend error"
 
@@ -85,8 +87,19 @@ class Backend(ABC):
     def health(self) -> dict:
         return {"url": self.url}
 
+    def bind_clock(self, clock) -> None:
+        """The loop's clock (``tdfh_rt.rt.timing``), given by the loop before its first tick.
+        Self-paced backends stamp their samples' arrival with it; the default ignores it. Lifecycle
+        side."""
+
+    def on_scenario(self, scenario) -> None:
+        """The scenario of the next arm, given by the loop when the operator selects another one
+        (SELECT, only while DISARMED). A backend whose plant depends on the scenario (``sim://``)
+        takes it here; the default ignores it. Rare path, called from the loop."""
+
     def on_state(self, state: int) -> None:
-        """The supervisor changed state (rare). Lifecycle side, called from the loop."""
+        """The supervisor changed state (a ``tdfh_rt.states`` code; rare). The default ignores it.
+        Lifecycle side, called from the loop."""
 
     # real-time side ------------------------------------------------------------
     def wait(self, timeout_ns: int) -> bool:

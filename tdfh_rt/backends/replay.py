@@ -34,10 +34,16 @@ class ReplayBackend(Backend):
         self.mismatches = 0
         self.first_mismatch: int | None = None
 
+    def bind_clock(self, clock) -> None:
+        """Stamp the samples' arrival with the loop's clock (unless one was bound already).
+        Lifecycle side."""
+        if self.clock is None:
+            self.clock = clock
+
     @classmethod
     def from_url(cls, location: str, opts: dict, cfg, scenario, **kw):
         """Lifecycle side: load the whole log first (``replay://run.mcap``)."""
-        from tdfh_rt.logs.reader import LogError, load
+        from tdfh_rt.logs.reader import LogError, load  # lazy: mcap, kept off the run start-up path
         if opts:
             raise BackendURLError(f"--backend: replay:// takes no options, got {sorted(opts)}")
         if not location:

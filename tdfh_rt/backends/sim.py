@@ -41,7 +41,7 @@ class SimBackend(Backend):
         self.started = False
         self.ticks = 0
         self.active_ticks = 0
-        self.clock = None  # set by the daemon: arrival times come from the loop's clock
+        self.clock = None  # bound by the loop (bind_clock): arrival times come from its clock
         T = cfg.loop.period
         self.faults = dict(faults or {})
         self._f = {kind: (int(round(self.faults[kind] / T)) if kind in self.faults else _NEVER)
@@ -92,8 +92,14 @@ class SimBackend(Backend):
             self.bench.reset()
             self.started = True
 
+    def bind_clock(self, clock) -> None:
+        """Stamp the samples' arrival with the loop's clock (unless one was bound already).
+        Lifecycle side."""
+        if self.clock is None:
+            self.clock = clock
+
     def on_scenario(self, scenario) -> None:
-        """Another scenario was selected while DISARMED (rare). Before the first run the plant is
+        """Another scenario was selected while DISARMED (rare path). Before the first run the plant is
         held at the new scenario's initial state; after it, the plant stays where it is."""
         if not self.started:
             self.bench = bench_from_config(self.cfg, scenario, seed=self.seed)

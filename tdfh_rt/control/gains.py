@@ -9,8 +9,7 @@
   int e_psi.
 
 ``gain_table`` is lifecycle side. ``set_gain`` runs in the loop's process, on the rare path of the
-SET_GAIN mailbox command, which the loop accepts only while DISARMED. The daemon imports this module
-before the loop starts, so the loop's own import of it is a dictionary look-up.
+SET_GAIN mailbox command, which the loop accepts only while DISARMED.
 """
 
 from __future__ import annotations

@@ -77,6 +77,19 @@ def hold(value: float) -> Reference:
     return Reference(value)
 
 
+def axis_reference(initial: float, moves) -> Reference:
+    """The reference of one axis from plain data: its initial value and its moves, each with
+    ``t_i``, ``t_f`` and ``to`` (a scenario's ``[theta]``/``[psi]`` section). Lifecycle side."""
+    return Reference(initial, [Move(mv.t_i, mv.t_f, mv.to) for mv in moves])
+
+
+def scenario_references(scenario) -> tuple[Reference, Reference]:
+    """The (theta, psi) references of a scenario: any object whose ``theta`` and ``psi`` have an
+    ``initial`` value and ``moves`` (``tdfh_rt.config.ScenarioConfig``). Lifecycle side."""
+    return (axis_reference(scenario.theta.initial, scenario.theta.moves),
+            axis_reference(scenario.psi.initial, scenario.psi.moves))
+
+
 def _smoothstep(x: float) -> tuple[float, float, float]:
     """The rest-to-rest polynomial as an envelope on [0, 1] with its derivatives. Real-time side."""
     if x <= 0.0:

@@ -1,39 +1,49 @@
-"""The 1 kHz loop: read -> supervise -> control -> actuate -> write, plus the per-tick record.
-
-The same code runs against every backend. Self-paced backends (``sim://``) run on absolute deadlines
-of the injected clock (``next += period``, never ``sleep(period)``). Device-paced backends
-(serial, CAN) wake on the MCU's sensor frame k, with a timeout of one period plus the stale margin.
-
-On device-paced backends time follows the MCU: the scenario clock (references, disturbance schedule,
-the run's duration) advances by the MCU's sequence step, so lost samples' periods pass too, and a
-tick without a new sample (a timeout) holds: the controller does not step and the last command goes
-out again (``FLAG_HELD``). Why hold and not catch up or step with the true dt: docs/control.md.
-
-Per tick it measures the wake lateness, the compute time, the tick completion (deadline to command
-written) and the sample age when the command is written. A late tick (more than one period) is counted
-as an overrun: its slot is skipped and the outputs are held. A streak of overruns trips the failsafe.
-
-``Loop.run`` is the real-time side; everything it calls per tick is scalar code on preallocated
-state. Construction and the summary are lifecycle side.
+"""The 1 kHz loop: read -> supervise -> control -> actuate -> write, plus the per-tick record. The same
+code runs against every backend: self-paced ones (``sim://``) on absolute deadlines of the injected
+clock, device-paced ones (serial, CAN) on the MCU's sensor frames, where time follows the MCU and a
+tick without a new sample holds the last command. ``Loop.run`` is the real-time side (scalar code on
+preallocated state); construction, the rare-path commands and the summary are lifecycle side. The
+loop gets built objects and a ``LoopSettings``, never the config. Pacing, holding, the figures and
+why: docs/daemon.md ("The loop and its figures") and docs/control.md.
 """
 
 from __future__ import annotations
 
 import math
+import time
+from dataclasses import dataclass
+from time import perf_counter_ns
 
 from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.backends.base import BackendError, Command
-from tdfh_rt.control.reference import Move, Reference
+from tdfh_rt.control.disturbance import phi_case
+from tdfh_rt.control.gains import set_gain
+from tdfh_rt.control.reference import Move, Reference, scenario_references
 from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, SIDECAR,
                                  STATE_NAMES)
 from tdfh_rt.rt.timing import LatencyHist
-
 from tdfh_rt.ipc.record import (ARM, DISARM, FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
                             FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG, MODE, MODE_HOLD, MODE_NAMES,
                             MODE_SCENARIO, MODE_SETPOINT, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
                             REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET, REFUSED_NOT_DISARMED,
                             REFUSED_UNKNOWN_COMMAND, SELECT, SET_GAIN, STOP)
+
+
+@dataclass(frozen=True, slots=True)
+class LoopSettings:
+    """What the loop reads of the configuration, built once by the caller before the run
+    (``tdfh_rt.controllers.loop_settings`` from a validated config). Lifecycle side."""
+
+    period: float              # s, the loop period (loop.period)
+    u_min: float               # the clamp of the controller output (saturation.u_min, u_max)
+    u_max: float
+    theta_min: float           # the range a setpoint may ask for, rad (plant.theta_min, theta_max)
+    theta_max: float
+    failsafe_linger: float     # s the loop keeps writing zero in FAILSAFE before it ends (safety)
+    stale_margin_us: float     # device-paced: the wait for a frame is one period plus this (realtime)
+    setpoint_speed: float      # rad/s of a setpoint move, and its shortest duration in s (daemon)
+    setpoint_min_time: float
 
 
 class StopFlag:
@@ -49,14 +59,14 @@ class StopFlag:
 class Loop:
     """One run of the control loop. Build it on the lifecycle side, then call ``run()``."""
 
-    def __init__(self, *, cfg, scenario, controller, backend, supervisor, servo, phi_of, clock,
+    def __init__(self, *, settings: LoopSettings, scenario, controller, backend, supervisor, servo, phi_of, clock,
                  ring=None, record=None, mailbox=None, notifier=None,
                  duration: float | None = None, mode: str = "scenario",
                  setpoint: tuple[float, float] | None = None, auto_arm: bool = False,
                  service: bool = False, stop: StopFlag | None = None, references=None,
                  case: int = 1, choices=None, watch=None) -> None:
-        self.cfg = cfg
-        self.T = cfg.loop.period
+        self.settings = settings
+        self.T = settings.period
         self.period_ns = int(round(self.T * 1e9))
         self.scenario = scenario
         self.ctrl = controller
@@ -86,11 +96,10 @@ class Loop:
         self.sidecar_lost = ""
         self.sidecar_lost_ns = 0      # perf_counter_ns of the tick that noticed the loss
         self.sidecar_zero_ns = 0      # perf_counter_ns when that tick's zero command was written
-        self.linger_ticks = int(round(cfg.safety.failsafe_linger / self.T))
-        self.stale_wait_ns = self.period_ns + int(cfg.realtime.stale_margin_us * 1000)
+        self.linger_ticks = int(round(settings.failsafe_linger / self.T))
+        self.stale_wait_ns = self.period_ns + int(settings.stale_margin_us * 1000)
         if references is None:
-            from tdfh_rt.sim.scalar import references as scenario_refs
-            references = scenario_refs(scenario)
+            references = scenario_references(scenario)
         # the scenario mode's references: the scenario's, or an excitation (identification runs)
         self.scn_th, self.scn_ps = references
         self.ref_th = self.scn_th
@@ -138,8 +147,8 @@ class Loop:
             self.ref_th, self.ref_ps = Reference(th0), Reference(ps0)
         else:
             tth, tps = target
-            speed = self.cfg.daemon.setpoint_speed
-            dur = max(self.cfg.daemon.setpoint_min_time, abs(tth - th0) / speed, abs(tps - ps0) / speed)
+            speed = self.settings.setpoint_speed
+            dur = max(self.settings.setpoint_min_time, abs(tth - th0) / speed, abs(tps - ps0) / speed)
             self.ref_th = Reference(th0, [Move(t, t + dur, tth)])
             self.ref_ps = Reference(ps0, [Move(t, t + dur, tps)])
             self.setpoint = (tth, tps)
@@ -155,7 +164,7 @@ class Loop:
         if code not in (MODE_SCENARIO, MODE_HOLD, MODE_SETPOINT):
             return REFUSED_BAD_MODE
         if code == MODE_SETPOINT:
-            lo, hi = self.cfg.plant.theta_min, self.cfg.plant.theta_max
+            lo, hi = self.settings.theta_min, self.settings.theta_max
             if not (a1 == a1 and a2 == a2 and lo <= a1 <= hi and abs(a2) < 1e3):
                 return REFUSED_BAD_SETPOINT
         if code == MODE_SCENARIO and (self.sup.state == ACTIVE or self.sup.state == ARMING):
@@ -177,7 +186,7 @@ class Loop:
         try:
             return self._run()
         except BaseException:
-            self._send_zero()
+            self.send_zero()
             raise
 
     def _run(self) -> dict:
@@ -186,7 +195,7 @@ class Loop:
         period = self.period_ns
         clock = self.clock
         now = clock.now
-        from time import perf_counter_ns as real_now
+        real_now = perf_counter_ns
         simulated = clock.simulated
         backend = self.backend
         paced = backend.paced
@@ -204,7 +213,7 @@ class Loop:
         # lockstep has no deadline: there the loop may wait for the consumer instead of dropping
         backpressure = simulated and ring is not None
         if backpressure:
-            from time import sleep
+            sleep = time.sleep
             pending = ring.pending
             room = ring.capacity - 1
         mailbox = self.mailbox
@@ -212,15 +221,14 @@ class Loop:
         notifier = self.notifier if (self.notifier is not None and self.notifier.enabled) else None
         stop = self.stop
         h_wake, h_comp, h_done, h_age = self.h_wake, self.h_compute, self.h_completion, self.h_age
-        lo = self.cfg.saturation.u_min
-        hi = self.cfg.saturation.u_max
+        lo = self.settings.u_min
+        hi = self.settings.u_max
         n_active = self.n_active
         linger = self.linger_ticks
         service = self.service
-        export = getattr(ctrl, "export_states", None)
+        export = ctrl.export_states
         stale_wait = self.stale_wait_ns
-        if getattr(backend, "clock", 1) is None:
-            backend.clock = clock   # self-paced backends stamp samples with the loop's clock
+        backend.bind_clock(clock)   # self-paced backends stamp samples with the loop's clock
 
         watch = self.watch
         watch_every = watch.every if watch is not None else 0
@@ -429,8 +437,7 @@ class Loop:
                 rec.pulse_tr = cmd.pulse_tr
                 rec.pulse_servo = cmd.pulse_servo
                 rec.phi = phi
-                if export is not None:
-                    export(rec)
+                export(rec)
                 rec.theta_true = s.theta_true
                 rec.psi_true = s.psi_true
                 rec.wake_ns = lateness
@@ -489,14 +496,13 @@ class Loop:
             else:
                 failsafe_ticks = 0
             deadline += period
-        self._send_zero()
+        self.send_zero()
         if rec is not None:
             self._final_record(k)
         return self.summary()
 
     def _lose_sidecar(self, k: int, why: str) -> None:
         """The sidecar is dead, stopped or stalled (rare path): latch FAILSAFE with its reason."""
-        from time import perf_counter_ns
         self.sidecar_lost = why
         self.sidecar_lost_ns = perf_counter_ns()
         self.sup.trip(k, SIDECAR, why)
@@ -522,7 +528,6 @@ class Loop:
             # give the consumer 1 s (a lost sidecar drains nothing: the record is counted as lost)
             if self.ring.pending() < self.ring.capacity - 1:
                 break
-            import time
             time.sleep(0.0005)
         self.ring.push(rec)
 
@@ -559,17 +564,13 @@ class Loop:
             return REFUSED_ARMED
         if not (0 <= index < len(self.choices)) or case not in (1.0, 2.0, 3.0, 4.0, 5.0):
             return REFUSED_BAD_SELECTION
-        from tdfh_rt.control.disturbance import phi_case
-        from tdfh_rt.sim.scalar import references as scenario_refs
         scen, dur = self.choices[index]
         self.scenario = scen
-        self.scn_th, self.scn_ps = scenario_refs(scen)
+        self.scn_th, self.scn_ps = scenario_references(scen)
         self.case = int(case)
         self.phi_of = phi_case(self.case)
         self.n_active = int(round(dur / self.T)) if dur is not None else None
-        hook = getattr(self.backend, "on_scenario", None)
-        if hook is not None:
-            hook(scen)
+        self.backend.on_scenario(scen)
         return 0
 
     def _set_gain(self, index: int, value: float) -> int:
@@ -577,10 +578,9 @@ class Loop:
         FFC redesign runs numpy here, once, on a tick with nothing to control."""
         if self.sup.state != DISARMED:
             return REFUSED_ARMED
-        from tdfh_rt.control.gains import set_gain
         return 0 if set_gain(self.ctrl, index, value) else REFUSED_BAD_GAIN
 
-    def _send_zero(self) -> None:
+    def send_zero(self) -> None:
         """Zero command on every channel, servo centred (every exit path). Lifecycle side."""
         cmd = self.cmd
         cmd.pulse_mr = cmd.pulse_tr = ESC_ZERO_US
@@ -631,7 +631,7 @@ class Loop:
             "sample_age_us": _pct(self.h_age),
             "overruns": self.overruns,
             "missed_gt_1ms": self.h_wake.over_1ms + self.frame_timeouts,
-            "paced_by": "device" if getattr(self.backend, "paced", False) else "clock",
+            "paced_by": "device" if self.backend.paced else "clock",
             "frame_timeouts": self.frame_timeouts,
             "realtime": {},
         }

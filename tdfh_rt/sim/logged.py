@@ -48,7 +48,7 @@ def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuati
     """One run through the lockstep loop, logged to ``log_dir``; returns the ``sim --json`` run dict."""
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
-    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.controllers import loop_settings, make_controller
     from tdfh_rt.daemon import logger_spec
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.rt.loop import Loop
@@ -64,7 +64,8 @@ def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuati
                         seed=seed, lockstep=True)
     logger = McapLogger(**kw)
     sink = DirectSink(logger)
-    loop = Loop(cfg=cfg, scenario=scen, controller=make_controller(controller, cfg), backend=backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=make_controller(controller, cfg),
+                backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                 phi_of=phi_case(case), clock=SimClock(), ring=sink, record=R.TickRecord(),
                 duration=dur, auto_arm=True)

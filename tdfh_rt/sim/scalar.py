@@ -19,14 +19,12 @@ from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.config import Config, ScenarioConfig
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.control.disturbance import phi_case
-from tdfh_rt.control.reference import Move, Reference
+from tdfh_rt.control.reference import scenario_references
 from tdfh_rt.sim.plant import bench_from_config
 
 
-def references(scenario: ScenarioConfig) -> tuple[Reference, Reference]:
-    def build(rc) -> Reference:
-        return Reference(rc.initial, [Move(mv.t_i, mv.t_f, mv.to) for mv in rc.moves])
-    return build(scenario.theta), build(scenario.psi)
+#: the (theta, psi) references of a scenario (moved to ``tdfh_rt.control.reference``)
+references = scenario_references
 
 
 @dataclass
