@@ -41,15 +41,15 @@ from __future__ import annotations
 import math
 import time
 
-from firmware_bridge import codec as C
-from tdfh_rt.backends.base import Backend, BackendError, McuResetError
+from firmware_bridge import codec
+from tdfh_rt.backends.base import Backend, BackendError, Command, McuResetError
 from tdfh_rt.rt.timing import LatencyHist
 
 TWO_PI = 2.0 * math.pi
-_F_INVALID = C.F_ENC_FAULT | C.F_ARM_REFUSED    # a sample with either flag is not valid
-_F_ESTOP = C.F_ESTOP
-_F_WATCHDOG = C.F_WATCHDOG
-_F_BOOT = C.F_BOOT
+_F_INVALID = codec.F_ENC_FAULT | codec.F_ARM_REFUSED    # a sample with either flag is not valid
+_F_ESTOP = codec.F_ESTOP
+_F_WATCHDOG = codec.F_WATCHDOG
+_F_BOOT = codec.F_BOOT
 PERIOD_US = 1000        # the MCU samples every millisecond (PROTOCOL.md)
 REORDER_MAX = 4         # a frame at most this many sequence numbers back is old, not a reset
 
@@ -89,7 +89,7 @@ class BridgeBackend(Backend):
         self._seq16 = self._t32 = self._pc32 = self._yc32 = 0
         self._seq = self._t = self._pc = self._yc = 0
         self._zero_servo = int(round(cfg.servo.center_us))
-        self._enc = C.CommandEncoder()     # the 1 kHz command, into buffers allocated once
+        self._enc = codec.CommandEncoder()     # the 1 kHz command, into buffers allocated once
         # counters
         self.samples = 0
         self.flushed = 0
@@ -194,7 +194,7 @@ class BridgeBackend(Backend):
         """HELLO: check it, and restart the unwrapping (the MCU may have rebooted). One that no
         HELLO_REQ of ours asked for, after the handshake, is the MCU's boot HELLO: an MCU reset."""
         self.hellos += 1
-        self.hello = C.fields(payload)
+        self.hello = codec.fields(payload)
         self._have = False
         self.hello_error = self.check_hello(self.hello)
         self.hello_ok = not self.hello_error
@@ -243,7 +243,7 @@ class BridgeBackend(Backend):
 
     def _on_calib_ack(self, payload) -> None:
         """CALIB_ACK (bring-up only): kept as fields, counted."""
-        self.calib_ack = C.fields(payload)
+        self.calib_ack = codec.fields(payload)
         self.calib_acks += 1
 
     def _fail(self, msg: str, kind=BackendError) -> None:
@@ -304,9 +304,9 @@ class BridgeBackend(Backend):
     # ------------------------------------------------------------------ lifecycle side
     def check_hello(self, h: dict) -> str:
         """'' when the MCU's HELLO fits this daemon, else why not (a clear message)."""
-        if h["proto"] != C.PROTOCOL_VERSION:
+        if h["proto"] != codec.PROTOCOL_VERSION:
             return (f"protocol version mismatch: the MCU on {self.where} speaks v{h['proto']}, this "
-                    f"daemon v{C.PROTOCOL_VERSION}; refusing to arm (update the firmware or the daemon)")
+                    f"daemon v{codec.PROTOCOL_VERSION}; refusing to arm (update the firmware or the daemon)")
         bad = []
         if h["pitch_cpr"] != self.pitch_cpr:
             bad.append(f"pitch {h['pitch_cpr']} (config encoder.pitch.counts_per_rev = {self.pitch_cpr})")
@@ -359,7 +359,6 @@ class BridgeBackend(Backend):
         self.lost = lost_before
 
     def zero_command(self):
-        from tdfh_rt.backends.base import Command
         c = Command()
         c.pulse_servo = self._zero_servo
         return c
@@ -368,11 +367,11 @@ class BridgeBackend(Backend):
         st = None
         raw = getattr(self, "_status_raw", None)
         if raw is not None:
-            st = C.fields(raw)
-            st["state_bits"] = [n for bit, n in ((C.S_WATCHDOG, "watchdog"), (C.S_ESTOP_INPUT, "estop_input"),
-                                                 (C.S_ESTOP_LATCH, "estop_latched"), (C.S_ARMED, "armed"),
-                                                 (C.S_CALIB, "calib"), (C.S_LINK, "link"),
-                                                 (C.S_ENC_FAULT, "enc_fault")) if st["state"] & bit]
+            st = codec.fields(raw)
+            st["state_bits"] = [n for bit, n in ((codec.S_WATCHDOG, "watchdog"), (codec.S_ESTOP_INPUT, "estop_input"),
+                                                 (codec.S_ESTOP_LATCH, "estop_latched"), (codec.S_ARMED, "armed"),
+                                                 (codec.S_CALIB, "calib"), (codec.S_LINK, "link"),
+                                                 (codec.S_ENC_FAULT, "enc_fault")) if st["state"] & bit]
         return {"url": self.url, "samples": self.samples, "flushed_at_start": self.flushed,
                 "lost": self.lost,
                 "duplicates": self.duplicates, "overflow": self.overflow,

@@ -19,7 +19,12 @@ from __future__ import annotations
 
 import time
 
-from firmware_bridge import codec as C
+try:
+    import can
+except ImportError:     # python-can is a dependency; without it can:// says so (from_url)
+    can = None
+
+from firmware_bridge import codec
 from tdfh_rt.backends import BackendURLError
 from tdfh_rt.backends.base import BackendError
 from tdfh_rt.backends.bridge import BridgeBackend
@@ -49,10 +54,8 @@ class CanBackend(BridgeBackend):
         if not iface or not channel or "/" in channel:
             raise BackendURLError(f"--backend: can://{location} (allowed: can://INTERFACE/CHANNEL, e.g. "
                                   "can://socketcan/can0 or can://virtual/tdfh0)")
-        try:
-            import can
-        except ImportError:
-            raise BackendURLError("--backend: can:// needs python-can (pip install python-can)") from None
+        if can is None:
+            raise BackendURLError("--backend: can:// needs python-can (pip install python-can)")
         if iface not in can.VALID_INTERFACES:
             raise BackendURLError(f"--backend: unknown CAN interface '{iface}' (allowed: python-can "
                                   "interfaces such as socketcan, virtual, pcan, kvaser, slcan)")
@@ -70,7 +73,6 @@ class CanBackend(BridgeBackend):
 
     # ------------------------------------------------------------------ lifecycle side
     def open(self) -> None:
-        import can
         extra = {} if self.interface in ("virtual", "socketcan") else {"bitrate": self.bitrate}
         try:
             self.bus = can.Bus(interface=self.interface, channel=self.channel,
@@ -79,10 +81,10 @@ class CanBackend(BridgeBackend):
             raise BackendError(f"CAN {self.interface} channel '{self.channel}' cannot be opened: {e}"
                                + (f" (is it up? ip link show {self.channel})"
                                   if self.interface == "socketcan" else "")) from None
-        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in C.CAN_FROM_MCU])
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in codec.CAN_FROM_MCU])
         # the message's data is the encoder's buffer (python-can keeps a bytearray as given), so a
         # command is packed straight into it
-        self._msg = can.Message(arbitration_id=C.CAN_CMD, is_extended_id=False, data=self._enc.can_data)
+        self._msg = can.Message(arbitration_id=codec.CAN_CMD, is_extended_id=False, data=self._enc.can_data)
         self._can_error = can.CanError
         deadline = time.monotonic() + self.hello_timeout
         next_req = 0.0
@@ -94,7 +96,7 @@ class CanBackend(BridgeBackend):
                 raise BackendError(f"no HELLO from the MCU on {self.where} within "
                                    f"{self.hello_timeout:g} s ({self.rx_frames} frames received){hint}")
             if now >= next_req:
-                self._send_raw(C.CAN_HELLO_REQ, bytes((C.PROTOCOL_VERSION,)))
+                self._send_raw(codec.CAN_HELLO_REQ, bytes((codec.PROTOCOL_VERSION,)))
                 self._sent_hello_req()
                 next_req = now + 0.2
             self._recv(min(deadline, next_req) - now)
@@ -105,7 +107,6 @@ class CanBackend(BridgeBackend):
         self._handshake_done()
 
     def _send_raw(self, cid: int, data: bytes) -> None:
-        import can
         try:
             self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
         except can.CanError as e:
@@ -117,14 +118,14 @@ class CanBackend(BridgeBackend):
 
     def send_calib(self, op: int, arg: int = 0) -> None:
         """Bring-up: one CALIB frame (0x150). Lifecycle side."""
-        self._send_raw(*C.can_of_payload(C.calib_payload(op, arg)))
+        self._send_raw(*codec.can_of_payload(codec.calib_payload(op, arg)))
 
     def close(self) -> None:
         """Zero command, then shut the bus down. Safe to call twice."""
         if self.bus is None:
             return
         try:
-            self._msg.data[:] = C.can_command(0, C.ESC_ZERO_US, C.ESC_ZERO_US, self._zero_servo, False)
+            self._msg.data[:] = codec.can_command(0, codec.ESC_ZERO_US, codec.ESC_ZERO_US, self._zero_servo, False)
             self.bus.send(self._msg)
         except Exception:
             pass
@@ -140,35 +141,35 @@ class CanBackend(BridgeBackend):
         cid = msg.arbitration_id
         data = msg.data
         self.rx_frames += 1
-        if cid == C.CAN_COUNTS and len(data) == 8:
+        if cid == codec.CAN_COUNTS and len(data) == 8:
             self._counts = bytes(data)
             self._counts_arrival = arrival
             self._bad_streak = 0
             return
-        if cid == C.CAN_META and len(data) == 8:
+        if cid == codec.CAN_META and len(data) == 8:
             counts = self._counts
             self._counts = None
-            if counts is None or C.pair_check(counts, data[:7]) != data[7]:
+            if counts is None or codec.pair_check(counts, data[:7]) != data[7]:
                 self.pair_errors += 1
                 self._bad()
                 return
             self._bad_streak = 0
-            pc, yc = C.COUNTS_S.unpack(counts)
-            seq, t_us, flags, _ = C.META_S.unpack(data)
+            pc, yc = codec.COUNTS_S.unpack(counts)
+            seq, t_us, flags, _ = codec.META_S.unpack(data)
             self._sample(flags, seq, t_us, pc, yc, arrival)
             return
-        p = C.payload_of_can(cid, data)
+        p = codec.payload_of_can(cid, data)
         if p is None:
             self.bad_frames += 1
             self._bad()
             return
         self._bad_streak = 0
         t = p[0]
-        if t == C.STATUS:
+        if t == codec.STATUS:
             self._on_status(p)
-        elif t == C.HELLO:
+        elif t == codec.HELLO:
             self._on_hello(p)
-        elif t == C.CALIB_ACK:
+        elif t == codec.CALIB_ACK:
             self._on_calib_ack(p)
 
     def _bad(self) -> None:

@@ -28,9 +28,12 @@ from __future__ import annotations
 import errno
 import os
 import select
+import termios
 import time
 
-from firmware_bridge import codec as C
+import serial
+
+from firmware_bridge import codec
 from tdfh_rt.backends import BackendURLError
 from tdfh_rt.backends.base import BackendError
 from tdfh_rt.backends.bridge import BridgeBackend
@@ -57,8 +60,8 @@ class SerialBackend(BridgeBackend):
         self.reconnects = 0
         self.disconnects = 0
         self.rx_bytes = 0
-        self.dec = C.Decoder({C.SENSOR: self._on_sensor, C.STATUS: self._on_status,
-                              C.HELLO: self._on_hello, C.CALIB_ACK: self._on_calib_ack})
+        self.dec = codec.Decoder({codec.SENSOR: self._on_sensor, codec.STATUS: self._on_status,
+                              codec.HELLO: self._on_hello, codec.CALIB_ACK: self._on_calib_ack})
         self._arrival = 0
         self._bad_reported = False
 
@@ -82,7 +85,6 @@ class SerialBackend(BridgeBackend):
 
     # ------------------------------------------------------------------ lifecycle side
     def _open_port(self) -> None:
-        import serial
         try:
             port = serial.Serial(self.path, self.baud, timeout=0, write_timeout=0, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
@@ -122,9 +124,9 @@ class SerialBackend(BridgeBackend):
                 raise BackendError(
                     f"no HELLO from the MCU on '{self.path}' within {self.hello_timeout:g} s "
                     f"({self.rx_bytes} bytes received, {got} valid frames, {self.dec.bad} refused): is "
-                    f"it the tdfh firmware (protocol v{C.PROTOCOL_VERSION}) at {self.baud} baud?")
+                    f"it the tdfh firmware (protocol v{codec.PROTOCOL_VERSION}) at {self.baud} baud?")
             if now >= next_req:
-                self._send(C.encode_hello_req())
+                self._send(codec.encode_hello_req())
                 self._sent_hello_req()
                 next_req = now + 0.2
             self._pump(min(deadline, next_req) - now)
@@ -159,7 +161,7 @@ class SerialBackend(BridgeBackend):
 
     def send_calib(self, op: int, arg: int = 0) -> None:
         """Bring-up: one CALIB frame. Lifecycle side."""
-        self._send(C.encode_calib(op, arg))
+        self._send(codec.encode_calib(op, arg))
 
     def close(self) -> None:
         """Zero command, then release the port. Safe to call twice."""
@@ -167,7 +169,7 @@ class SerialBackend(BridgeBackend):
             return
         try:
             if self.fd >= 0:
-                os.write(self.fd, C.encode_command(0, C.ESC_ZERO_US, C.ESC_ZERO_US, self._zero_servo,
+                os.write(self.fd, codec.encode_command(0, codec.ESC_ZERO_US, codec.ESC_ZERO_US, self._zero_servo,
                                                    False))
                 try:
                     self.port.flush()
@@ -213,7 +215,7 @@ class SerialBackend(BridgeBackend):
         self.hello = None
         self._have = False
         try:
-            os.write(self.fd, C.encode_hello_req())
+            os.write(self.fd, codec.encode_hello_req())
             self._sent_hello_req()
         except OSError:
             pass
@@ -221,7 +223,7 @@ class SerialBackend(BridgeBackend):
     # ------------------------------------------------------------------ real-time side
     def _on_sensor(self, p) -> None:
         """Real-time side."""
-        _, flags, seq, t_us, pc, yc = C.SENSOR_S.unpack(p)
+        _, flags, seq, t_us, pc, yc = codec.SENSOR_S.unpack(p)
         self._sample(flags, seq, t_us, pc, yc, self._arrival)
 
     def _read_available(self) -> None:
@@ -252,13 +254,12 @@ class SerialBackend(BridgeBackend):
         sample (up to ``bridge.hello_timeout``). Lifecycle work, done once."""
         lost_before = self._begin_flush()
         if self.fd >= 0:
-            import termios
             try:
                 while self._poll.poll(0):
                     data = os.read(self.fd, 65536)
                     if not data:
                         break
-                    self.flushed += len(data) // C.FRAME_LEN[C.SENSOR]
+                    self.flushed += len(data) // codec.FRAME_LEN[codec.SENSOR]
                 termios.tcflush(self.fd, termios.TCIFLUSH)
             except OSError:
                 pass

@@ -21,6 +21,7 @@ switches ``fault=KIND@SECONDS`` (repeatable, seconds of ACTIVE time) to exercise
 from __future__ import annotations
 
 from tdfh_rt.backends import BackendURLError
+from tdfh_rt.config import IDEAL, REALISTIC, deep_merge, validate_config
 from tdfh_rt.backends.base import Backend, BackendError, Command, Sample
 from tdfh_rt.sim.plant import bench_from_config
 from tdfh_rt.states import ACTIVE
@@ -77,7 +78,6 @@ class SimBackend(Backend):
                 raise BackendURLError(f"--backend: seed must be an integer >= 0, got '{opts['seed']}'")
             seed = int(opts["seed"])
         if "actuation" in opts:
-            from tdfh_rt.config import IDEAL, REALISTIC, validate_config, deep_merge
             mode = opts["actuation"]
             if mode not in ("ideal", "realistic"):
                 raise BackendURLError(f"--backend: actuation must be ideal or realistic, got '{mode}'")
