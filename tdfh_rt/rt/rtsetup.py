@@ -1,40 +1,9 @@
-"""Real-time setup of the loop's own thread and process, done once at start, outside the loop.
-
-``apply_realtime()`` tries each step, reports each one as applied or not, and is never fatal unless
-``require=True``:
-
-=============  ==============================================================  ========================
-report key     what                                                            scope
-=============  ==============================================================  ========================
-``sched_fifo`` ``sched_setscheduler(0, SCHED_FIFO | SCHED_RESET_ON_FORK, p)``   the calling thread
-``affinity``   ``sched_setaffinity(0, cpus)``                                  the calling thread
-``mlockall``   ``mlockall(MCL_CURRENT | MCL_FUTURE)`` through ctypes            the whole process
-``timer_slack`` ``prctl(PR_SET_TIMERSLACK, ns)`` through ctypes                 the calling thread
-``gc``         ``gc.collect(); gc.freeze(); gc.disable()``                     the whole process
-=============  ==============================================================  ========================
-
-Only the loop is real-time (DESIGN.md). Rules for the caller:
-
-- Call it from the thread that runs the loop (the main thread), after all set-up work (config,
-  controller design, backend open) and just before the first tick. On Linux the scheduling
-  policy, the affinity and the timer slack belong to the calling *thread*: threads that already
-  exist keep theirs, and threads started later inherit the caller's.
-- Children. A plain ``SCHED_FIFO`` is inherited by ``fork()``, and so by ``multiprocessing`` and
-  ``subprocess`` children. This module therefore sets ``SCHED_RESET_ON_FORK`` with it: every child
-  starts as ``SCHED_OTHER`` at nice 0. The CPU affinity, the timer slack and (after ``fork`` without
-  ``exec``) the frozen, disabled gc are still inherited, so start the sidecar processes (record
-  consumer, MCAP writer, telemetry) *before* calling ``apply_realtime()``, or have each child call
-  ``reset_child_scheduling()`` first thing. Memory locks are never inherited by a child.
-- Undo. ``restore()`` puts back what the last ``apply_realtime()`` of this process changed. Tests
-  call ``apply_realtime()`` only in a subprocess, so the test runner itself never becomes
-  real-time.
-
-Permissions. As root (CAP_SYS_NICE, CAP_IPC_LOCK) every step applies. A non-root user needs
-``RLIMIT_RTPRIO >= priority`` for SCHED_FIFO and ``RLIMIT_MEMLOCK`` large enough (``infinity``) for
-mlockall; the systemd unit grants both with ``LimitRTPRIO=`` and ``LimitMEMLOCK=``, so no capability is
-needed. Affinity (within the allowed CPU set), timer slack and gc need no privilege. The kernel
-applies no timer slack to a SCHED_FIFO thread (recent kernels also report it as 0 ns then, which the
-report shows); the 1 ns slack matters when SCHED_FIFO was not permitted.
+"""Real-time setup of the loop's own thread and process, done once at start, outside the loop:
+``apply_realtime()`` applies SCHED_FIFO (with SCHED_RESET_ON_FORK), CPU affinity, mlockall, the timer
+slack and a frozen gc, reports each step as applied or not, and is fatal only with ``require=True``;
+``restore()`` undoes it and ``reset_child_scheduling()`` is for children. Lifecycle side. The steps,
+their scope, the rules for the caller (which thread, when, children) and the permissions:
+docs/realtime.md.
 """
 
 from __future__ import annotations

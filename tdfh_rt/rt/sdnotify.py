@@ -1,24 +1,8 @@
-"""The systemd notification protocol (sd_notify) with the standard library: one datagram per message.
-
-A service of ``Type=notify`` gets ``$NOTIFY_SOCKET``, the address of an ``AF_UNIX`` datagram socket:
-a path, or an abstract-namespace name written with a leading ``@``. A message is newline-separated
-``KEY=VALUE`` assignments: ``READY=1``, ``WATCHDOG=1``, ``STOPPING=1``, ``STATUS=...``. With
-``WatchdogSec=`` systemd also sets ``$WATCHDOG_USEC`` (and ``$WATCHDOG_PID``, the process meant to ping).
-
-Two ways to use it:
-
-- The functions ``notify()``, ``ready()``, ``stopping()``, ``status()`` and ``watchdog()`` open a socket
-  per call. Use them for one-off messages outside the real-time path.
-- ``Notifier``: create it once at start (outside the loop). It resolves the address and keeps one
-  open, non-blocking socket, so ``Notifier.watchdog()`` is a single ``sendto()`` of a prebuilt
-  datagram: it never blocks (a full receive buffer drops that ping and counts it in ``dropped``) and
-  never raises. The loop drives it from its own progress: once per completed tick it calls
-  ``Notifier.progress(now_ns)`` with the clock value it already has, which pings when
-  ``Notifier.ping_interval_s`` (half of ``WatchdogSec``) has passed since the last ping. A stalled
-  loop stops the pings, and systemd kills and restarts the service. Not under systemd, every call is
-  a cheap no-op that returns False.
-
-``under_systemd()`` tells whether systemd started this process; the daemon refuses ``--arm`` then.
+"""The systemd notification protocol (sd_notify) with the standard library, one datagram per
+message: one-off ``notify``/``ready``/``stopping``/``status``/``watchdog`` calls for the lifecycle
+side, and ``Notifier``, built once at start, whose ``progress(now_ns)`` the loop calls every tick (a
+prebuilt, non-blocking ``sendto`` when the watchdog interval has passed; real-time side, never
+raises). Not under systemd every call is a no-op. The protocol and the watchdog: docs/realtime.md.
 """
 
 from __future__ import annotations
