@@ -1,0 +1,171 @@
+"""The command mailbox in POSIX shared memory: one command slot written by the sidecar and read by the
+loop once per tick (a seqlock; a command older than its sender's timeout expires unread), and one
+acknowledgement slot written back by the loop. ``Mailbox.poll`` and ``Mailbox.ack`` are real-time
+side; ``send`` (the sidecar's) and the lifecycle are not. The command codes are here; the refusal
+reasons are ``tdfh_rt.states``. The memory layout: docs/ipc.md.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from multiprocessing import shared_memory
+
+from tdfh_rt.ipc.ring import RingError, SharedBlock, new_block_name
+from tdfh_rt.states import REASON_NONE, REFUSAL_REASONS, REFUSED_EXPIRED, REFUSED_SHUTTING_DOWN, refusal_text
+
+
+ARM = 1
+DISARM = 2
+STOP = 3
+MODE = 4
+SELECT = 5      # mode = scenario index, arg1 = disturbance case (only while DISARMED)
+SET_GAIN = 6    # mode = gain index, arg1 = value (only while DISARMED)
+COMMAND_NAMES = {ARM: "arm", DISARM: "disarm", STOP: "stop", MODE: "mode", SELECT: "select",
+                 SET_GAIN: "set_gain"}
+
+ACK_OK = 0
+ACK_REFUSED = 1
+
+_ACK_GRACE_NS = 50_000_000
+# word offsets are in the module docstring; the code indexes uint64/float64 words (offset // 8)
+_MB_MAGIC_OFF = 192
+_MB_MAGIC = b"TDFHMBX1"
+_MB_SIZE = 256
+
+
+class Mailbox(SharedBlock):
+    """One command slot from the sidecar (writer) to the loop (reader), and one ack slot back.
+
+    Loop side, once per tick::
+
+        code = mailbox.poll()          # 0: nothing new
+        if code:
+            ...mailbox.mode, mailbox.arg1, mailbox.arg2...
+            mailbox.ack(ACK_OK)        # or mailbox.ack(ACK_REFUSED, REFUSED_...)
+
+    Sidecar side: ``send(code, mode, arg1, arg2, timeout) -> (ok, reason)``.
+    """
+
+    _kind = "mailbox"
+
+    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+        buf = shm.buf
+        if len(buf) < _MB_SIZE or bytes(buf[_MB_MAGIC_OFF:_MB_MAGIC_OFF + 8]) != _MB_MAGIC:
+            raise RingError(f"shared memory '{shm.name}' is not a mailbox")
+        self._shm = shm
+        self._owner = owner
+        self._u = buf[:_MB_SIZE].cast("Q")   # uint64 view, index = offset // 8
+        self._f = buf[:_MB_SIZE].cast("d")   # float64 view of the same bytes
+        self._seen = self._u[16]             # loop: last command seq taken (= last acked)
+        self._sent = self._seen              # sidecar: last command seq sent
+        self.code = 0
+        self.mode = 0
+        self.arg1 = 0.0
+        self.arg2 = 0.0
+        self._send_lock = threading.Lock()
+        self._closed = False
+
+    # ---------------------------------------------------------------- lifecycle side
+
+    @classmethod
+    def create(cls, name: str | None = None) -> "Mailbox":
+        """Create a new mailbox (lifecycle side, in the loop's process)."""
+        shm = shared_memory.SharedMemory(name=name or new_block_name("tdfh_mbox"), create=True, size=_MB_SIZE)
+        shm.buf[:_MB_SIZE] = bytes(_MB_SIZE)
+        shm.buf[_MB_MAGIC_OFF:_MB_MAGIC_OFF + 8] = _MB_MAGIC
+        return cls(shm, owner=True)
+
+    def close(self) -> None:
+        """Unmap (lifecycle side); waits for a ``send`` in flight in another thread to finish."""
+        with self._send_lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._u.release()
+            self._f.release()
+            self._shm.close()
+
+
+    # ---------------------------------------------------------------- loop (real-time side)
+
+    def poll(self) -> int:
+        """The code of a new command, or 0. Real-time side.
+
+        Reads one integer when there is nothing new. On a new command it copies ``mode``, ``arg1``
+        and ``arg2`` into attributes and returns the code; the loop must then call ``ack``. A command
+        caught while the sidecar is still writing it is left for the next tick. A command older than
+        its sender's timeout (the sender has already reported "no answer") is refused here as
+        expired and never reaches the loop, so a late loop cannot act on a command the operator
+        was told had failed.
+        """
+        u = self._u            # uint64 words: [0] seq, [8] writing seq, [9] code, [10] mode, [13] expires
+        s = u[0]
+        if s == self._seen:
+            return 0
+        code = u[9]
+        self.mode = u[10]
+        f = self._f            # float64 words: [11] arg1, [12] arg2
+        self.arg1 = f[11]
+        self.arg2 = f[12]
+        expires = u[13]
+        if u[8] != s:  # the writer started another command meanwhile: take it next tick
+            return 0
+        self._seen = s
+        if time.monotonic_ns() > expires:
+            self.ack(ACK_REFUSED, REFUSED_EXPIRED)
+            return 0
+        self.code = code
+        return code
+
+    def ack(self, result: int = ACK_OK, reason: int = REASON_NONE) -> None:
+        """Answer the command last returned by ``poll``. Real-time side: three integer stores.
+
+        ``result`` 0 (ACK_OK) accepts; nonzero refuses, with ``reason`` one of the REFUSED_* codes.
+        """
+        u = self._u            # [16] ack seq, [17] result, [18] reason
+        u[17] = result
+        u[18] = reason
+        u[16] = self._seen  # publish after result and reason
+
+    # ---------------------------------------------------------------- sidecar side
+
+    def send(self, code: int, mode: int = 0, arg1: float = 0.0, arg2: float = 0.0,
+             timeout: float = 1.0) -> tuple[bool, str]:
+        """Post a command and wait for the loop's ack (not real-time; thread-safe in the sender).
+
+        Returns (True, "") when accepted, (False, reason) when refused, and
+        (False, "no answer from the loop") when no ack with this command's sequence number came
+        within ``timeout`` seconds (plus 50 ms for an ack already on its way). The command expires
+        after ``timeout``: a loop that polls later refuses it without acting. Waits in 1 ms sleeps.
+        """
+        if code not in COMMAND_NAMES:
+            raise ValueError(f"command code {code!r} (allowed: {sorted(COMMAND_NAMES)})")
+        with self._send_lock:
+            if self._closed:
+                return False, REFUSAL_REASONS[REFUSED_SHUTTING_DOWN]
+            u = self._u
+            f = self._f
+            s = max(self._sent, u[0]) + 1
+            u[8] = s           # seqlock: mark the payload as being written
+            u[9] = int(code)
+            u[10] = int(mode)
+            f[11] = float(arg1)
+            f[12] = float(arg2)
+            expires = time.monotonic_ns() + int(timeout * 1e9)
+            u[13] = expires
+            u[0] = s           # publish after the payload
+            self._sent = s
+            # a loop that took the command before it expired acks it in the same tick: wait a bit
+            # past the expiry so that such an ack is never reported as "no answer"
+            deadline = expires + _ACK_GRACE_NS
+            while True:
+                if u[16] == s:
+                    result = u[17]
+                    reason = u[18]
+                    if result == ACK_OK:
+                        return True, ""
+                    return False, refusal_text(reason)
+                if time.monotonic_ns() >= deadline:
+                    return False, "no answer from the loop"
+                time.sleep(0.001)
