@@ -196,7 +196,7 @@ def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,
          log_path=None, telemetry=None, foxglove=None) -> int:
-    from tdfh_rt.ipc import record as R
+    from tdfh_rt import ipc as R
     from tdfh_rt.rt import rtsetup
     from tdfh_rt.rt import sdnotify
     from tdfh_rt.control.actuation import servo_from_config

@@ -168,7 +168,7 @@ def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
     """What ``run`` builds before its first tick (config, FFC design, loop, backend): numpy and
     pydantic are used, scipy and matplotlib are not (lqr imports scipy only to design an LQR)."""
     code = ("from tdfh_rt import config as C\nfrom tdfh_rt.controllers import make_controller\n"
-            "from tdfh_rt import daemon\nfrom tdfh_rt.rt import loop, supervisor\nfrom tdfh_rt.sidecar import process\nfrom tdfh_rt.ipc import record\n"
+            "from tdfh_rt import daemon\nfrom tdfh_rt.rt import loop, supervisor\nfrom tdfh_rt.sidecar import process\nfrom tdfh_rt.ipc import layout, mailbox, ring\n"
             "from tdfh_rt.backends import open_backend\n"
             "cfg, scen = C.load(None, 'paper')\nmake_controller('ffc', cfg)\n"
             "make_controller('lqr-paper', cfg)")

@@ -12,7 +12,7 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.sidecar.mcaplog import FLAG_NULLS, McapLogger, rotate
 
 

@@ -14,7 +14,7 @@ from tdfh_rt.control.base import Controller
 from tdfh_rt.controllers import loop_settings, make_controller
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.rt.loop import Loop
-from tdfh_rt.ipc.record import ARM, DISARM, MODE, STOP, RecordRing, TickRecord
+from tdfh_rt.ipc import ARM, DISARM, MODE, STOP, RecordRing, TickRecord
 from tdfh_rt.sim.scalar import simulate
 from tdfh_rt.rt.supervisor import supervisor_from_config
 from tdfh_rt.rt.timing import SimClock
@@ -78,7 +78,7 @@ def test_each_trigger_latches_failsafe_and_zeroes_the_outputs(fault, reason, rin
     t_trip = fs[0]["t"]
     assert 2.0 + 1.0 <= t_trip <= 2.0 + 1.05 + (0.03 if fault == "stale" else 0.0)
     recs = records(ring)
-    names = __import__("tdfh_rt.ipc.record", fromlist=["FIELD_NAMES"]).FIELD_NAMES
+    names = __import__("tdfh_rt.ipc.layout", fromlist=["FIELD_NAMES"]).FIELD_NAMES
     i_state, i_mr, i_tr, i_sv = (names.index(n) for n in ("state", "pulse_mr", "pulse_tr", "pulse_servo"))
     after = [r for r in recs if r[i_state] == 3]
     assert after, "records after the trip"
@@ -205,7 +205,7 @@ def test_rearm_resets_the_controller_and_never_jumps(ring):
     out = loop.run()
     assert [a[1:] for a in mb.acks] == [(0, 0), (0, 0), (1, 2)]  # the second arm is refused
     recs = records(ring)
-    from tdfh_rt.ipc.record import FIELD_NAMES as F
+    from tdfh_rt.ipc.layout import FIELD_NAMES as F
     col = {n: F.index(n) for n in F}
     actives = [r for r in recs if r[col["state"]] == 2]
     # the second activation starts at the measured attitude; a fresh controller gives the same command
@@ -230,7 +230,7 @@ def test_hold_and_setpoint_modes_are_bumpless(ring):
     out = loop.run()
     # scenario refused while ACTIVE, setpoint outside the stops refused, unknown mode refused
     assert [(a[1], a[2]) for a in mb.acks] == [(0, 0), (1, 5), (1, 7), (1, 4)]
-    from tdfh_rt.ipc.record import FIELD_NAMES as F
+    from tdfh_rt.ipc.layout import FIELD_NAMES as F
     col = {n: F.index(n) for n in F}
     act = [r for r in ring.pop_into() if r[col["state"]] == 2]
     first = act[0]
@@ -343,7 +343,7 @@ def test_scenario_time_follows_the_mcu_sequence_and_a_tick_without_a_sample_hold
     """Per 5 ticks: 2 samples in order, two after a lost sample (2 periods each), one timeout. The 1 s
     scenario lasts 1000 MCU periods (833 ticks), not 1000 ticks; the controller steps once per new
     sample; the timeout ticks hold the command and are flagged."""
-    from tdfh_rt.ipc.record import FLAG_HELD, FIELD_INDEX
+    from tdfh_rt.ipc.layout import FLAG_HELD, FIELD_INDEX
     cfg, scen = C.load(None, "paper", {"esc": {"arm_time": 0.01}, "bridge": {"link_loss_max": 0.5}})
     clock = SimClock()
     backend = LossyMcu([1, 1, 2, 0, 2], clock)

@@ -16,8 +16,8 @@ import time
 
 import pytest
 
-from tdfh_rt.ipc import record as R
-from tdfh_rt.ipc.record import Mailbox, RecordRing, RingError, TickRecord
+from tdfh_rt import ipc as R
+from tdfh_rt.ipc import Mailbox, RecordRing, RingError, TickRecord
 
 SPEC_FIELDS = [
     ("seq", "Q"), ("t_loop", "d"), ("t", "d"), ("state", "B"), ("mode", "B"), ("flags", "H"),
@@ -219,7 +219,7 @@ def test_consumer_in_another_process(ring_factory):
 def test_an_attaching_process_does_not_remove_the_block(ring_factory):
     ring = ring_factory(8)
     ring.push(distinct_record(5))
-    code = ("import sys; from tdfh_rt.ipc.record import RecordRing; r = RecordRing.attach(sys.argv[1]); "
+    code = ("import sys; from tdfh_rt.ipc.ring import RecordRing; r = RecordRing.attach(sys.argv[1]); "
             "print(r.pop_into()[0][0]); r.close()")
     out = subprocess.run([sys.executable, "-c", code, ring.name], capture_output=True, text=True,
                          timeout=60)

@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 from support import PY, Emu
 from test_daemon import wait_for
 from tdfh_rt import config as C
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.sidecar.process import MAX_CLIENTS, SERVICE_DIR, Sidecar
 from tdfh_rt.rt.supervisor import SidecarWatch
@@ -564,7 +564,7 @@ def test_fuzzed_nested_toml_is_a_config_error_never_a_crash(doc):
 
 LEAK = """
 import time
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 ring = R.RecordRing.create(capacity=64)
 mb = R.Mailbox.create()
 print(ring.name, mb.name, flush=True)

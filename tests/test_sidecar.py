@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.cli.ctl import request
-from tdfh_rt.ipc.record import Mailbox, RecordRing, TickRecord
+from tdfh_rt.ipc import Mailbox, RecordRing, TickRecord
 from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
 
 CTL = ("import sys, tdfh_rt.cli.main as c\n"
@@ -324,7 +324,7 @@ def test_sigterm_drains_reports_and_writes_the_summary_file(shm, tmp_path):
 
 PARENT_DIES = """
 import os, sys
-from tdfh_rt.ipc.record import Mailbox, RecordRing
+from tdfh_rt.ipc import Mailbox, RecordRing
 from tdfh_rt.sidecar.process import Sidecar
 ring = RecordRing.create(capacity=64)
 mb = Mailbox.create()

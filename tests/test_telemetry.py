@@ -23,7 +23,7 @@ from tdfh_rt.backends import open_backend
 from tdfh_rt.controllers import loop_settings, make_controller
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.rt.loop import Loop
-from tdfh_rt.ipc.record import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
+from tdfh_rt.ipc import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
                             SET_GAIN)
 from tdfh_rt.sim.scalar import simulate
 from tdfh_rt.rt.supervisor import supervisor_from_config

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.sidecar import foxglove as viz
 
 

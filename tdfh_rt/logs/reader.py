@@ -26,7 +26,7 @@ from pathlib import Path
 
 from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
 from tdfh_rt.logs.scan import MAGIC
-from tdfh_rt.ipc.record import FLAG_HELD, FLAG_OVERRUN
+from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
 
 
 class LogError(Exception):

@@ -165,7 +165,7 @@ def _pcts(values_ns) -> dict:
 def summarize(log, s: dict) -> dict:
     """The run's summary: what ran, each arm's ISE, the loop timing, the drops and the events."""
     import numpy as np
-    from tdfh_rt.ipc.record import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
+    from tdfh_rt.ipc.layout import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
     cfg = log.config
     meta = log.meta.get("tdfh-rt", {})
     T = s["period"]

@@ -14,20 +14,20 @@ import time
 from dataclasses import dataclass
 from time import perf_counter_ns
 
-from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.backends.base import BackendError, Command
+from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.control.gains import set_gain
 from tdfh_rt.control.reference import Move, Reference, scenario_references
-from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, OPERATOR, SIDECAR,
-                                 STATE_NAMES)
+from tdfh_rt.ipc.layout import (FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
+                                FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG)
+from tdfh_rt.ipc.mailbox import ARM, DISARM, MODE, SELECT, SET_GAIN, STOP
 from tdfh_rt.rt.timing import LatencyHist
-from tdfh_rt.ipc.record import (ARM, DISARM, FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
-                            FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG, MODE, MODE_HOLD, MODE_NAMES,
-                            MODE_SCENARIO, MODE_SETPOINT, REFUSED_ARMED, REFUSED_BAD_GAIN,
+from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, MODE_HOLD, MODE_NAMES,
+                            MODE_SCENARIO, MODE_SETPOINT, OPERATOR, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
                             REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET, REFUSED_NOT_DISARMED,
-                            REFUSED_UNKNOWN_COMMAND, SELECT, SET_GAIN, STOP)
+                            REFUSED_UNKNOWN_COMMAND, SIDECAR, STATE_NAMES)
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 
 _I = {n: i for i, n in enumerate(R.FIELD_NAMES)}
 

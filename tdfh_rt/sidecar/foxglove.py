@@ -33,7 +33,7 @@ import json
 import math
 import time
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 
 SIGNALS_TOPIC = "/tdfh/signals"
 LOG_TOPIC = "/tdfh/log"

@@ -2,7 +2,7 @@
 
 Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file without plugins):
 
-- ``/tdfh/tick``: every 1 kHz record, the fields of ``tdfh_rt.ipc.record.RECORD_FIELDS`` plus
+- ``/tdfh/tick``: every 1 kHz record, the fields of ``tdfh_rt.ipc.layout.RECORD_FIELDS`` plus
   ``state_name``; log time = run start (wall clock) + ``t_loop``.
 - ``/tdfh/events``: state changes, failsafe reasons, dropped records, slots the loop skipped after a
   late wake (``overrun``: no tick ran, so no record is missing), logging start and stop, and every
@@ -46,7 +46,7 @@ from pathlib import Path
 import orjson
 
 from tdfh_rt import __version__
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.sidecar.process import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"

@@ -55,7 +55,7 @@ import threading
 import time
 from pathlib import Path
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"

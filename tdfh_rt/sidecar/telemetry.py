@@ -49,7 +49,7 @@ import threading
 import time
 from pathlib import Path
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 from tdfh_rt.sidecar.process import SidecarError
 
 COMPONENT_ID = 1

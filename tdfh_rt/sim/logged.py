@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt import ipc as R
 
 
 class DirectSink:
