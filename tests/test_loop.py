@@ -387,3 +387,81 @@ def test_a_lossy_link_beyond_the_limit_trips_link_degraded():
     assert backend.written[-1] == (800, 800, False)
     t_trip = [e["t"] for e in out["events"] if e["kind"] == "failsafe"][0]
     assert t_trip < 1.0                               # within the 1 s window of the default
+
+
+# ----------------------------------------------------------------------------- the seams' defaults
+
+class BareBackend(Backend):
+    """A self-paced backend with only what the interface requires (read, write, close): the loop
+    must run it through the base class's hooks (bind_clock, on_scenario, on_state). It stamps its
+    samples with the clock it was built with."""
+
+    url = "bare://"
+
+    def __init__(self, clock):
+        super().__init__()
+        self.sample.theta, self.sample.psi, self.sample.valid = -0.9, 0.0, True
+        self.now = clock.now
+        self.written = []
+
+    def read(self):
+        self.sample.arrival_ns = self.now()
+        return self.sample
+
+    def write(self, cmd):
+        self.written.append((cmd.pulse_mr, cmd.pulse_tr, cmd.armed))
+
+    def close(self):
+        pass
+
+
+class StatelessController(Controller):
+    """A controller without internal states: the base class's export_states logs zeros."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.u_theta = self.u_psi = self.u_theta_raw = self.u_psi_raw = 0.0
+
+    def reset(self):
+        self.inner.reset()
+
+    def step(self, *args):
+        i = self.inner
+        i.step(*args)
+        self.u_theta, self.u_psi, self.u_theta_raw, self.u_psi_raw = i.u_theta, i.u_psi, i.u_theta_raw, i.u_psi_raw
+
+
+def test_a_backend_and_a_controller_with_only_the_required_methods_run_through_the_default_hooks(ring):
+    from tdfh_rt.ipc.layout import FIELD_INDEX
+    from tdfh_rt.ipc.mailbox import SELECT
+    cfg, scen = C.load(None, "paper")
+    clock = SimClock()
+    backend = BareBackend(clock)
+    inner = make_controller("ffc", cfg)
+    mb = ScriptMailbox({0: (SELECT, 0, 2.0, 0.0), 5: (ARM, 0, 0.0, 0.0)})
+    loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=StatelessController(inner),
+                backend=backend, supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
+                phi_of=phi_case(1), clock=clock, ring=ring, record=TickRecord(), mailbox=mb,
+                duration=0.5)
+    s = loop.run()
+    assert [(k, result, reason) for k, result, reason in mb.acks] == [(0, 0, 0), (5, 0, 0)]
+    assert loop.case == 2 and s["completed"] and s["final_state"] == "DISARMED"
+    recs = records(ring)
+    active = [r for r in recs if r[FIELD_INDEX["state"]] == 2]
+    assert len(active) == 500
+    # the controller stepped (its commands went out), and its states were logged as the zeros of the base
+    assert any(r[FIELD_INDEX["u_theta"]] != 0.0 for r in active)
+    assert all(r[FIELD_INDEX[f"x{j}"]] == 0.0 for r in active for j in range(6))
+    assert backend.written[-1] == (800, 800, False)
+
+
+def test_loop_settings_carry_the_config_the_loop_reads():
+    cfg, _ = C.load(None, "paper", {"saturation": {"u_min": 0.5, "u_max": 4.0},
+                                    "safety": {"failsafe_linger": 0.25}})
+    st = loop_settings(cfg)
+    assert (st.period, st.u_min, st.u_max, st.failsafe_linger) == (cfg.loop.period, 0.5, 4.0, 0.25)
+    assert (st.theta_min, st.theta_max) == (cfg.plant.theta_min, cfg.plant.theta_max)
+    assert (st.stale_margin_us, st.setpoint_speed, st.setpoint_min_time) == (
+        cfg.realtime.stale_margin_us, cfg.daemon.setpoint_speed, cfg.daemon.setpoint_min_time)
+    with pytest.raises(AttributeError):
+        st.period = 0.002     # frozen: built once, before the run

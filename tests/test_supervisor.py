@@ -191,3 +191,20 @@ def test_no_other_failsafe_reason_locks_arming():
         s.trip(5, reason)
         s.disarm(6)
         assert s.arm_lock == "" and s.arm(7) == "" and s.state == ARMING, reason
+
+
+def test_each_state_and_reason_is_written_once_in_states():
+    """The supervisor, the record layout and the mailbox use the names of tdfh_rt.states (the same
+    objects), and each failsafe reason's code in the record's flags is its index there."""
+    from tdfh_rt import ipc, states
+    from tdfh_rt.ipc import layout
+    from tdfh_rt.rt import supervisor
+    assert supervisor.STATE_NAMES is states.STATE_NAMES is layout.STATE_NAMES is ipc.STATE_NAMES
+    assert supervisor.REASONS is states.FAILSAFE_REASONS
+    assert ipc.REASONS is states.REFUSAL_REASONS
+    for code, reason in enumerate(states.FAILSAFE_REASONS[1:], start=1):
+        s = armed()
+        s.trip(5, reason)
+        assert s.reason == reason and s.reason_code == code < 64     # 6 bits of the flags
+    assert states.state_name(3) == "FAILSAFE" and states.state_name(9) == "state 9"
+    assert states.refusal_text(states.REFUSED_ARMED) == "not allowed while armed: disarm first"
