@@ -1,13 +1,14 @@
-"""Replacing a file atomically, so that a crash or a full disk never leaves it half written.
-
-Lifecycle side only: it does I/O and is never called from the 1 kHz loop.
-"""
+"""Files written safely: replaced atomically (a crash or a full disk never leaves one half
+written), and output paths checked before any work starts. Lifecycle side only: it does I/O and is
+never called from the 1 kHz loop."""
 
 from __future__ import annotations
 
 import contextlib
 import os
 from pathlib import Path
+
+from tdfh_rt.errors import UsageError
 
 
 def _temp_beside(p: Path, mode: int | None) -> tuple[int, Path, int | None]:
@@ -75,3 +76,32 @@ def atomic_path(path, *, mode: int | None = None):
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+
+
+def writable_dir(path: str, flag: str) -> Path:
+    """``path`` as a folder that exists (created if missing) and can be written; else a
+    ``UsageError`` naming ``flag``. Lifecycle side."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"'{path}' exists and is not a folder", where=flag)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create folder '{path}': {e.strerror}", where=flag) from None
+    if not os.access(p, os.W_OK):
+        raise UsageError(f"folder '{path}' is not writable", where=flag)
+    return p
+
+
+def writable_file(path: str, flag: str) -> Path:
+    """``path`` as a file that can be created or replaced in an existing, writable folder; else a
+    ``UsageError`` naming ``flag``. Lifecycle side."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"'{path}' is a folder, not a file", where=flag)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"folder '{parent}' does not exist", where=flag)
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"folder '{parent}' is not writable", where=flag)
+    return p

@@ -14,6 +14,8 @@ from __future__ import annotations
 import importlib
 from urllib.parse import parse_qsl, urlsplit
 
+from tdfh_rt.errors import SetupError
+
 #: scheme -> "module:class"
 BACKENDS = {
     "sim": "tdfh_rt.backends.sim:SimBackend",
@@ -23,8 +25,10 @@ BACKENDS = {
 }
 
 
-class BackendURLError(ValueError):
+class BackendURLError(SetupError, ValueError):
     """A malformed or unknown backend URL; the message says what is allowed."""
+
+    where = "--backend"
 
 
 def parse_url(url: str) -> tuple[str, str, dict[str, str]]:

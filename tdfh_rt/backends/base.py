@@ -9,12 +9,15 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+from tdfh_rt.errors import SetupError
 
-class BackendError(Exception):
+
+class BackendError(SetupError):
     """The bench I/O failed (device gone, bus error, bad frame stream). The loop trips FAILSAFE with
     ``reason`` (a ``tdfh_rt.rt.supervisor`` reason)."""
 
     reason = "backend error"
+    where = "--backend"
 
 
 class McuResetError(BackendError):

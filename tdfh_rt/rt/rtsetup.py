@@ -45,6 +45,8 @@ import gc
 import os
 import resource
 
+from tdfh_rt.errors import SetupError
+
 __all__ = ["RealtimeError", "apply_realtime", "describe", "restore", "reset_child_scheduling",
            "STEPS", "DEFAULT_TIMER_SLACK_NS"]
 
@@ -66,8 +68,10 @@ _libc = None
 _saved: dict = {}
 
 
-class RealtimeError(RuntimeError):
+class RealtimeError(SetupError, RuntimeError):
     """A required real-time step failed. ``steps`` names the failed steps, ``report`` is the full report."""
+
+    where = "realtime.require_realtime"
 
     def __init__(self, steps: list[str], report: dict):
         self.steps = list(steps)

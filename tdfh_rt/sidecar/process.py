@@ -55,6 +55,7 @@ import threading
 import time
 from pathlib import Path
 
+from tdfh_rt.errors import SetupError
 from tdfh_rt.ipc import record as R
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
@@ -78,11 +79,11 @@ LOOP_START_WAIT_S = 4.0
 DRAIN_BATCH = 256
 
 
-class SidecarError(Exception):
+class SidecarError(SetupError):
     """The sidecar could not start (bad consumer, socket in use, ring missing) or did not answer."""
 
 
-class SocketPathError(Exception):
+class SocketPathError(SetupError):
     """The default control-socket folder is missing a safety property (owner, mode, symlink)."""
 
 
