@@ -1,14 +1,7 @@
-"""``python -m hil serial|can`` (also ``tdfh-rt hil serial|can``): run the HIL emulator.
-
-    python -m hil serial --link run/tdfh.pty --duration 60          # then: tdfh-rt run --backend
-                                                                   #   serial://run/tdfh.pty --arm
-    python -m hil serial --link run/tdfh.pty --fault stall@5:40 --fault estop@8
-    python -m hil can --channel tdfh0 -- --case 3 --duration 20 --arm   # daemon in this process
-    python -m hil can --interface socketcan --channel vcan0        # across processes, needs vcan
-
-The PTY path goes to stderr; at exit a JSON summary goes to stdout (or to ``--summary-json FILE``).
-Bad input exits 2 with one message, never a traceback. Details: docs/hil.md.
-"""
+"""``python -m hil serial|can`` (also ``tdfh-rt hil serial|can``, registered through the
+``tdfh_rt.commands`` entry point): run the HIL emulator on a pty or a CAN bus. The pty path goes to
+stderr, a JSON summary to stdout (or ``--summary-json FILE``) at exit; bad input exits 2 with one
+message. Examples and options: docs/hil.md."""
 
 from __future__ import annotations
 
@@ -18,6 +11,14 @@ import os
 import signal
 import sys
 import threading
+import time
+
+from firmware_bridge import codec
+from hil.faults import FaultSpecError, load_schedule, parse_flag
+from tdfh_rt.cli import main as tdfh_cli
+from tdfh_rt.cli.parser import Parser, run_parser
+from tdfh_rt.errors import UsageError
+from tdfh_rt.fileio import writable_file, write_atomic
 
 
 def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
@@ -82,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
 
 
 def register(sub) -> None:
-    """``tdfh-rt hil ...`` (through tdfh_rt.cli.main.COMMAND_MODULES)."""
+    """``tdfh-rt hil ...`` (the ``tdfh_rt.commands`` entry point of pyproject.toml)."""
     h = sub.add_parser("hil", help="the hardware-in-the-loop emulator (serial pty or CAN)")
     _add_transports(h.add_subparsers(dest="hil_cmd", metavar="serial|can"))
     h.set_defaults(func=_missing)
@@ -98,13 +99,10 @@ def _add_transports(sub) -> None:
 
 
 def _missing(args):
-    from tdfh_rt.cli.main import UsageError
     raise UsageError("hil: give a transport (serial --link PATH, or can)")
 
 
 def _check(args):
-    from tdfh_rt.cli.main import UsageError
-    from hil.faults import FaultSpecError, load_schedule, parse_flag
     for name in ("drop", "bitflip"):
         v = getattr(args, name)
         if not 0.0 <= v <= 1.0:
@@ -149,14 +147,12 @@ def _check(args):
 
 
 def build(args, faults):
-    from firmware_bridge import codec as C
-    from tdfh_rt import config as Cfg
-    from tdfh_rt.cli.main import UsageError
-    from hil.emulator import CanEmulator, SerialEmulator
-    cfg, scen = Cfg.load(args.config, args.scenario)
+    from hil.emulator import CanEmulator, SerialEmulator   # lazy: numpy kept off tdfh-rt --help
+    from tdfh_rt import config                             # lazy: pydantic kept off tdfh-rt --help
+    cfg, scen = config.load(args.config, args.scenario)
     kw = dict(seed=args.seed, wd_ms=args.watchdog_ms, enc_stuck_ms=args.enc_stuck_ms,
               pitch_cpr=args.counts_per_rev, yaw_cpr=args.counts_per_rev,
-              proto=C.PROTOCOL_VERSION if args.protocol_version is None else args.protocol_version,
+              proto=codec.PROTOCOL_VERSION if args.protocol_version is None else args.protocol_version,
               rotor_lag=args.rotor_lag, esc_hz=args.esc_hz, servo_slew=args.servo_slew,
               noise_counts=args.noise_counts, transport_delay_ms=args.transport_delay_ms,
               t0_us=args.t0_us, seq0=args.seq0, drift_ppm=args.drift_ppm, drop=args.drop,
@@ -180,7 +176,7 @@ def build(args, faults):
         except OSError as e:
             raise UsageError(f"--link: cannot create '{link}': {e.strerror}") from None
     try:
-        import can
+        import can   # lazy: python-can, an optional bus library, only for the can transport
     except ImportError:
         raise UsageError("hil can: python-can is not installed (pip install python-can)") from None
     if args.interface not in can.VALID_INTERFACES:
@@ -195,8 +191,7 @@ def build(args, faults):
 
 def _sitl(args, cfg, link, scen, kw):
     """The SITL emulator: the binary (built on demand), one counts-per-revolution for both axes."""
-    from tdfh_rt.cli.main import UsageError
-    from hil.sitl import SitlEmulator, SitlError, ensure_binary
+    from hil.sitl import SitlEmulator, SitlError, ensure_binary   # lazy: numpy kept off --help
     enc = cfg.encoder
     if args.counts_per_rev is None and enc.pitch.counts_per_rev != enc.yaw.counts_per_rev:
         raise UsageError("--mcu sitl: the firmware has one counts-per-revolution for both encoders, the "
@@ -236,7 +231,6 @@ def short_summary(s: dict) -> str:
 def _emit(args, summary: dict) -> None:
     text = json.dumps(summary, allow_nan=False, default=str)
     if args.summary_json:
-        from tdfh_rt.fileio import write_atomic
         write_atomic(args.summary_json, text + "\n")
     elif sys.stdout.isatty():
         sys.stdout.write(short_summary(summary) + "\n")
@@ -247,7 +241,6 @@ def _emit(args, summary: dict) -> None:
 
 
 def cmd_hil(args) -> int:
-    from tdfh_rt.cli.main import UsageError
     faults = _check(args)
     rest = list(getattr(args, "daemon_args", None) or [])
     if rest and rest[0] == "--":
@@ -263,8 +256,7 @@ def cmd_hil(args) -> int:
     if in_process and any(a == "--backend" or a.startswith("--backend=") for a in rest):
         raise UsageError("hil can: the daemon's --backend is can://virtual/CHANNEL here; leave it out")
     if args.summary_json:
-        from tdfh_rt.cli.main import _writable_file
-        _writable_file(args.summary_json, "--summary-json")
+        writable_file(args.summary_json, "--summary-json")
     cfg, emu = build(args, faults)
     if not in_process:
         def on_signal(signum, frame):
@@ -278,15 +270,13 @@ def cmd_hil(args) -> int:
         _emit(args, summary)
         return 0
     # one process: the emulator in a thread (SCHED_OTHER, sleeping), the daemon's loop in this one
-    from tdfh_rt.cli import main as tcli
     box = {}
     t = threading.Thread(target=lambda: box.setdefault("summary", emu.run(args.duration)),
                          name="hil-emulator", daemon=True)
     t.start()
     try:
-        rc = tcli.main(["run", "--backend", f"can://virtual/{args.channel}", *rest])
+        rc = tdfh_cli.main(["run", "--backend", f"can://virtual/{args.channel}", *rest])
     finally:
-        import time
         time.sleep(0.2)       # the daemon's last zero commands reach the emulator
         emu.stop_requested = True
         t.join(timeout=10)
@@ -296,8 +286,7 @@ def cmd_hil(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tdfh_rt.cli.main import _Parser, run_parser
-    p = _Parser(prog="python -m hil", description="HIL emulator of the tdfh bench MCU (docs/hil.md)")
-    sub = p.add_subparsers(dest="hil_cmd", metavar="serial|can", parser_class=_Parser)
+    p = Parser(prog="python -m hil", description="HIL emulator of the tdfh bench MCU (docs/hil.md)")
+    sub = p.add_subparsers(dest="hil_cmd", metavar="serial|can", parser_class=Parser)
     _add_transports(sub)
     return run_parser(p, argv)

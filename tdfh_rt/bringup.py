@@ -39,9 +39,8 @@ from pathlib import Path
 
 from firmware_bridge import codec as C
 from tdfh_rt.backends.base import BackendError
-from tdfh_rt.cli.main import EXIT_OK, EXIT_USAGE, UsageError
+from tdfh_rt.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE, UsageError
 
-EXIT_FAILED = 1
 KEEPALIVE_S = 0.010          # well inside the MCU's 50 ms watchdogs
 CAL_RESULTS = {C.CAL_OK: "ok", C.CAL_REFUSED_ARMED: "refused: the MCU is armed",
                C.CAL_REFUSED_ESTOP: "refused: the e-stop is open or latched (close it first)",
@@ -586,7 +585,7 @@ def _report_servo_fit(con: Console, fit: dict, args, cfg_path: str | None) -> in
 
 def cmd_calibrate_servo(args) -> int:
     if args.write:
-        from tdfh_rt.cli.main import _writable_file
+        from tdfh_rt.fileio import writable_file as _writable_file
         _writable_file(args.write, "--write")
     if args.points:
         if args.backend:

@@ -1,35 +1,26 @@
-"""Render ``systemd/tdfh-rt.service`` with the path of the installed ``tdfh-rt`` console script.
-
-The template says ``ExecStart=/usr/local/bin/tdfh-rt run ...``; a venv install puts the script
-elsewhere, and systemd (``systemd-analyze verify`` too) needs the real, absolute path. Rendering
-replaces only the program of ``ExecStart=`` and leaves every other line as it is::
-
-    python -m tdfh_rt.service render                          # to stdout
-    python -m tdfh_rt.service render -o /etc/systemd/system/tdfh-rt.service
-    python -m tdfh_rt.service render --exec /opt/tdfh/bin/tdfh-rt --template systemd/tdfh-rt.service
-
-The default program is the ``tdfh-rt`` script beside the running interpreter (the venv's ``bin/``),
-else the one on ``$PATH``. The default template is ``systemd/tdfh-rt.service`` of the source tree
-this package was installed from (editable installs); pass ``--template`` otherwise.
-``register(subparsers)`` offers the same as ``tdfh-rt service render``.
-"""
+"""Rendering ``systemd/tdfh-rt.service`` with the absolute path of the installed ``tdfh-rt``
+script: only the program of its one ``ExecStart=`` line is replaced (systemd needs the real path; a
+venv puts the script elsewhere). The commands ``tdfh-rt service render`` and
+``python -m tdfh_rt.service render`` are ``tdfh_rt.cli.service``; docs/service.md."""
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import os
 import re
 import shutil
 import sys
 from pathlib import Path
 
-__all__ = ["default_template", "default_exec", "quote_exec_path", "render_unit", "main", "register"]
+from tdfh_rt.errors import SetupError
+
+__all__ = ["RenderError", "default_template", "default_exec", "quote_exec_path", "render_unit"]
 
 UNIT_NAME = "tdfh-rt.service"
 _EXEC_RE = re.compile(r'^(ExecStart=)([-@:+!]*)("[^"\n]*"|\S+)(.*)$', re.M)
 
 
-class RenderError(Exception):
+class RenderError(SetupError):
     """The unit cannot be rendered; the message says why."""
 
 
@@ -68,64 +59,7 @@ def render_unit(exec_path: str, template: str | None = None) -> str:
     return _EXEC_RE.sub(lambda m: m.group(1) + m.group(2) + word + m.group(4), text, count=1)
 
 
-def _render(args) -> int:
-    exec_path = args.exec_path or default_exec()
-    if not exec_path:
-        print("error: no installed tdfh-rt script found; pass --exec PATH", file=sys.stderr)
-        return 2
-    tpl = Path(args.template) if args.template else default_template()
-    try:
-        template = tpl.read_text()
-    except OSError as e:
-        print(f"error: cannot read the template '{tpl}': {e.strerror} (pass --template FILE)",
-              file=sys.stderr)
-        return 2
-    try:
-        text = render_unit(exec_path, template)
-    except RenderError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if not (os.path.isfile(exec_path) and os.access(exec_path, os.X_OK)):
-        print(f"warning: '{exec_path}' is not an executable file; systemd will refuse the unit",
-              file=sys.stderr)
-    if args.output and args.output != "-":
-        try:
-            Path(args.output).write_text(text)
-        except OSError as e:
-            print(f"error: cannot write '{args.output}': {e.strerror}", file=sys.stderr)
-            return 2
-        print(f"wrote {args.output} (ExecStart program {exec_path})", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
-    return 0
-
-
-def _add_render_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--exec", dest="exec_path", metavar="PATH",
-                   help="the tdfh-rt program for ExecStart= (default: the installed script)")
-    p.add_argument("--template", metavar="FILE", help=f"the unit template (default: {UNIT_NAME} "
-                   "of the source tree)")
-    p.add_argument("-o", "--output", metavar="FILE", help="write here instead of stdout")
-
-
-def register(subparsers) -> None:
-    """Add ``service render`` to the ``tdfh-rt`` command line."""
-    s = subparsers.add_parser("service", help="the systemd unit: render it for this install")
-    ssub = s.add_subparsers(dest="service_command", metavar="ACTION", required=True)
-    r = ssub.add_parser("render", help="print the unit with the installed ExecStart path")
-    _add_render_args(r)
-    r.set_defaults(func=_render)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tdfh_rt.service", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", metavar="ACTION", required=True)
-    r = sub.add_parser("render", help="print the unit with the installed ExecStart path")
-    _add_render_args(r)
-    r.set_defaults(func=_render)
-    args = p.parse_args(argv)
-    return args.func(args)
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    # by name, not an import statement: run as a script this file is __main__, not tdfh_rt.service,
+    # so the command module importing tdfh_rt.service is no circle
+    sys.exit(importlib.import_module("tdfh_rt.cli.service").main())

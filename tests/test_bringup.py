@@ -19,7 +19,7 @@ from firmware_bridge import codec as C
 from support import PY, Emu, env
 from tdfh_rt import bringup
 from tdfh_rt import config as CF
-from tdfh_rt.cli.main import UsageError
+from tdfh_rt.errors import EXIT_FAILED, UsageError
 
 CONFIG = """\
 # a short arming time keeps the motor check short
@@ -261,7 +261,7 @@ def test_calibrate_esc_refuses_without_the_typed_confirmation(tmp_path, cfgfile)
     op.answer("Type 'props off'", "yes")
     rc, out, _ = op.finish()
     s = emu.stop()
-    assert rc == 1 and "not confirmed" in out
+    assert rc == EXIT_FAILED and "not confirmed" in out
     assert s["calib_frames"] == 0
     assert all(r[1] == 800 and r[2] == 800 for r in outputs(s))
 
@@ -275,7 +275,7 @@ def test_calibrate_esc_abort_at_max_and_end_of_input_zero_the_escs(tmp_path, cfg
     rc, out, _ = op.finish()          # the input ends at the max step
     time.sleep(0.2)
     s = emu.stop()
-    assert rc == 1 and "input ended" in out and "zero command" in out
+    assert rc == EXIT_FAILED and "input ended" in out and "zero command" in out
     segs = durations(outputs(s), s["duration_s"])
     assert any(mr == 2000 and tr == 800 and cal == ACTIVE for mr, tr, _, cal in segs)
     assert segs[-1][:2] == (800, 800) and segs[-1][3] == OFF
@@ -289,7 +289,7 @@ def test_calibrate_esc_is_refused_by_the_mcu_while_the_estop_is_open(tmp_path, c
     op.answer("unpowered?", "yes")
     rc, out, _ = op.finish()
     s = emu.stop()
-    assert rc == 1 and "e-stop" in out
+    assert rc == EXIT_FAILED and "e-stop" in out
     assert all(r[1] == 800 and r[2] == 800 for r in outputs(s))
 
 
@@ -342,7 +342,7 @@ def test_check_motors_stops_at_once_on_enter_and_reports_a_no(tmp_path, cfgfile)
     op.type("")
     rc, out, _ = op.finish()
     s = emu.stop()
-    assert rc == 1 and "stopped by the operator" in out
+    assert rc == EXIT_FAILED and "stopped by the operator" in out
     driven = [dt for mr, tr, dt, _ in durations(outputs(s), s["duration_s"]) if mr > 800]
     assert len(driven) == 1 and driven[0] < 3.0
 
@@ -387,7 +387,7 @@ def test_check_sensors_watch_shows_the_rest_angle_and_the_guided_check_fails_wit
     op.answer("Is it tilted", "y")
     rc, out, _ = op.finish()
     s = emu.stop()
-    assert rc == 1
+    assert rc == EXIT_FAILED
     assert "ok     pitch at rest reads" in out
     assert "FAILED pitch moved" in out and "FAILED yaw moved" in out and "ok     servo sign" in out
     assert 1500 + round(0.3 * 636.6) in [int(x[3]) for x in outputs(s)]

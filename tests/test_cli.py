@@ -121,9 +121,10 @@ def _empty_helps(parser, path):
 
 def test_every_option_of_every_command_has_help_text():
     from hil.cli import _add_transports
-    from tdfh_rt.cli.main import _Parser, build_parser
+    from tdfh_rt.cli.main import build_parser
+    from tdfh_rt.cli.parser import Parser
     main = build_parser()
-    hil = _Parser(prog="python -m hil")
+    hil = Parser(prog="python -m hil")
     _add_transports(hil.add_subparsers(dest="hil_cmd"))
     assert _empty_helps(main, "tdfh-rt") + _empty_helps(hil, "python -m hil") == []
     # the texts the first hour looks for
@@ -138,8 +139,8 @@ def test_every_option_of_every_command_has_help_text():
 
 
 def test_the_help_walk_finds_an_empty_help():
-    from tdfh_rt.cli.main import _Parser
-    p = _Parser(prog="x")
+    from tdfh_rt.cli.parser import Parser
+    p = Parser(prog="x")
     p.add_argument("--documented", help="text")
     p.add_argument("--bare")
     assert _empty_helps(p, "x") == ["x --bare"]

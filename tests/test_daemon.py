@@ -11,6 +11,7 @@ import sys
 import time
 
 import pytest
+from tdfh_rt.errors import EXIT_REFUSED
 
 
 def _no_log(args):
@@ -147,13 +148,13 @@ def test_ctl_drives_a_real_time_run(tmp_path):
         assert ctl(sock, "arm").returncode == 0
         assert wait_for(lambda: (status(sock) or {}).get("state") == "ACTIVE", timeout=10, what="ACTIVE")
         r = ctl(sock, "arm")
-        assert r.returncode == 1 and "not DISARMED" in r.stderr
+        assert r.returncode == EXIT_REFUSED and "not DISARMED" in r.stderr
         assert ctl(sock, "mode", "hold").returncode == 0
         assert ctl(sock, "mode", "setpoint", "-0.5", "0.1").returncode == 0
         st = status(sock)
         assert st["mode"] == "setpoint" and st["state"] == "ACTIVE"
         r = ctl(sock, "mode", "setpoint", "3", "0")     # beyond the stops: refused with the range
-        assert r.returncode == 1 and "outside the allowed range" in r.stderr
+        assert r.returncode == EXIT_REFUSED and "outside the allowed range" in r.stderr
         assert "-0.9 to 0.9 rad" in r.stderr and "plant.theta_max" in r.stderr
         r = ctl(sock, "status")                         # the readable block, in scenario time
         assert r.returncode == 0 and r.stdout.startswith("state     ACTIVE   mode setpoint   t ")

@@ -382,16 +382,16 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.daemon import logger_spec
+    from tdfh_rt.sidecar.mcaplog import logger_spec
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.rt.loop import Loop
     from tdfh_rt.sim.logged import DirectSink
-    from tdfh_rt.rt.supervisor import supervisor_from_config
+    from tdfh_rt.rt.supervisor import REASONS, supervisor_from_config
     cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
     backend = SimBackend(cfg, scen, seed=0)
     backend.url = "sim://?seed=0"
     _, kw = logger_spec(path, cfg, scen, controller="ffc", case=3, backend=backend.url, seed=0,
-                        lockstep=True)
+                        lockstep=True, reasons=REASONS)
     logger = McapLogger(**kw)
     direct = DirectSink(logger)
     loop = Loop(cfg=cfg, scenario=scen, controller=make_controller("ffc", cfg), backend=backend,

@@ -13,6 +13,7 @@ import pytest
 
 from support import PY, Emu, env
 from test_hil import TOLERANT, TOLERANT_EMU, daemon_cmd, log_is_intact
+from tdfh_rt.errors import EXIT_REFUSED
 
 RESETS = ("reset", "reset-zero", "reset-silent")
 
@@ -107,7 +108,7 @@ def test_after_a_reset_with_the_counts_restarting_no_way_of_arming_flies_on_the_
         assert ctl(sock, "disarm").returncode == 0
         wait_state(sock, d, "DISARMED")
         r = ctl(sock, "arm")
-        assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+        assert r.returncode == EXIT_REFUSED and "Traceback" not in r.stderr, r.stderr
         assert "ctl arm: refused: the MCU rebooted under this daemon (MCU reset)" in r.stderr
         assert "restarted" in r.stderr and "check sensors" in r.stderr
         gcs.wait("HEARTBEAT", 20.0)
@@ -118,7 +119,7 @@ def test_after_a_reset_with_the_counts_restarting_no_way_of_arming_flies_on_the_
         time.sleep(1.0)   # had anything armed, ARMING lasts 0.5 s, then ACTIVE
         st = json.loads(ctl(sock, "status", "--json").stdout)
         assert st["state"] == "DISARMED", st
-        assert ctl(sock, "arm").returncode == 1
+        assert ctl(sock, "arm").returncode == EXIT_REFUSED
         assert ctl(sock, "stop").returncode == 0
         out, err = d.communicate(timeout=60)
     finally:

@@ -34,6 +34,7 @@ from tdfh_rt.ipc import record as R
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.sidecar.process import MAX_CLIENTS, SERVICE_DIR, Sidecar
 from tdfh_rt.rt.supervisor import SidecarWatch
+from tdfh_rt.errors import EXIT_REFUSED
 
 DROP = ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "TDFH_CTL_SOCKET",
         "XDG_RUNTIME_DIR", "TMPDIR")
@@ -285,7 +286,7 @@ def test_run_then_ctl_arm_with_no_flags(shared_tmp, xdg):
         wait_for(lambda: (status(env_=e) or {}).get("state") == "ACTIVE", what="ACTIVE")
         # the scenario mode restarts from t = 0: refused while armed, even when it is the mode
         r = tdfh("ctl", "mode", "scenario", env_=e)
-        assert r.returncode == 1 and "not allowed while armed" in r.stderr
+        assert r.returncode == EXIT_REFUSED and "not allowed while armed" in r.stderr
         assert tdfh("ctl", "disarm", env_=e).returncode == 0
         assert tdfh("ctl", "stop", env_=e).returncode == 0
         out, err = finish(p)

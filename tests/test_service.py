@@ -573,8 +573,9 @@ def test_no_path_of_this_checkout_in_the_shipped_files():
 def test_service_render_as_a_subcommand(capsys):
     """register() adds `service render` to an argparse command line such as tdfh-rt's."""
     import argparse
+    from tdfh_rt.cli import service as service_command
     p = argparse.ArgumentParser(prog="tdfh-rt")
-    service.register(p.add_subparsers(dest="command"))
+    service_command.register(p.add_subparsers(dest="command"))
     args = p.parse_args(["service", "render", "--exec", "/opt/tdfh-rt/bin/tdfh-rt"])
     assert args.func(args) == 0
     out = capsys.readouterr()

@@ -23,6 +23,7 @@ from tdfh_rt.ipc import record as R
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.ipc.record import Mailbox, RecordRing, TickRecord
 from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
+from tdfh_rt.errors import EXIT_REFUSED
 
 CTL = ("import sys, tdfh_rt.cli.main as c\n"
        "if 'tdfh_rt.cli.ctl' not in c.COMMAND_MODULES: c.COMMAND_MODULES.append('tdfh_rt.cli.ctl')\n"
@@ -440,7 +441,7 @@ def test_no_loop_behind_the_mailbox_is_an_answer_not_a_hang(shm, sock_path):
         s = status(sock_path)
         assert s["state"] is None and s["ticks"] == 0  # no tick yet: status still answers
         r = ctl("arm", "--socket", sock_path)
-        assert r.returncode == 1 and "no answer from the loop" in r.stderr
+        assert r.returncode == EXIT_REFUSED and "no answer from the loop" in r.stderr
     finally:
         sc.stop()
 
@@ -482,7 +483,7 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     r = ctl("arm", "--socket", path)
     assert r.returncode == 0 and r.stdout.strip() == "arm: ok", r.stderr
     r = ctl("arm", "--socket", path)
-    assert r.returncode == 1 and R.REASONS[R.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
+    assert r.returncode == EXIT_REFUSED and R.REASONS[R.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
 
     env = dict(os.environ, TDFH_CTL_SOCKET=path)
     r = ctl("mode", "setpoint", "-0.25", "0.5", env=env)

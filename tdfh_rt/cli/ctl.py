@@ -1,15 +1,7 @@
-"""``tdfh-rt ctl``: talk to a running daemon over its control socket.
-
-    tdfh-rt ctl arm | disarm | stop | status | mode scenario | mode hold | mode setpoint THETA PSI
-
-If the socket does not exist yet, ``ctl`` waits up to ``--timeout`` (15 s) for a daemon that is
-starting. The socket is ``--socket PATH``, else the default that ``tdfh-rt run`` uses too
-(``tdfh_rt.sidecar.process.default_socket``: ``$TDFH_CTL_SOCKET``, else ``/run/tdfh-rt/ctl.sock`` when that
-folder exists, else a private per-user folder). The protocol is one JSON object per line each way
-(see ``tdfh_rt.sidecar.process``). ``status`` prints the status as a readable block on stdout (``--json``:
-the status JSON). Exit codes: 0 accepted, 1 refused by the daemon (the reason goes to stderr), 2 bad
-input or no daemon answering at the socket.
-"""
+"""``tdfh-rt ctl arm|disarm|stop|status|mode ...``: one request to a running daemon over its control
+socket (one JSON object per line each way, ``tdfh_rt.sidecar.process``), at ``--socket`` or the one
+default rule ``default_socket``; it waits ``--timeout`` for a daemon that is starting. Exit codes: 0
+accepted, 4 refused by the daemon (the reason on stderr), 2 bad input or no daemon (docs/daemon.md)."""
 
 from __future__ import annotations
 
@@ -19,9 +11,9 @@ import socket
 import sys
 import time
 
-from tdfh_rt.cli.main import EXIT_OK, UsageError
+from tdfh_rt.errors import EXIT_OK, EXIT_REFUSED, SetupError, UsageError
 from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
-EXIT_REFUSED = 1
+
 ACTIONS = ("arm", "disarm", "stop", "status", "mode")
 #: default --timeout: how long ctl waits for a daemon that is starting (its socket does not exist
 #: yet), so that ``tdfh-rt run ... & tdfh-rt ctl arm`` works on a loaded machine, and for a reply
@@ -29,8 +21,8 @@ TIMEOUT_S = 15.0
 MODES = ("scenario", "hold", "setpoint")
 
 
-class CtlError(Exception):
-    """No daemon answers at the socket, or it answered something that is not a reply."""
+class CtlError(SetupError):
+    """No daemon answers at the socket, or it answered something that is not a reply (exit 2)."""
 
 
 def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0) -> dict:
@@ -176,10 +168,7 @@ def cmd_ctl(args) -> int:
     if not (args.timeout > 0):
         raise UsageError(f"--timeout: {args.timeout} (allowed: > 0 s)")
     path = socket_path(args.socket)
-    try:
-        reply = request(path, req, timeout=args.timeout, wait_start=args.timeout)
-    except CtlError as e:
-        raise UsageError(str(e)) from None
+    reply = request(path, req, timeout=args.timeout, wait_start=args.timeout)
     if not reply["ok"]:
         reason = reply.get("error", "no reason given")
         if req.get("mode") == "setpoint" and "range" in reason:

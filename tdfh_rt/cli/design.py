@@ -1,7 +1,6 @@
-"""The ``tune`` and ``study`` subcommands (registered by ``tdfh_rt.cli.main`` through COMMAND_MODULES).
-
-Heavy imports stay inside the handlers. Bad input raises ``UsageError`` (exit 2, one clear line).
-"""
+"""``tdfh-rt tune`` and ``tdfh-rt study robustness|effort|identify``: their arguments and checks
+(bad input exits 2 with one line), the designs and studies of ``tdfh_rt.design``, and their tables
+and files (docs/tuning.md, docs/study.md)."""
 
 from __future__ import annotations
 
@@ -9,9 +8,12 @@ import json
 import math
 import os
 import sys
+import tomllib
 
-from tdfh_rt.cli.main import EXIT_OK, UsageError, _writable_dir, _writable_file, actuation_overrides
-from tdfh_rt.fileio import write_atomic
+from tdfh_rt.cli.options import actuation_overrides
+from tdfh_rt.design.identify_study import register as register_identify_study
+from tdfh_rt.errors import EXIT_OK, UsageError
+from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
 
 DEFAULT_BUDGET = 320
 DEFAULT_POPSIZE = 32
@@ -56,7 +58,7 @@ def _duration(v):
 
 
 def _executor(args):
-    from tdfh_rt.sim.batch import make_executor
+    from tdfh_rt.sim.batch import make_executor   # lazy: numpy kept off --help
     jobs = args.jobs if args.jobs else min(2, os.cpu_count() or 1)
     _positive_int(jobs, "--jobs", 1, 256)
     try:
@@ -66,15 +68,16 @@ def _executor(args):
 
 
 def _load(args):
-    from tdfh_rt import config as C
+    from tdfh_rt import config   # lazy: pydantic kept off --help
     over = actuation_overrides(getattr(args, "actuation", None) or "realistic")
-    return C.load(args.config, args.scenario, over)
+    return config.load(args.config, args.scenario, over)
 
 
 # ------------------------------------------------------------------------------------ tune
 
 def cmd_tune(args) -> int:
-    from tdfh_rt.design.tune import Constraints, FFCSpace, LQRSpace, Objective, result_toml, tune
+    from tdfh_rt.design.tune import (Constraints, FFCSpace, LQRSpace, Objective,  # lazy: numpy, scipy
+                                     result_toml, tune)
 
     kinds = [k.strip() for k in args.controller.split(",") if k.strip()]
     if not kinds or any(k not in ("ffc", "lqr") for k in kinds) or len(set(kinds)) != len(kinds):
@@ -86,8 +89,8 @@ def cmd_tune(args) -> int:
     _duration(args.duration)
     _float_in(args.effort_weight, "--effort-weight", 0.0, 1e6)
     _float_in(args.chatter_weight, "--chatter-weight", 0.0, 1e6)
-    out = _writable_file(args.out, "--out")
-    report = _writable_file(args.report, "--report") if args.report else None
+    out = writable_file(args.out, "--out")
+    report = writable_file(args.report, "--report") if args.report else None
     cfg, scen = _load(args)
     nyquist = math.pi / cfg.loop.period
     poles = _range(args.pole_range, "--pole-range", 1e-3, 0.5 * nyquist)
@@ -108,8 +111,8 @@ def cmd_tune(args) -> int:
     res.meta["executor"] = args.executor
     missing = [k for k in kinds if not res.best.get(k)]
     text = result_toml(res)
-    from tdfh_rt import config as C
-    C.validate_config(_parse(text), source="tune output")   # the file is a valid config
+    from tdfh_rt import config   # lazy: pydantic kept off --help
+    config.validate_config(_parse(text), source="tune output")   # the file is a valid config
     write_atomic(out, text + "\n")
     if report:
         write_atomic(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
@@ -129,14 +132,13 @@ def cmd_tune(args) -> int:
 
 def _output_average(args, cfg) -> int:
     """--output-average, or by default the ESC frame (esc_period_ticks) when the ESC holds."""
-    from tdfh_rt.config import OUTPUT_AVERAGE_MAX
+    from tdfh_rt.config import OUTPUT_AVERAGE_MAX   # lazy: pydantic kept off --help
     if args.output_average is None:
         return min(cfg.actuation.esc_period_ticks if cfg.actuation.esc_hold else 1, OUTPUT_AVERAGE_MAX)
     return _positive_int(args.output_average, "--output-average", 1, OUTPUT_AVERAGE_MAX)
 
 
 def _parse(text: str) -> dict:
-    import tomllib
     return tomllib.loads(text)
 
 
@@ -179,8 +181,8 @@ def _g(v) -> str:
 # ------------------------------------------------------------------------------------ study
 
 def cmd_study_robustness(args) -> int:
-    from tdfh_rt.controllers import ALL_NAMES
-    from tdfh_rt.design.study import format_table, robustness, write_outputs
+    from tdfh_rt.controllers import ALL_NAMES   # lazy: numpy kept off --help
+    from tdfh_rt.design.study import format_table, robustness, write_outputs   # lazy: numpy
 
     names = [s.strip() for s in args.controller.split(",") if s.strip()]
     if not names:
@@ -195,7 +197,7 @@ def cmd_study_robustness(args) -> int:
     _float_in(args.phi_max, "--phi-max", 0.0, 1.3)
     _positive_int(args.chunk, "--chunk", 1, 100_000)
     _duration(args.duration)
-    out_dir = _writable_dir(args.out, "--out") if args.out else None
+    out_dir = writable_dir(args.out, "--out") if args.out else None
     cfg, scen = _load(args)
     with _executor(args) as ex:
         res = robustness(cfg, scen, names, samples=args.samples, seed=args.seed, spread=args.spread,
@@ -208,8 +210,8 @@ def cmd_study_robustness(args) -> int:
 
 
 def cmd_study_effort(args) -> int:
-    from tdfh_rt.design.study import effort_curve, format_effort_table, write_effort_outputs
-    from tdfh_rt.design.tune import FFCSpace, LQRSpace
+    from tdfh_rt.design.study import effort_curve, format_effort_table, write_effort_outputs  # lazy: numpy
+    from tdfh_rt.design.tune import FFCSpace, LQRSpace   # lazy: numpy, scipy
 
     try:
         weights = [float(v) for v in args.weights.split(",") if v.strip()]
@@ -223,7 +225,7 @@ def cmd_study_effort(args) -> int:
     if args.seed < 0:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
     _duration(args.duration)
-    out_dir = _writable_dir(args.out, "--out") if args.out else None
+    out_dir = writable_dir(args.out, "--out") if args.out else None
     cfg, scen = _load(args)
     navg = _output_average(args, cfg)
     spaces = {"ffc": FFCSpace(output_average=navg), "lqr": LQRSpace(output_average=navg)}
@@ -325,7 +327,6 @@ def register(sub) -> None:
     e.add_argument("--out", metavar="DIR", help="write table.md, results.json and ise_vs_effort.png there")
     e.set_defaults(func=cmd_study_effort)
 
-    from tdfh_rt.design.identify_study import register as register_identify_study
     register_identify_study(ss)
 
     def no_study(args) -> int:

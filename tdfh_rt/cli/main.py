@@ -1,98 +1,26 @@
-"""Command-line interface: ``tdfh-rt COMMAND ...``.
-
-Bad input (config, scenario, argument, file) prints one clear message per problem on stderr and exits
-with code 2, never with a traceback. Set ``TDFH_DEBUG=1`` to see tracebacks of internal errors.
-"""
+"""The ``tdfh-rt`` command: the parser, the offline commands (``sim``, ``bode``, ``check-config``), and
+the command list; each command family has its own module in ``tdfh_rt.cli`` and other packages add
+theirs through the ``tdfh_rt.commands`` entry point (hil). Failures become a message and an exit code
+in ``tdfh_rt.cli.parser`` (docs/daemon.md lists the codes); ``TDFH_DEBUG=1`` shows tracebacks."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
-from pathlib import Path
+from importlib.metadata import entry_points
 
-from tdfh_rt import __version__
-from tdfh_rt.errors import ConfigError   # a leaf: the parser is built without numpy or pydantic
-
-EXIT_OK = 0
-EXIT_INTERNAL = 1
-EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    """Bad command-line input; the message names the argument and what is allowed."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # exit 2 with a one-line message, no usage dump
-        raise UsageError(f"{self.prog}: {message}")
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-def parse_cases(spec: str) -> list[int]:
-    if spec == "all":
-        return [1, 2, 3, 4, 5]
-    out = []
-    for part in spec.split(","):
-        part = part.strip()
-        if not part.isdigit() or int(part) not in (1, 2, 3, 4, 5):
-            raise UsageError(f"--case: '{part}' is not a disturbance case (allowed: 1-5, a comma list, or all)")
-        out.append(int(part))
-    return out
-
-
-def actuation_overrides(mode: str | None) -> dict:
-    if mode is None:
-        return {}
-    from tdfh_rt.config import IDEAL, REALISTIC
-    if mode == "realistic":
-        return {"actuation": dict(REALISTIC), "plant": {"stops": True}}
-    if mode == "ideal":
-        return {"actuation": dict(IDEAL)}
-    raise UsageError(f"--actuation: '{mode}' (allowed: ideal, realistic)")
-
-
-def actuation_label(cfg) -> str:
-    from tdfh_rt.config import IDEAL, REALISTIC
-    a = cfg.actuation.model_dump()
-    if all(a[k] == v for k, v in REALISTIC.items()) and cfg.plant.stops:
-        return "realistic"
-    if all(a[k] == v for k, v in IDEAL.items()):
-        return "ideal"
-    return "custom"
-
-
-def _writable_dir(path: str, flag: str) -> Path:
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise UsageError(f"{flag}: '{path}' exists and is not a folder")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"{flag}: cannot create folder '{path}': {e.strerror}") from None
-    if not os.access(p, os.W_OK):
-        raise UsageError(f"{flag}: folder '{path}' is not writable")
-    return p
-
-
-def _writable_file(path: str, flag: str) -> Path:
-    p = Path(path)
-    if p.is_dir():
-        raise UsageError(f"{flag}: '{path}' is a folder, not a file")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{flag}: folder '{parent}' does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{flag}: folder '{parent}' is not writable")
-    return p
-
+from tdfh_rt import __version__, bringup
+from tdfh_rt.cli import ctl, design, identify, logs, run, service, telemetry
+from tdfh_rt.cli.options import actuation_label, actuation_overrides, parse_cases
+from tdfh_rt.cli.parser import Parser, run_parser
+from tdfh_rt.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError
+from tdfh_rt.fileio import writable_dir, writable_file
 
 # ------------------------------------------------------------------------------------ commands
 
 def cmd_check_config(args) -> int:
-    from tdfh_rt.config import check_file
+    from tdfh_rt.config import check_file   # lazy: pydantic kept off --help
     errors = check_file(args.file)
     if errors:
         for line in errors:
@@ -104,9 +32,9 @@ def cmd_check_config(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from tdfh_rt import config as C
-    from tdfh_rt.controllers import expand
-    from tdfh_rt.sim.table import format_table, run_many
+    from tdfh_rt import config                           # lazy: pydantic kept off --help
+    from tdfh_rt.controllers import expand              # lazy: numpy kept off --help
+    from tdfh_rt.sim.table import format_table, run_many  # lazy: numpy kept off --help
 
     cases = parse_cases(args.case)
     try:
@@ -117,12 +45,12 @@ def cmd_sim(args) -> int:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
     if args.duration is not None and not (0 < args.duration <= 86400):
         raise UsageError(f"--duration: {args.duration} (allowed: 0 < S <= 86400)")
-    plot_dir = _writable_dir(args.plot, "--plot") if args.plot else None
-    log_dir = _writable_dir(args.log, "--log") if args.log else None
+    plot_dir = writable_dir(args.plot, "--plot") if args.plot else None
+    log_dir = writable_dir(args.log, "--log") if args.log else None
     if plot_dir and log_dir:
         raise UsageError("--plot and --log: give one of them per run (--log runs the daemon's loop, "
                          "--plot the plain simulation)")
-    cfg, scen = C.load(args.config, args.scenario, actuation_overrides(args.actuation))
+    cfg, scen = config.load(args.config, args.scenario, actuation_overrides(args.actuation))
     label = actuation_label(cfg)
     jobs = args.jobs if args.jobs else (os.cpu_count() or 1)
     if jobs < 1:
@@ -132,7 +60,7 @@ def cmd_sim(args) -> int:
                     jobs=jobs, trace_every=10 if plot_dir else 0,
                     progress=not args.no_progress, log_dir=str(log_dir) if log_dir else None)
     if plot_dir:
-        from tdfh_rt.logs.plots import overlay_figure, run_figure
+        from tdfh_rt.logs.plots import overlay_figure, run_figure   # lazy: matplotlib
         for r in runs:
             path = plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png"
             run_figure(r, path)
@@ -156,13 +84,13 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bode(args) -> int:
-    from tdfh_rt import config as C
-    from tdfh_rt.design.analysis import attenuation_report
-    out = _writable_file(args.plot, "--plot") if args.plot else None
-    cfg = C.load_file(args.config) if args.config else C.Config()
+    from tdfh_rt import config                             # lazy: pydantic kept off --help
+    from tdfh_rt.design.analysis import attenuation_report  # lazy: scipy kept off --help
+    out = writable_file(args.plot, "--plot") if args.plot else None
+    cfg = config.load_file(args.config) if args.config else config.Config()
     data = attenuation_report(cfg)
     if out:
-        from tdfh_rt.logs.plots import bode_figure
+        from tdfh_rt.logs.plots import bode_figure   # lazy: matplotlib
         bode_figure(data, out)
     if args.json:
         json.dump(data, sys.stdout, allow_nan=False)
@@ -180,10 +108,10 @@ def cmd_bode(args) -> int:
 
 # ------------------------------------------------------------------------------------ parser
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="tdfh-rt", description="Flat filtering controller for the 2-DOF helicopter bench.")
+def build_parser() -> Parser:
+    p = Parser(prog="tdfh-rt", description="Flat filtering controller for the 2-DOF helicopter bench.")
     p.add_argument("--version", action="version", version=f"tdfh-rt {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
 
     s = sub.add_parser("sim", help="offline closed-loop simulation (Table 4 of the paper)")
     s.add_argument("--config", metavar="FILE", help="config TOML")
@@ -217,47 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file", metavar="FILE", help="config or scenario TOML to validate")
     c.set_defaults(func=cmd_check_config)
 
-    import importlib
-    for mod in COMMAND_MODULES:
-        importlib.import_module(mod).register(sub)
+    for module in COMMANDS:
+        module.register(sub)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):   # other packages' commands (hil)
+        ep.load()(sub)
     return p
 
 
-#: modules that add subcommands: each has ``register(subparsers)``; heavy imports stay in handlers
-COMMAND_MODULES: list[str] = ["tdfh_rt.daemon", "tdfh_rt.cli.ctl", "tdfh_rt.logs.reader", "tdfh_rt.service",
-                              "tdfh_rt.cli.identify",
-                              "tdfh_rt.cli.design", "tdfh_rt.sidecar.telemetry", "tdfh_rt.logs.report",
-                              "tdfh_rt.bringup"]
-COMMAND_MODULES.append("hil.cli")   # the HIL emulator: tdfh-rt hil serial|can
-
-
-def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
-    """Parse, dispatch to ``args.func``, and turn every failure into a message and an exit code:
-    bad input 2, interrupted 130, an internal error 1 (a traceback only with TDFH_DEBUG=1)."""
-    try:
-        args = parser.parse_args(argv)
-        if not getattr(args, "func", None):
-            parser.print_help(sys.stderr)
-            return EXIT_USAGE
-        return args.func(args)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except ConfigError as e:
-        for line in e.errors:
-            print(f"error: {line}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return EXIT_OK
-    except Exception as e:  # an internal error, not bad input: short message, traceback on request
-        if os.environ.get("TDFH_DEBUG"):
-            raise
-        print(f"internal error: {type(e).__name__}: {e} (set TDFH_DEBUG=1 for a traceback)",
-              file=sys.stderr)
-        return EXIT_INTERNAL
+#: the modules that add subcommands, each with ``register(subparsers)``; heavy imports stay in
+#: their handlers so that ``--help`` imports no numpy or pydantic
+COMMANDS = (run, ctl, logs, service, identify, design, telemetry, bringup)
+#: the entry-point group through which another installed package adds a command (``register(sub)``)
+ENTRY_POINT_GROUP = "tdfh_rt.commands"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,5 +164,5 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()       # imports the command modules: Ctrl-C can land here
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return run_parser(parser, argv)

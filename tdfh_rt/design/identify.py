@@ -735,7 +735,8 @@ def format_report(r: Identified, n_logs: int, m: float, L: float) -> str:
 # ---------------------------------------------------------------------------------------- CLI
 
 def cmd_identify(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_file
+    from tdfh_rt.errors import UsageError
+    from tdfh_rt.fileio import writable_file as _writable_file
     from tdfh_rt.logs.reader import LogError, load
     if not (0 < args.mass <= 50):
         raise UsageError(f"--mass: {args.mass} kg (allowed: 0 < m <= 50)")

@@ -256,7 +256,8 @@ def register(ss) -> None:
 
 
 def cmd_study_identify(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_dir
+    from tdfh_rt.errors import UsageError
+    from tdfh_rt.fileio import writable_dir as _writable_dir
     from tdfh_rt.fileio import write_atomic
     plants = [p for p in args.plants.split(",") if p]
     bad = [p for p in plants if p not in PLANTS]

@@ -21,7 +21,6 @@ import html
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 ACTIVE = 2
@@ -275,31 +274,3 @@ def report(path, out_dir, log=None) -> dict:
     write_html(summary, out)
     summary["out"] = str(out)
     return summary
-
-
-# ---------------------------------------------------------------------------------------- CLI
-
-def register(sub) -> None:
-    r = sub.add_parser("report", help="plots and an HTML summary of a run log (MCAP)")
-    r.add_argument("file", metavar="FILE.mcap", help="run log")
-    r.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs and index.html")
-    r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.set_defaults(func=cmd_report)
-
-
-def cmd_report(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_dir
-    from tdfh_rt.logs.reader import LogError, load
-    try:
-        log = load(args.file)   # a clear message before any folder is created
-    except LogError as e:
-        raise UsageError(str(e)) from None
-    out = _writable_dir(args.out, "--out")
-    summary = report(args.file, out, log=log)
-    if args.json:
-        json.dump(summary, sys.stdout, allow_nan=False, default=str)
-        sys.stdout.write("\n")
-    else:
-        print(f"wrote {out / 'index.html'} and {len(FIGURES)} figures: {len(summary['runs'])} arm(s), "
-              f"{summary['ticks']} ticks", file=sys.stderr)
-    return 0

@@ -1,62 +1,29 @@
-"""MAVLink 2 telemetry and the signed command channel, in the sidecar process (docs/telemetry.md).
-
-``MavlinkTelemetry`` is a sidecar consumer: it is fed the per-tick records like the MCAP logger and
-never runs in the loop's process. It sends, as system ``telemetry.system_id``, component 1:
-
-- HEARTBEAT at 1 Hz: MAV_TYPE_HELICOPTER, MAV_AUTOPILOT_GENERIC, the armed flag while ARMING or
-  ACTIVE, ``system_status`` STANDBY / ACTIVE / CRITICAL (FAILSAFE), and ``custom_mode`` = state
-  + 16 mode + 256 scenario number + 65536 case;
-- ATTITUDE at ``attitude_hz`` (50 Hz): pitch = theta, yaw = psi (wrapped to [-pi, pi]), roll = 0, the
-  rates as differences between two messages; ``time_boot_ms`` is the loop time of the record;
-- NAMED_VALUE_FLOAT U_theta, U_psi, phi, e_theta, e_psi at ``named_value_hz``;
-- SYS_STATUS at ``sys_status_hz``: load = worst compute time / period, errors_comm = packets dropped
-  for their signature, errors_count1 = records the loop could not hand off;
-- STATUSTEXT on every supervisor state change (FAILSAFE with its reason), and for every refusal.
-
-It answers PARAM_REQUEST_LIST / PARAM_REQUEST_READ with the controller gains (``tdfh_rt.control.gains``).
-
-**Commands.** COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arm, 0 disarm) and MAV_CMD_USER_1
-"select" (param1 scenario number from 1, 0 = keep; param2 disturbance case 1-5, 0 = keep; refused
-unless DISARMED), and PARAM_SET, are taken only when MAVLink 2 signed with the key of
-``telemetry.key_file``. Anything unsigned or badly signed (wrong key, replayed timestamp) that is not
-a read is dropped and counted, and gets no answer. Every correctly signed COMMAND_LONG gets a
-COMMAND_ACK; a refusal also gets a STATUSTEXT with the reason. A signed PARAM_SET is answered with
-PARAM_VALUE (the new value, or the unchanged one when refused). Without a key file the command
-channel is off: telemetry runs and every command is dropped and counted.
-
-Signing is pymavlink's, set up as ``mavutil``'s ``setup_signing(key, sign_outgoing=True,
-allow_unsigned_callback=...)`` does, where the callback lets through only the read-only messages
-(``unsigned_reads``). The outgoing
-timestamp starts from the wall clock (10 us since 2015-01-01), or from ``timestamp_file`` if that is
-later. Commands reach the loop through the sidecar's ``ConsumerLink.forward`` (the mailbox), exactly
-as ``tdfh-rt ctl`` commands do.
-
-``tdfh-rt keygen FILE`` writes the key file: the SHA-256 of a passphrase, as MAVProxy's ``signing``
-commands make it, in hex, mode 0600.
-"""
+"""MAVLink 2 telemetry and the signed command channel, a sidecar consumer (never in the loop's
+process): ``MavlinkTelemetry`` sends HEARTBEAT, ATTITUDE, NAMED_VALUE_FLOAT, SYS_STATUS and STATUSTEXT
+from the per-tick records, answers parameter reads with the controller gains, and forwards arm/disarm,
+scenario selection and PARAM_SET to the loop only when signed with ``telemetry.key_file``
+(``tdfh_rt.sidecar.signing``); anything else is dropped and counted. ``check_telemetry`` and
+``consumer_spec`` are its daemon side. Messages, rates and the signing rules: docs/telemetry.md."""
 
 from __future__ import annotations
 
-import getpass
 import hashlib
 import hmac
 import math
 import os
 import socket
-import stat
-import sys
 import threading
 import time
 from pathlib import Path
 
+from tdfh_rt.config import parse_endpoint
+from tdfh_rt.control.gains import gain_table
+from tdfh_rt.fileio import write_atomic
 from tdfh_rt.ipc import record as R
 from tdfh_rt.sidecar.process import SidecarError
+from tdfh_rt.sidecar.signing import load_key, signing_timestamp
 
 COMPONENT_ID = 1
-#: MAVLink signing timestamps count 10 us from 2015-01-01 00:00 UTC
-SIGNING_EPOCH = 1420070400
-KEY_HEADER = "# tdfh-rt MAVLink 2 signing key: SHA-256 of a passphrase (MAVProxy: signing key PASSPHRASE)"
-MIN_PASSPHRASE = 8
 #: MAV_CMD_USER_1 selects the scenario and the disturbance case
 CMD_SELECT = 31010
 CMD_ARM_DISARM = 400
@@ -68,83 +35,12 @@ class TelemetryError(SidecarError):
     """Telemetry cannot start: a bad endpoint, a socket that cannot be bound, a bad key file."""
 
 
-# ------------------------------------------------------------------------------------ the key
-
-def passphrase_to_key(passphrase: str) -> bytes:
-    """The 32-byte signing key of a passphrase: SHA-256 of its ASCII bytes (MAVProxy's rule)."""
-    try:
-        data = passphrase.encode("ascii")
-    except UnicodeEncodeError:
-        raise TelemetryError("keygen: the passphrase must be ASCII (MAVProxy encodes it as ASCII)") from None
-    return hashlib.sha256(data).digest()
-
-
-def key_id(key: bytes) -> str:
-    """A short fingerprint to compare keys by, without showing them."""
-    return hashlib.sha256(b"tdfh-rt key id" + key).hexdigest()[:12]
-
-
-def write_key_file(path: str | Path, key: bytes, force: bool = False) -> Path:
-    """Write the key in hex with mode 0600 (created that way, then renamed into place)."""
-    p = Path(path)
-    if p.is_dir():
-        raise TelemetryError(f"keygen: '{p}' is a folder")
-    if p.exists() and not force:
-        raise TelemetryError(f"keygen: '{p}' exists (give --force to replace it)")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise TelemetryError(f"keygen: folder '{parent}' does not exist")
-    from tdfh_rt.fileio import write_atomic
-    try:
-        write_atomic(p, f"{KEY_HEADER}\n{key.hex()}\n", mode=0o600)
-    except OSError as e:
-        raise TelemetryError(f"keygen: cannot write '{p}': {e.strerror or e}") from None
-    return p
-
-
-def load_key(path: str | Path) -> bytes | None:
-    """The key in ``path``, or None when the file does not exist (the command channel stays off).
-
-    Raises TelemetryError for a file that exists but cannot be used: unreadable, readable or
-    writable by group or others, or not one line of 64 hex digits.
-    """
-    p = Path(path)
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        return None
-    except OSError as e:
-        raise TelemetryError(f"telemetry.key_file: cannot read '{p}': {e.strerror or e}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise TelemetryError(f"telemetry.key_file: '{p}' is not a regular file")
-    mode = stat.S_IMODE(st.st_mode)
-    if mode & 0o077:
-        raise TelemetryError(f"telemetry.key_file: '{p}' has permissions {mode:04o}; it must be "
-                             f"readable by its owner only (chmod 600 {p})")
-    try:
-        text = p.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as e:
-        why = e.strerror if isinstance(e, OSError) and e.strerror else "not ASCII text"
-        raise TelemetryError(f"telemetry.key_file: cannot read '{p}': {why}") from None
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if len(lines) != 1 or len(lines[0]) != 64 or any(c not in "0123456789abcdefABCDEF" for c in lines[0]):
-        raise TelemetryError(f"telemetry.key_file: '{p}' is not a key file (one line of 64 hex digits; "
-                             "make one with: tdfh-rt keygen FILE)")
-    return bytes.fromhex(lines[0])
-
-
-def signing_timestamp(now: float | None = None) -> int:
-    now = time.time() if now is None else now
-    return int((max(now, SIGNING_EPOCH) - SIGNING_EPOCH) * 1e5)
-
-
 def check_telemetry(tcfg, endpoint: str | None = None) -> dict:
     """Validate what telemetry needs, in the daemon before the sidecar starts. Lifecycle side.
 
     Returns {"endpoint", "key": bytes | None, "warning": str}. Raises TelemetryError (bad endpoint,
     a key file that exists but cannot be used, an unwritable timestamp file).
     """
-    from tdfh_rt.config import parse_endpoint
     ep = endpoint or tcfg.endpoint
     try:
         parse_endpoint(ep)
@@ -231,9 +127,7 @@ class MavlinkTelemetry:
                  unsigned_reads: bool = True, attitude_hz: float = 50.0, named_value_hz: float = 10.0,
                  sys_status_hz: float = 1.0, gains=(), scenarios=(), scenario_index: int = 0,
                  case: int = 1, period: float = 0.001, reasons=()) -> None:
-        from pymavlink.dialects.v20 import common as mavlink2
-
-        from tdfh_rt.config import parse_endpoint
+        from pymavlink.dialects.v20 import common as mavlink2   # lazy: pymavlink, a heavy library
         self.m = mavlink2
         kind, host, port = parse_endpoint(endpoint)
         self.endpoint = endpoint
@@ -698,62 +592,17 @@ class MavlinkTelemetry:
     def _save_timestamp(self) -> None:
         if not self.timestamp_file:
             return
-        from tdfh_rt.fileio import write_atomic
         try:
             write_atomic(self.timestamp_file, f"{self.mav.signing.timestamp}\n")
         except OSError:
             self.counts["timestamp_save_errors"] = self.counts.get("timestamp_save_errors", 0) + 1
 
 
-# ------------------------------------------------------------------------------------ daemon glue
+# ------------------------------------------------------------------------------------ daemon side
 
-def prepare(args, cfg) -> dict | None:
-    """``tdfh-rt run``: None when telemetry is off, else what ``consumer_spec`` needs. Bad input
-    (endpoint, key file, timestamp file) raises UsageError; a missing key file only warns."""
-    from tdfh_rt.cli.main import UsageError
-    endpoint = getattr(args, "mavlink", None)
-    if endpoint is None and not cfg.telemetry.enabled:
-        return None
-    try:
-        out = check_telemetry(cfg.telemetry, endpoint)
-    except TelemetryError as e:
-        raise UsageError(str(e)) from None
-    if out["warning"]:
-        print(out["warning"], file=sys.stderr)
-    return out
-
-
-def selectable(args, cfg, scen) -> list:
-    """What MAV_CMD_USER_1 may select: (scenario, ACTIVE duration or None), the run's own first, then
-    every built-in scenario whose effective config is the running one (a scenario that overrides
-    other config sections would need another controller). Empty for excitation runs."""
-    from tdfh_rt import config as C
-    if getattr(args, "excitation", None):
-        return []
-
-    def duration(s):
-        d = args.duration
-        if d == 0:
-            return None
-        if d is None:
-            return s.duration if args.mode == "scenario" else None
-        return d
-
-    out = [(scen, duration(scen))]
-    for name in C.scenario_names():
-        try:
-            cfg2, scen2 = C.load(args.config, name)
-        except C.ConfigError:
-            continue
-        if scen2.name != scen.name and cfg2 == cfg:
-            out.append((scen2, duration(scen2)))
-    return out
-
-
-def consumer_spec(cfg, telemetry: dict, *, controller, choices, case: int) -> tuple:
-    """The sidecar consumer spec of the telemetry. Lifecycle side."""
-    from tdfh_rt.control.gains import gain_table
-    from tdfh_rt.rt.supervisor import REASONS
+def consumer_spec(cfg, telemetry: dict, *, controller, choices, case: int, reasons) -> tuple:
+    """The sidecar consumer spec of the telemetry (``reasons``: the failsafe reason names, by
+    number). Lifecycle side."""
     t = cfg.telemetry
     key = telemetry["key"]
     return ("tdfh_rt.sidecar.telemetry:MavlinkTelemetry",
@@ -763,48 +612,4 @@ def consumer_spec(cfg, telemetry: dict, *, controller, choices, case: int) -> tu
              "attitude_hz": t.attitude_hz, "named_value_hz": t.named_value_hz,
              "sys_status_hz": t.sys_status_hz, "gains": [list(g) for g in gain_table(controller)],
              "scenarios": [s.name for s, _ in choices], "scenario_index": 0, "case": case,
-             "period": cfg.loop.period, "reasons": list(REASONS)})
-
-
-# ------------------------------------------------------------------------------------ keygen CLI
-
-def register(sub) -> None:
-    k = sub.add_parser("keygen", help="write a MAVLink signing key file (0600) from a passphrase",
-                       description="The key is the SHA-256 of the passphrase, as MAVProxy makes it: "
-                       "sign from MAVProxy with 'signing key PASSPHRASE'. The passphrase is read from "
-                       "the terminal (twice), or as one line from standard input.")
-    k.add_argument("file", metavar="FILE", help="key file to write (telemetry.key_file)")
-    k.add_argument("--force", action="store_true", help="replace an existing file")
-    k.set_defaults(func=cmd_keygen)
-
-
-def _read_passphrase() -> str:
-    from tdfh_rt.cli.main import UsageError
-    if sys.stdin is not None and sys.stdin.isatty():
-        try:
-            a = getpass.getpass("passphrase: ")
-            b = getpass.getpass("again: ")
-        except (EOFError, KeyboardInterrupt):
-            raise UsageError("keygen: no passphrase given") from None
-        if a != b:
-            raise UsageError("keygen: the two passphrases differ")
-        return a
-    line = sys.stdin.readline() if sys.stdin is not None else ""
-    return line.rstrip("\r\n")
-
-
-def cmd_keygen(args) -> int:
-    from tdfh_rt.cli.main import UsageError
-    phrase = _read_passphrase()
-    if len(phrase) < MIN_PASSPHRASE:
-        raise UsageError(f"keygen: the passphrase needs at least {MIN_PASSPHRASE} characters")
-    if any(c.isspace() for c in phrase):
-        raise UsageError("keygen: the passphrase must have no spaces (MAVProxy takes it as one word)")
-    try:
-        key = passphrase_to_key(phrase)
-        p = write_key_file(args.file, key, force=args.force)
-    except TelemetryError as e:
-        raise UsageError(str(e)) from None
-    print(f"wrote {p} (mode 0600), key id {key_id(key)}; set telemetry.key_file to it, and in MAVProxy: "
-          "signing key PASSPHRASE", file=sys.stderr)
-    return 0
+             "period": cfg.loop.period, "reasons": list(reasons)})

@@ -49,11 +49,11 @@ def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuati
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.daemon import logger_spec
+    from tdfh_rt.sidecar.mcaplog import logger_spec
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.rt.loop import Loop
     from tdfh_rt.sidecar.mcaplog import McapLogger
-    from tdfh_rt.rt.supervisor import supervisor_from_config
+    from tdfh_rt.rt.supervisor import REASONS, supervisor_from_config
     from tdfh_rt.rt.timing import SimClock
 
     dur = scen.duration if duration is None else duration
@@ -61,7 +61,7 @@ def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuati
     backend = SimBackend(cfg, scen, seed=seed)
     backend.url = f"sim://?seed={seed}"
     _, kw = logger_spec(path, cfg, scen, controller=controller, case=case, backend=backend.url,
-                        seed=seed, lockstep=True)
+                        seed=seed, lockstep=True, reasons=REASONS)
     logger = McapLogger(**kw)
     sink = DirectSink(logger)
     loop = Loop(cfg=cfg, scenario=scen, controller=make_controller(controller, cfg), backend=backend,
