@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 from tdfh_rt.control import model as _model
 from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
@@ -423,23 +423,12 @@ class ScenarioConfig(_Model):
     psi: ReferenceConfig
 
 
-class ScenarioFile(_Model):
-    """A scenario file: the ``[scenario]`` table plus optional overrides of any config section."""
+#: the config sections, from the model (never a hand list): a scenario file may override any of them
+SECTIONS = tuple(Config.model_fields)
 
-    scenario: ScenarioConfig
-    plant: dict[str, Any] | None = None
-    ffc: dict[str, Any] | None = None
-    lqr: dict[str, Any] | None = None
-    saturation: dict[str, Any] | None = None
-    loop: dict[str, Any] | None = None
-    actuation: dict[str, Any] | None = None
-    servo: dict[str, Any] | None = None
-    esc: dict[str, Any] | None = None
-    safety: dict[str, Any] | None = None
-    realtime: dict[str, Any] | None = None
-    daemon: dict[str, Any] | None = None
-    encoder: dict[str, Any] | None = None
-    bridge: dict[str, Any] | None = None
+#: a scenario file: the ``[scenario]`` table plus optional overrides of any config section
+ScenarioFile = create_model("ScenarioFile", __base__=_Model, scenario=(ScenarioConfig, ...),
+                            **{name: (dict[str, Any] | None, None) for name in SECTIONS})
 
 
 # ------------------------------------------------------------------------------------ formatting
@@ -544,8 +533,6 @@ def format_errors(exc: ValidationError, prefix: str = "") -> list[str]:
 # --------------------------------------------------------------------------------------- loading
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-SECTIONS = ("plant", "ffc", "lqr", "saturation", "loop", "actuation", "servo", "esc", "safety",
-            "realtime", "daemon", "encoder", "bridge")
 
 
 #: deepest nesting of arrays and tables a config or scenario file may have (the schema needs 4)

@@ -175,3 +175,21 @@ def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
             "make_controller('lqr-paper', cfg)")
     got = _imported_after(code)
     assert "scipy" not in got and "matplotlib" not in got, got
+
+
+def test_a_scenario_may_override_every_config_section(tmp_path):
+    """The sections a scenario file may override come from the config model, not a hand list: the
+    [telemetry] section, once left out of two such lists, is applied like any other."""
+    from tdfh_rt import config
+    from tdfh_rt.errors import ConfigError
+    assert config.SECTIONS == tuple(config.Config.model_fields) and "telemetry" in config.SECTIONS
+    paper = (config.SCENARIO_DIR / "paper.toml").read_text()
+    scen = tmp_path / "with-telemetry.toml"
+    scen.write_text(paper + "\n[telemetry]\nsystem_id = 7\n")
+    cfg, _ = config.load(None, str(scen))
+    assert cfg.telemetry.system_id == 7
+    assert config.check_file(scen) == []
+    bad = tmp_path / "bad-section.toml"
+    bad.write_text(paper + "\n[telemetri]\nsystem_id = 7\n")
+    with pytest.raises(ConfigError, match="telemetri"):
+        config.load(None, str(bad))
