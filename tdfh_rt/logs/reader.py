@@ -1,19 +1,8 @@
-"""Reading run logs back: ``tdfh-rt log info|recover`` and ``tdfh-rt replay`` (lifecycle side).
-
-- ``log info FILE``: channels, message counts, time range, the drops counted during the run, whether
-  the run ended cleanly (its end-of-run summary is in the file), and a check of every chunk's CRC
-  (exit 1 on damage; ``--no-check`` reads only the summary).
-- ``log recover IN OUT``: rewrite a truncated, unfinished or damaged file into a valid one, keeping
-  every message of the intact chunks, and report how many ticks were lost and where; nothing is
-  written when nothing can be saved. A run that did not end cleanly gets a last ``end`` event saying
-  so, at the time of the last tick that survived.
-- ``replay FILE --verify``: re-run the logged controller config on the logged measurements and
-  references and check every logged command bit for bit; exit 0, or exit 1 naming the first tick that
-  differs and its fields.
-- ``replay FILE --controller NAME | --config FILE``: the same data open-loop through other gains (the
-  command differences), plus a closed-loop re-simulation from the logged initial state and disturbance
-  schedule (the ISE change).
-"""
+"""Reading run logs back (lifecycle side): ``info`` (channels, counts, drops, a clean end, every
+chunk's CRC), ``recover`` (a cut or damaged file rewritten into a valid one, naming the ticks lost),
+``load`` (a ``RunLog``), ``verify`` (the logged controller re-run on the logged data, bit for bit) and
+``what_if`` (other gains, open loop and re-simulated). A bad file raises ``LogError`` (exit 2 on the
+command line). The commands are ``tdfh_rt.cli.logs``; docs/logging.md."""
 
 from __future__ import annotations
 

@@ -1,19 +1,7 @@
-"""``tdfh-rt report FILE.mcap --out DIR``: the plots and the summary of one run log (lifecycle side).
-
-It reads a run's MCAP file (``tdfh-rt run`` or ``tdfh-rt sim --log``) with ``tdfh_rt.logs.reader.load``
-and writes into DIR:
-
-- ``angles.png``: theta and psi against their references (the references are drawn while ACTIVE);
-- ``u.png``: U_theta and U_psi; ``phi.png``: the tail-rotor tilt;
-- ``ise.png``: the cumulative ISE of each axis, like Fig. 10 of the paper; it restarts at every arm,
-  as the daemon's own ISE does, so its last value is the run's ISE;
-- ``timing.png``: histograms of the loop's wake lateness, compute time and tick completion, on
-  log-spaced bins up to the largest value (the tail is shown, the max marked);
-- ``index.html``: the figures and the summary table (run, per-arm figures, loop timing, events).
-
-The panels are those of ``tdfh-rt sim --plot`` (``tdfh_rt.logs.plots``). Bad input (missing, truncated or
-foreign file; an unwritable folder) exits 2 with one message.
-"""
+"""The plots and the HTML summary of one run log (lifecycle side): ``report(path, out_dir)`` writes
+angles.png, u.png, phi.png, ise.png (cumulative, restarting at every arm, like Fig. 10), timing.png
+and index.html, with the panels of ``tdfh_rt.logs.plots``, and returns the summary. The command is
+``tdfh-rt report`` (``tdfh_rt.cli.logs``); docs/logging.md."""
 
 from __future__ import annotations
 
