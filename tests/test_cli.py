@@ -193,3 +193,28 @@ def test_a_scenario_may_override_every_config_section(tmp_path):
     bad.write_text(paper + "\n[telemetri]\nsystem_id = 7\n")
     with pytest.raises(ConfigError, match="telemetri"):
         config.load(None, str(bad))
+
+
+def test_every_project_error_has_the_one_base_and_every_exit_code_is_distinct():
+    """The command line catches one base: each setup error of a library exits 2 and names where;
+    ctl's refusal and a failed bring-up no longer share code 1 with an internal error."""
+    from tdfh_rt import errors
+    from tdfh_rt.backends import BackendURLError
+    from tdfh_rt.backends.base import BackendError
+    from tdfh_rt.cli.ctl import CtlError
+    from tdfh_rt.logs.reader import LogError
+    from tdfh_rt.rt.rtsetup import RealtimeError
+    from tdfh_rt.service import RenderError
+    from tdfh_rt.sidecar.process import SidecarError, SocketPathError
+    from tdfh_rt.sidecar.signing import KeyFileError
+    from tdfh_rt.sidecar.telemetry import TelemetryError
+    for cls in (BackendURLError, BackendError, CtlError, LogError, RealtimeError, RenderError,
+                SidecarError, SocketPathError, KeyFileError, TelemetryError, errors.ConfigError,
+                errors.UsageError):
+        assert issubclass(cls, errors.SetupError) and cls.exit_code == errors.EXIT_USAGE, cls
+    codes = [getattr(errors, n) for n in dir(errors) if n.startswith("EXIT_")]
+    assert len(codes) == len(set(codes)) and errors.EXIT_REFUSED != errors.EXIT_INTERNAL != errors.EXIT_FAILED
+    e = BackendURLError("--backend: unknown scheme 'x://'")
+    assert e.lines() == ["--backend: unknown scheme 'x://'"]          # where is not said twice
+    assert errors.SetupError("two\nproblems", where="loop.period").lines() == [
+        "loop.period: two", "loop.period: problems"]

@@ -123,6 +123,22 @@ def test_bad_input_exits_2(args, needle):
     assert needle in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_refused_start_names_where_and_leaves_nothing(tmp_path):
+    """Setup errors raised deep in the start-up (after the backend opened and the sidecar started)
+    reach the operator as one line, ``tdfh-rt: error: WHERE: MESSAGE``, exit 2, and the log the
+    refused run created is gone."""
+    cfg = tmp_path / "rt.toml"
+    cfg.write_text("[realtime]\nrequire_realtime = true\n")
+    log = tmp_path / "refused.mcap"
+    r = tdfh("run", "--no-realtime", "--config", str(cfg), "--duration", "1", "--log", str(log),
+             "--ctl-socket", str(tmp_path / "c.sock"), env=clean_env())
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "tdfh-rt: error: --no-realtime: the config sets realtime.require_realtime = true" in r.stderr
+    assert "Traceback" not in r.stderr and not log.exists()
+    r = tdfh("run", "--lockstep", "--mavlink", "tcp:1.2.3.4", "--no-log", env=clean_env())
+    assert r.returncode == 2 and "tdfh-rt: error: --mavlink: " in r.stderr, r.stderr
+
+
 def test_bad_config_exits_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[safety]\nstale_ms = -1\n[realtime]\nspin_margin_us = 990\n")
