@@ -218,3 +218,15 @@ def test_every_project_error_has_the_one_base_and_every_exit_code_is_distinct():
     assert e.lines() == ["--backend: unknown scheme 'x://'"]          # where is not said twice
     assert errors.SetupError("two\nproblems", where="loop.period").lines() == [
         "loop.period: two", "loop.period: problems"]
+
+
+def test_hil_adds_its_command_through_the_entry_point():
+    """``tdfh-rt hil`` is registered by the installed hil package (pyproject's tdfh_rt.commands
+    entry point), not named by the command line; a stale install (pip install -e . not re-run)
+    shows here."""
+    from importlib.metadata import entry_points
+    from tdfh_rt.cli import main
+    assert [ep.value for ep in entry_points(group=main.ENTRY_POINT_GROUP)] == ["hil.cli:register"]
+    assert "hil" not in {m.__name__ for m in main.COMMANDS}
+    r = tdfh("hil", "serial")
+    assert r.returncode == 2 and "--link" in r.stderr and "Traceback" not in r.stderr
