@@ -26,7 +26,7 @@ from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
 from tdfh_rt.errors import EXIT_REFUSED
 
 CTL = ("import sys, tdfh_rt.cli.main as c\n"
-       "if 'tdfh_rt.cli.ctl' not in c.COMMAND_MODULES: c.COMMAND_MODULES.append('tdfh_rt.cli.ctl')\n"
+       "assert c.ctl in c.COMMANDS\n"
        "sys.exit(c.main(sys.argv[1:]))")
 
 
@@ -506,8 +506,6 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
 ])
 def test_ctl_bad_input_exits_2(args, needle, sock_path, capsys):
     import tdfh_rt.cli.main as cli
-    if "tdfh_rt.cli.ctl" not in cli.COMMAND_MODULES:
-        cli.COMMAND_MODULES.append("tdfh_rt.cli.ctl")
     assert cli.main(["ctl", *args, "--socket", sock_path]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
