@@ -121,9 +121,10 @@ def _empty_helps(parser, path):
 
 def test_every_option_of_every_command_has_help_text():
     from hil.cli import _add_transports
-    from tdfh_rt.cli.main import _Parser, build_parser
+    from tdfh_rt.cli.main import build_parser
+    from tdfh_rt.cli.parser import Parser
     main = build_parser()
-    hil = _Parser(prog="python -m hil")
+    hil = Parser(prog="python -m hil")
     _add_transports(hil.add_subparsers(dest="hil_cmd"))
     assert _empty_helps(main, "tdfh-rt") + _empty_helps(hil, "python -m hil") == []
     # the texts the first hour looks for
@@ -138,8 +139,8 @@ def test_every_option_of_every_command_has_help_text():
 
 
 def test_the_help_walk_finds_an_empty_help():
-    from tdfh_rt.cli.main import _Parser
-    p = _Parser(prog="x")
+    from tdfh_rt.cli.parser import Parser
+    p = Parser(prog="x")
     p.add_argument("--documented", help="text")
     p.add_argument("--bare")
     assert _empty_helps(p, "x") == ["x --bare"]
@@ -174,3 +175,58 @@ def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
             "make_controller('lqr-paper', cfg)")
     got = _imported_after(code)
     assert "scipy" not in got and "matplotlib" not in got, got
+
+
+def test_a_scenario_may_override_every_config_section(tmp_path):
+    """The sections a scenario file may override come from the config model, not a hand list: the
+    [telemetry] section, once left out of two such lists, is applied like any other."""
+    from tdfh_rt import config
+    from tdfh_rt.errors import ConfigError
+    assert config.SECTIONS == tuple(config.Config.model_fields) and "telemetry" in config.SECTIONS
+    paper = (config.SCENARIO_DIR / "paper.toml").read_text()
+    scen = tmp_path / "with-telemetry.toml"
+    scen.write_text(paper + "\n[telemetry]\nsystem_id = 7\n")
+    cfg, _ = config.load(None, str(scen))
+    assert cfg.telemetry.system_id == 7
+    assert config.check_file(scen) == []
+    bad = tmp_path / "bad-section.toml"
+    bad.write_text(paper + "\n[telemetri]\nsystem_id = 7\n")
+    with pytest.raises(ConfigError, match="telemetri"):
+        config.load(None, str(bad))
+
+
+def test_every_project_error_has_the_one_base_and_every_exit_code_is_distinct():
+    """The command line catches one base: each setup error of a library exits 2 and names where;
+    ctl's refusal and a failed bring-up no longer share code 1 with an internal error."""
+    from tdfh_rt import errors
+    from tdfh_rt.backends import BackendURLError
+    from tdfh_rt.backends.base import BackendError
+    from tdfh_rt.cli.ctl import CtlError
+    from tdfh_rt.logs.reader import LogError
+    from tdfh_rt.rt.rtsetup import RealtimeError
+    from tdfh_rt.service import RenderError
+    from tdfh_rt.sidecar.process import SidecarError, SocketPathError
+    from tdfh_rt.sidecar.signing import KeyFileError
+    from tdfh_rt.sidecar.telemetry import TelemetryError
+    for cls in (BackendURLError, BackendError, CtlError, LogError, RealtimeError, RenderError,
+                SidecarError, SocketPathError, KeyFileError, TelemetryError, errors.ConfigError,
+                errors.UsageError):
+        assert issubclass(cls, errors.SetupError) and cls.exit_code == errors.EXIT_USAGE, cls
+    codes = [getattr(errors, n) for n in dir(errors) if n.startswith("EXIT_")]
+    assert len(codes) == len(set(codes)) and errors.EXIT_REFUSED != errors.EXIT_INTERNAL != errors.EXIT_FAILED
+    e = BackendURLError("--backend: unknown scheme 'x://'")
+    assert e.lines() == ["--backend: unknown scheme 'x://'"]          # where is not said twice
+    assert errors.SetupError("two\nproblems", where="loop.period").lines() == [
+        "loop.period: two", "loop.period: problems"]
+
+
+def test_hil_adds_its_command_through_the_entry_point():
+    """``tdfh-rt hil`` is registered by the installed hil package (pyproject's tdfh_rt.commands
+    entry point), not named by the command line; a stale install (pip install -e . not re-run)
+    shows here."""
+    from importlib.metadata import entry_points
+    from tdfh_rt.cli import main
+    assert [ep.value for ep in entry_points(group=main.ENTRY_POINT_GROUP)] == ["hil.cli:register"]
+    assert "hil" not in {m.__name__ for m in main.COMMANDS}
+    r = tdfh("hil", "serial")
+    assert r.returncode == 2 and "--link" in r.stderr and "Traceback" not in r.stderr

@@ -1,19 +1,7 @@
-"""``tdfh-rt report FILE.mcap --out DIR``: the plots and the summary of one run log (lifecycle side).
-
-It reads a run's MCAP file (``tdfh-rt run`` or ``tdfh-rt sim --log``) with ``tdfh_rt.logs.reader.load``
-and writes into DIR:
-
-- ``angles.png``: theta and psi against their references (the references are drawn while ACTIVE);
-- ``u.png``: U_theta and U_psi; ``phi.png``: the tail-rotor tilt;
-- ``ise.png``: the cumulative ISE of each axis, like Fig. 10 of the paper; it restarts at every arm,
-  as the daemon's own ISE does, so its last value is the run's ISE;
-- ``timing.png``: histograms of the loop's wake lateness, compute time and tick completion, on
-  log-spaced bins up to the largest value (the tail is shown, the max marked);
-- ``index.html``: the figures and the summary table (run, per-arm figures, loop timing, events).
-
-The panels are those of ``tdfh-rt sim --plot`` (``tdfh_rt.logs.plots``). Bad input (missing, truncated or
-foreign file; an unwritable folder) exits 2 with one message.
-"""
+"""The plots and the HTML summary of one run log (lifecycle side): ``report(path, out_dir)`` writes
+angles.png, u.png, phi.png, ise.png (cumulative, restarting at every arm, like Fig. 10), timing.png
+and index.html, with the panels of ``tdfh_rt.logs.plots``, and returns the summary. The command is
+``tdfh-rt report`` (``tdfh_rt.cli.logs``); docs/logging.md."""
 
 from __future__ import annotations
 
@@ -21,7 +9,6 @@ import html
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 ACTIVE = 2
@@ -275,31 +262,3 @@ def report(path, out_dir, log=None) -> dict:
     write_html(summary, out)
     summary["out"] = str(out)
     return summary
-
-
-# ---------------------------------------------------------------------------------------- CLI
-
-def register(sub) -> None:
-    r = sub.add_parser("report", help="plots and an HTML summary of a run log (MCAP)")
-    r.add_argument("file", metavar="FILE.mcap", help="run log")
-    r.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs and index.html")
-    r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.set_defaults(func=cmd_report)
-
-
-def cmd_report(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_dir
-    from tdfh_rt.logs.reader import LogError, load
-    try:
-        log = load(args.file)   # a clear message before any folder is created
-    except LogError as e:
-        raise UsageError(str(e)) from None
-    out = _writable_dir(args.out, "--out")
-    summary = report(args.file, out, log=log)
-    if args.json:
-        json.dump(summary, sys.stdout, allow_nan=False, default=str)
-        sys.stdout.write("\n")
-    else:
-        print(f"wrote {out / 'index.html'} and {len(FIGURES)} figures: {len(summary['runs'])} arm(s), "
-              f"{summary['ticks']} ticks", file=sys.stderr)
-    return 0

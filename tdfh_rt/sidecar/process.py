@@ -56,6 +56,7 @@ import time
 from pathlib import Path
 
 from tdfh_rt import ipc as R
+from tdfh_rt.errors import SetupError
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
@@ -78,11 +79,11 @@ LOOP_START_WAIT_S = 4.0
 DRAIN_BATCH = 256
 
 
-class SidecarError(Exception):
+class SidecarError(SetupError):
     """The sidecar could not start (bad consumer, socket in use, ring missing) or did not answer."""
 
 
-class SocketPathError(Exception):
+class SocketPathError(SetupError):
     """The default control-socket folder is missing a safety property (owner, mode, symlink)."""
 
 
