@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from tdfh_rt.cli.main import EXIT_OK, UsageError, _writable_dir, _writable_file
+from tdfh_rt.sidecar.mcaplog import logger_spec
 from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE
 
 EXIT_FAILSAFE = 3
@@ -174,24 +175,6 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
         return p
     d = _writable_dir(cfg.daemon.log_dir, "daemon.log_dir")
     return default_log_path(str(d), scenario, controller, case)
-
-
-def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
-                excitation=None, replace=True, unique=False) -> tuple:
-    """The sidecar consumer spec of the MCAP logger (``replace``/``unique``: see
-    ``tdfh_rt.sidecar.mcaplog.create_log_file``). Lifecycle side."""
-    from tdfh_rt.sidecar.mcaplog import run_metadata
-    from tdfh_rt.rt.supervisor import REASONS
-    meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
-                        seed=seed)
-    meta["lockstep"] = str(bool(lockstep))
-    config = {"config": cfg.model_dump(mode="json"), "scenario": scen.model_dump(mode="json"),
-              "controller": controller, "case": case, "seed": seed, "backend": backend,
-              "lockstep": bool(lockstep), "excitation": excitation}
-    return ("tdfh_rt.sidecar.mcaplog:McapLogger",
-            {"path": str(path), "config": config, "metadata": meta,
-             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS),
-             "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})
 
 
 def _run(args, cfg, scen, backend, *, auto_arm, service, duration, socket_path, stats_path,

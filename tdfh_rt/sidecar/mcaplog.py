@@ -361,3 +361,21 @@ class McapLogger:
         except OSError:
             pass
         return out
+
+
+def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
+                excitation=None, replace=True, unique=False) -> tuple:
+    """The sidecar consumer spec of the MCAP logger (``replace``/``unique``: see
+    ``tdfh_rt.sidecar.mcaplog.create_log_file``). Lifecycle side."""
+    from tdfh_rt.sidecar.mcaplog import run_metadata
+    from tdfh_rt.rt.supervisor import REASONS
+    meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
+                        seed=seed)
+    meta["lockstep"] = str(bool(lockstep))
+    config = {"config": cfg.model_dump(mode="json"), "scenario": scen.model_dump(mode="json"),
+              "controller": controller, "case": case, "seed": seed, "backend": backend,
+              "lockstep": bool(lockstep), "excitation": excitation}
+    return ("tdfh_rt.sidecar.mcaplog:McapLogger",
+            {"path": str(path), "config": config, "metadata": meta,
+             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(REASONS),
+             "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})
