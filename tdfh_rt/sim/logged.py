@@ -1,16 +1,22 @@
 """Offline runs that write the same MCAP file as the daemon: ``tdfh-rt sim --log DIR``.
 
-The run goes through the daemon's own loop in lockstep (which reproduces ``tdfh-rt sim`` bit for bit),
-with the records handed straight to the MCAP writer in the same process: offline there is no real-time
-path to protect.
+The run is the daemon's loop in lockstep (``tdfh_rt.sim.scalar.build_loop``, which reproduces
+``tdfh-rt sim`` bit for bit) with the records handed straight to the MCAP writer in this process:
+offline there is no real-time path to protect. See docs/simulation.md.
 """
 
 from __future__ import annotations
 
+import operator
 import time
 from pathlib import Path
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt.backends.sim import SimBackend
+from tdfh_rt.controllers import make_controller
+from tdfh_rt.ipc import record
+from tdfh_rt.rt.supervisor import supervisor_from_config
+from tdfh_rt.sidecar.mcaplog import McapLogger, logger_spec
+from tdfh_rt.sim.scalar import build_loop
 
 
 class DirectSink:
@@ -22,9 +28,8 @@ class DirectSink:
         self.consumer = consumer
         self.batch = batch
         self._buf: list[tuple] = []
-        self._get = R.RECORD_STRUCT  # the same packing as the ring, so values round-trip identically
-        import operator
-        self._attrs = operator.attrgetter(*R.FIELD_NAMES)
+        self._get = record.RECORD_STRUCT  # the ring's packing, so values round-trip identically
+        self._attrs = operator.attrgetter(*record.FIELD_NAMES)
         self.written = 0
 
     def pending(self) -> int:
@@ -46,16 +51,6 @@ class DirectSink:
 def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuation: str,
                     duration: float | None, log_dir: str) -> dict:
     """One run through the lockstep loop, logged to ``log_dir``; returns the ``sim --json`` run dict."""
-    from tdfh_rt.control.actuation import servo_from_config
-    from tdfh_rt.backends.sim import SimBackend
-    from tdfh_rt.controllers import make_controller
-    from tdfh_rt.daemon import logger_spec
-    from tdfh_rt.control.disturbance import phi_case
-    from tdfh_rt.rt.loop import Loop
-    from tdfh_rt.sidecar.mcaplog import McapLogger
-    from tdfh_rt.rt.supervisor import supervisor_from_config
-    from tdfh_rt.rt.timing import SimClock
-
     dur = scen.duration if duration is None else duration
     path = Path(log_dir) / f"{scen.name}_case{case}_{controller}_{actuation}_seed{seed}.mcap"
     backend = SimBackend(cfg, scen, seed=seed)
@@ -64,10 +59,9 @@ def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuati
                         seed=seed, lockstep=True)
     logger = McapLogger(**kw)
     sink = DirectSink(logger)
-    loop = Loop(cfg=cfg, scenario=scen, controller=make_controller(controller, cfg), backend=backend,
-                supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
-                phi_of=phi_case(case), clock=SimClock(), ring=sink, record=R.TickRecord(),
-                duration=dur, auto_arm=True)
+    loop = build_loop(cfg, scen, case, make_controller(controller, cfg), backend,
+                      supervisor=supervisor_from_config(cfg), duration=dur, ring=sink,
+                      record=record.TickRecord())
     t0 = time.perf_counter()
     s = loop.run()
     wall = time.perf_counter() - t0

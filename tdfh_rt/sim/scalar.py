@@ -1,11 +1,9 @@
-"""Offline closed-loop simulation: the production controller ``step()`` against the simulated bench.
+"""Offline closed-loop simulation of one run: ``simulate`` (scenario x case x controller x seed).
 
-One run is one scenario x disturbance case x controller x actuation x seed. The loop body is the same
-sequence the daemon runs (sense -> reference -> controller -> actuate -> advance) on the same objects,
-so ``tdfh-rt run --lockstep`` reproduces these ISE values bit for bit.
-
-ISE_i = T sum_{k=0}^{N-1} e_i[k]^2 with e the measured error the controller sees; ``ise_*_true`` uses
-the true plant state (SPEC §4).
+The reference path is the daemon's own ``Loop`` run in lockstep over the simulated bench, in this
+process and without a sidecar, so ``tdfh-rt sim`` and ``tdfh-rt run --lockstep`` run the same per-tick
+code; the fused kernel (``tdfh_rt.sim.kernel``) is its speed twin, equal bit for bit. ISE definitions:
+SPEC §4; the design and its reasons: docs/simulation.md.
 """
 
 from __future__ import annotations
@@ -14,16 +12,23 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from tdfh_rt.sim import kernel as simkernel
-from tdfh_rt.control.actuation import servo_from_config
+from tdfh_rt.backends.base import BackendError
+from tdfh_rt.backends.sim import SimBackend
 from tdfh_rt.config import Config, ScenarioConfig
-from tdfh_rt.controllers import make_controller
+from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.control.reference import Move, Reference
+from tdfh_rt.controllers import make_controller
+from tdfh_rt.ipc.record import TickRecord
+from tdfh_rt.rt.loop import Loop
+from tdfh_rt.rt.supervisor import ACTIVE, FAILSAFE, Supervisor
+from tdfh_rt.rt.timing import SimClock
+from tdfh_rt.sim import kernel as fused_kernel
 from tdfh_rt.sim.plant import bench_from_config
 
 
 def references(scenario: ScenarioConfig) -> tuple[Reference, Reference]:
+    """The scenario's pitch and yaw references. Lifecycle side."""
     def build(rc) -> Reference:
         return Reference(rc.initial, [Move(mv.t_i, mv.t_f, mv.to) for mv in rc.moves])
     return build(scenario.theta), build(scenario.psi)
@@ -46,14 +51,106 @@ class Trace:
     ise_psi: list = field(default_factory=list)
 
 
+class TraceSink:
+    """Stands in for the record ring of an offline run: keeps every ``every``-th ACTIVE tick (and the
+    tick that diverged) in a ``Trace``, with the cumulative ISE. Offline only (it allocates)."""
+
+    capacity = 1 << 30
+
+    def __init__(self, every: int, T: float) -> None:
+        self.trace = Trace(every)
+        self.T = T
+        self.n = 0
+        self.sq_th = self.sq_ps = 0.0
+        self.tripped = False
+
+    def pending(self) -> int:
+        return 0
+
+    def push(self, rec) -> bool:
+        if rec.state != ACTIVE:
+            # the tick whose write found the plant diverged is recorded as FAILSAFE: keep it once
+            if rec.state != FAILSAFE or self.tripped:
+                return True
+            self.tripped = True
+        e1 = rec.e_theta
+        e2 = rec.e_psi
+        self.sq_th += e1 * e1
+        self.sq_ps += e2 * e2
+        tr = self.trace
+        if self.n % tr.every == 0:
+            tr.t.append(rec.t)
+            tr.theta.append(rec.theta_true)
+            tr.psi.append(rec.psi_true)
+            tr.theta_ref.append(rec.theta_ref)
+            tr.psi_ref.append(rec.psi_ref)
+            tr.u_theta.append(rec.u_theta)
+            tr.u_psi.append(rec.u_psi)
+            tr.phi.append(rec.phi)
+            tr.ise_theta.append(self.T * self.sq_th)
+            tr.ise_psi.append(self.T * self.sq_ps)
+        self.n += 1
+        return True
+
+
+class OfflineSupervisor(Supervisor):
+    """The supervisor of an offline run: ACTIVE from the first tick, and no sample or output
+    trigger (the simulation studies the controller, not the bench's safety limits; a diverged plant
+    ends the run through ``OfflineBackend``). Real-time side, as its base."""
+
+    def __init__(self, T: float) -> None:
+        super().__init__(T, arm_time=0.0)
+
+    def check_sample(self, tick, theta, psi, valid, age_ns, estop, watchdog) -> None:
+        """No sample trigger offline. Real-time side."""
+
+    def check_output(self, tick, u1, u2) -> None:
+        """No output trigger offline (a non-finite command diverges the plant). Real-time side."""
+
+
+class OfflineBackend(SimBackend):
+    """``sim://`` for an offline run: the plant advances on ACTIVE commands only (so it ends where the
+    last ACTIVE tick left it), and a plant that left |theta| < 1e3, |psi| < 1e6 (or went non-finite)
+    fails the write once, which ends the run."""
+
+    diverged = False
+
+    def __init__(self, cfg, scenario, seed: int = 0) -> None:
+        """Lifecycle side. The bench comes from this module's ``bench_from_config`` (the one place a
+        run is given another plant, as tests/test_batch.py does)."""
+        super().__init__(cfg, scenario, seed=seed)
+        self.bench = bench_from_config(cfg, scenario, seed=seed)
+
+    def write(self, cmd) -> None:
+        """Apply an ACTIVE command and advance the plant one period. Real-time side."""
+        if cmd.active and not self.diverged:
+            bench = self.bench
+            bench.actuate(cmd.u_theta, cmd.u_psi, cmd.phi)
+            bench.advance()
+            plant = bench.plant
+            if not (abs(plant.th) < 1e3 and abs(plant.ps) < 1e6):
+                self.diverged = True
+                raise BackendError("the simulated plant diverged")
+
+
+def build_loop(cfg: Config, scenario: ScenarioConfig, case: int, controller, backend, *,
+               supervisor, duration: float | None, ring=None, record=None) -> Loop:
+    """The daemon's loop over a simulated backend in lockstep, auto-armed, without mailbox, sidecar
+    or notifier: what ``simulate`` and ``sim --log`` run. Lifecycle side."""
+    return Loop(cfg=cfg, scenario=scenario, controller=controller, backend=backend,
+                supervisor=supervisor, servo=servo_from_config(cfg), phi_of=phi_case(case),
+                clock=SimClock(), ring=ring, record=record, duration=duration, auto_arm=True,
+                references=references(scenario))
+
+
 def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, *,
              seed: int = 0, actuation: str = "custom", duration: float | None = None,
              trace_every: int = 0, kernel: str = "fused") -> dict:
     """Run one closed-loop simulation and return its summary (and a ``trace`` when asked).
 
-    ``kernel="fused"`` runs the loop in ``tdfh_rt.sim.kernel`` when it covers the run (the ideal bench,
-    FFC or LQR, no trace): the same arithmetic in the same order, equal bit for bit, about twice as
-    fast. ``kernel="reference"`` always runs the object loop below, the daemon's sequence."""
+    ``kernel="fused"`` runs ``tdfh_rt.sim.kernel`` when it covers the run (the ideal bench, FFC or
+    LQR, no trace): equal bit for bit, several times faster. ``kernel="reference"`` always runs the
+    daemon's loop. Lifecycle side (it builds the objects, then runs offline)."""
     if kernel not in ("fused", "reference"):
         raise ValueError(f"kernel must be 'fused' or 'reference', got {kernel!r}")
     T = cfg.loop.period
@@ -61,72 +158,33 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
     n_ticks = int(round(dur / T))
     ctrl = make_controller(controller, cfg)
     ctrl.reset()
-    bench = bench_from_config(cfg, scenario, seed=seed)
-    ref_th, ref_ps = references(scenario)
-    phi_of = phi_case(case)
-    servo = servo_from_config(cfg)
-    servo_step = servo.step
-    trace = Trace(trace_every) if trace_every else None
-
-    sq_th = sq_ps = sq_th_true = sq_ps_true = 0.0
-    saturated = 0
-    lo = cfg.saturation.u_min
-    hi = cfg.saturation.u_max
+    backend = OfflineBackend(cfg, scenario, seed=seed)
+    bench = backend.bench
     plant = bench.plant
-    step = ctrl.step
-    sense = bench.sense
-    actuate = bench.actuate
-    advance = bench.advance
-    at_th = ref_th.at
-    at_ps = ref_ps.at
-    diverged = False
+    sink = TraceSink(trace_every, T) if trace_every else None
+    ref_th, ref_ps = references(scenario)
     wall0 = time.perf_counter()
-    k = 0
-    if kernel == "fused" and trace is None and simkernel.supported(ctrl, bench, ref_th, ref_ps):
-        sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = simkernel.run(
-            ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks, lo, hi)
-        loop_ticks = range(0)
+    if n_ticks == 0:
+        sq_th = sq_ps = sq_th_true = sq_ps_true = 0.0
+        saturated = ticks = 0
+        diverged = False
+    elif kernel == "fused" and sink is None and fused_kernel.supported(ctrl, bench, ref_th, ref_ps):
+        lo = cfg.saturation.u_min
+        hi = cfg.saturation.u_max
+        sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = fused_kernel.run(
+            ctrl, bench, servo_from_config(cfg), ref_th, ref_ps, phi_case(case), n_ticks, lo, hi)
+        ticks = k + 1
     else:
-        loop_ticks = range(n_ticks)
-    for k in loop_ticks:
-        t = k * T
-        sense()
-        th_m = bench.th_m
-        ps_m = bench.ps_m
-        r1, r1d, r1dd = at_th(t)
-        r2, r2d, r2dd = at_ps(t)
-        phi = servo_step(phi_of(t))
-        step(th_m, ps_m, r1, r1d, r1dd, r2, r2d, r2dd, phi)
-        u1 = ctrl.u_theta_raw
-        u2 = ctrl.u_psi_raw
-        if not (lo < u1 < hi and lo < u2 < hi):
-            saturated += 1
-        e1 = th_m - r1
-        e2 = ps_m - r2
-        sq_th += e1 * e1
-        sq_ps += e2 * e2
-        et1 = plant.th - r1
-        et2 = plant.ps - r2
-        sq_th_true += et1 * et1
-        sq_ps_true += et2 * et2
-        if trace is not None and k % trace.every == 0:
-            trace.t.append(t)
-            trace.theta.append(plant.th)
-            trace.psi.append(plant.ps)
-            trace.theta_ref.append(r1)
-            trace.psi_ref.append(r2)
-            trace.u_theta.append(ctrl.u_theta)
-            trace.u_psi.append(ctrl.u_psi)
-            trace.phi.append(phi)
-            trace.ise_theta.append(T * sq_th)
-            trace.ise_psi.append(T * sq_ps)
-        actuate(ctrl.u_theta, ctrl.u_psi, phi)
-        advance()
-        if not (abs(plant.th) < 1e3 and abs(plant.ps) < 1e6):
-            diverged = True
-            break
+        backend.url = f"sim://?seed={seed}"
+        loop = build_loop(cfg, scenario, case, ctrl, backend, supervisor=OfflineSupervisor(T),
+                          duration=dur, ring=sink, record=TickRecord() if sink else None)
+        loop.run()
+        sq_th, sq_ps = loop.sq_th, loop.sq_ps
+        sq_th_true, sq_ps_true = loop.sq_th_true, loop.sq_ps_true
+        saturated = loop.saturated
+        ticks = loop.active_ticks
+        diverged = backend.diverged
     wall = time.perf_counter() - wall0
-    ticks = k + 1 if n_ticks else 0
     out = {
         "scenario": scenario.name,
         "case": case,
@@ -149,6 +207,6 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
         if not math.isfinite(out[key]):
             out[key] = None
             out["diverged"] = True
-    if trace is not None:
-        out["trace"] = trace
+    if sink is not None:
+        out["trace"] = sink.trace
     return out
