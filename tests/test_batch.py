@@ -7,8 +7,8 @@ import pytest
 
 from tdfh_rt import config as C
 from tdfh_rt.sim import scalar as sim_mod
-from tdfh_rt.sim.batch import (ControllerSpec, LocalExecutor, RunSpec, chunks, make_executor, parse_executor,
-                           run_batches, simulate_batch)
+from tdfh_rt.sim.batch import ControllerSpec, RunSpec, simulate_batch
+from tdfh_rt.sim.executors import LocalExecutor, chunks, make_executor, parse_executor, run_batches
 from tdfh_rt.control.lqr import PAPER_K
 from tdfh_rt.control.model import PlantParams, steady_input
 from tdfh_rt.sim.plant import SimBench

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tdfh_rt import config as C
-from tdfh_rt.sim.batch import DaskExecutor, LocalExecutor
+from tdfh_rt.sim.executors import DaskExecutor, LocalExecutor
 from tdfh_rt.design.margins import ROBUST_PARAMS
 from tdfh_rt.design.study import draw_samples, format_table, robustness, run_held, run_stable, write_outputs
 
@@ -117,7 +117,7 @@ def test_dask_local_cluster_gives_the_local_results():
                                   dashboard_address=None) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
-        from tdfh_rt.sim.batch import make_executor
+        from tdfh_rt.sim.executors import make_executor
         ex = make_executor("dask://" + address[len("tcp://"):])
         assert isinstance(ex, DaskExecutor)
         with ex:

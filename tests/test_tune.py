@@ -11,7 +11,7 @@ import pytest
 from support import nonlinear_vs_linear
 from tdfh_rt import config as C
 from tdfh_rt.sim import plant as simplant
-from tdfh_rt.sim.batch import LocalExecutor
+from tdfh_rt.sim.executors import LocalExecutor
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.control.ffc import discrete_coefficients, nominal_closed_loop
 from tdfh_rt.design.margins import (Timing, gain_margins, loop_margins, phase_margin, robust_stability,

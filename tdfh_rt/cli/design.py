@@ -56,7 +56,7 @@ def _duration(v):
 
 
 def _executor(args):
-    from tdfh_rt.sim.batch import make_executor
+    from tdfh_rt.sim.executors import make_executor
     jobs = args.jobs if args.jobs else min(2, os.cpu_count() or 1)
     _positive_int(jobs, "--jobs", 1, 256)
     try:

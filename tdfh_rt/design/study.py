@@ -30,7 +30,8 @@ import time
 
 import numpy as np
 
-from tdfh_rt.sim.batch import RunSpec, build_controller, run_batches
+from tdfh_rt.sim.batch import RunSpec, build_controller
+from tdfh_rt.sim.executors import LocalExecutor, run_batches
 from tdfh_rt.design.margins import ROBUST_PARAMS, Timing, spectral_radius, tick_model
 
 TAIL_ERR_MAX = 0.5
@@ -93,7 +94,6 @@ def robustness(cfg, scenario, controllers, *, samples: int = 256, seed: int = 0,
     """Run the study; returns {"meta", "samples", "runs", "summary"} (JSON-ready)."""
     from tqdm import tqdm
 
-    from tdfh_rt.sim.batch import LocalExecutor
     n = samples
     smp = draw_samples(n, seed, spread, phi_max)
     nominal = cfg.plant.params()

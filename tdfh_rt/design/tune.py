@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tdfh_rt.sim.batch import ControllerSpec, RunSpec, simulate_batch
+from tdfh_rt.sim.executors import LocalExecutor
 from tdfh_rt.design.margins import THETAS, Timing, loop_margins, robust_stability
 
 CASES = (1, 2, 3, 4, 5)
@@ -389,7 +390,6 @@ def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int
     """Search each controller kind with its own seeded DE; generations of the kinds run side by side."""
     from tqdm import tqdm
 
-    from tdfh_rt.sim.batch import LocalExecutor
     objective = objective or Objective()
     constraints = constraints or Constraints()
     spaces = spaces or {"ffc": FFCSpace(), "lqr": LQRSpace()}
