@@ -22,7 +22,8 @@ import pytest
 from tdfh_rt.ipc import record as R
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.ipc.record import Mailbox, RecordRing, TickRecord
-from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
+from tdfh_rt.sidecar.consumers import CountingConsumer
+from tdfh_rt.sidecar.process import OLD_SPECS, Sidecar, SidecarError, resolve_spec
 
 CTL = ("import sys, tdfh_rt.cli.main as c\n"
        "if 'tdfh_rt.cli.ctl' not in c.COMMAND_MODULES: c.COMMAND_MODULES.append('tdfh_rt.cli.ctl')\n"
@@ -204,6 +205,29 @@ def test_bad_consumer_specs_are_refused(shm):
         Sidecar(ring, consumers=["nope"])
     with pytest.raises(SidecarError, match="no_such_module"):
         Sidecar(ring, consumers=["no_such_module:Thing"]).start()
+
+
+def test_the_consumer_specs_of_earlier_versions_still_resolve(shm):
+    """Older logs and scripts name consumers by their module before the package moved into folders
+    (tdfh_rt.mcaplog:McapLogger, ...): each maps to the class of the same name in its new home, and
+    a real sidecar builds and runs one given by its old name."""
+    import importlib
+    assert {"tdfh_rt.mcaplog:McapLogger", "tdfh_rt.consumers:StatusLine",
+            "tdfh_rt.telemetry:MavlinkTelemetry", "tdfh_rt.viz:FoxgloveLive",
+            "tdfh_rt.sidecar:CountingConsumer"} <= set(OLD_SPECS)
+    for old in OLD_SPECS:
+        mod, _, attr = resolve_spec(old).partition(":")
+        assert mod != old.partition(":")[0] and attr == old.partition(":")[2]
+        assert getattr(importlib.import_module(mod), attr).__name__ == attr
+    assert resolve_spec("counting") == "tdfh_rt.sidecar.consumers:CountingConsumer"
+    ring, _ = shm
+    sc = Sidecar(ring, consumers=["tdfh_rt.sidecar:CountingConsumer"]).start()
+    rec = TickRecord()
+    for i in range(10):
+        rec.seq = i
+        assert ring.push(rec)
+    summary = sc.stop()
+    assert summary["consumers"]["counting"]["received"] == 10
 
 
 def test_a_failing_consumer_is_reported_and_the_others_go_on(shm):

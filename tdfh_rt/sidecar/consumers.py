@@ -5,9 +5,9 @@ from __future__ import annotations
 import sys
 import time
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt.ipc import record
 
-_I = {n: i for i, n in enumerate(R.FIELD_NAMES)}
+_I = {n: i for i, n in enumerate(record.FIELD_NAMES)}
 
 
 class StatusLine:
@@ -33,7 +33,7 @@ class StatusLine:
                 self.worst_wake_us = w
             if r[_I["state"]] != self._state:
                 self._state = r[_I["state"]]
-                if self._state == R.STATE_ARMING:
+                if self._state == record.STATE_ARMING:
                     self._armed_at = r[_I["t_loop"]]
         now = time.monotonic()
         if now < self._next:
@@ -41,10 +41,10 @@ class StatusLine:
         self._next = now + self.period
         r = records[-1]
         s = r[_I["state"]]
-        st = R.STATE_NAMES[s] if s < 4 else "?"
-        if s == R.STATE_ARMING:
+        st = record.STATE_NAMES[s] if s < 4 else "?"
+        if s == record.STATE_ARMING:
             when = f"arming {r[_I['t_loop']] - self._armed_at:5.2f}s"
-        elif s == R.STATE_DISARMED:
+        elif s == record.STATE_DISARMED:
             when = "t       -  "
         else:
             when = f"t {r[_I['t']]:7.2f}s"
@@ -61,3 +61,52 @@ class StatusLine:
 
     def close(self) -> dict:
         return {"lines": self.lines}
+
+
+class CountingConsumer:
+    """Counts records and checks that ``seq`` goes up by exactly 1 within what it received.
+
+    ``gaps`` counts the places where it does not, and ``missing`` the records those gaps skipped.
+    A jump into a record flagged ``FLAG_OVERRUN`` is the loop skipping late slots (it did not tick,
+    so there was no record to lose): it goes to ``skipped`` and ``skipped_ticks`` instead. The ring's
+    ``dropped`` counter stays the authoritative count of records the loop could not hand off.
+    """
+
+    name = "counting"
+    _FLAGS = record.FIELD_INDEX["flags"]
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.gaps = 0
+        self.missing = 0
+        self.skipped = 0
+        self.skipped_ticks = 0
+        self.first_seq: int | None = None
+        self.last_seq: int | None = None
+
+    def consume(self, records) -> None:
+        if not records:
+            return
+        last = self.last_seq
+        if last is None:
+            self.first_seq = records[0][0]
+            last = self.first_seq - 1
+        fi = self._FLAGS
+        for rec in records:
+            s = rec[0]
+            if s != last + 1:
+                if s > last + 1 and len(rec) > fi and rec[fi] & record.FLAG_OVERRUN:
+                    self.skipped += 1
+                    self.skipped_ticks += s - last - 1
+                else:
+                    self.gaps += 1
+                    if s > last + 1:
+                        self.missing += s - last - 1
+            last = s
+        self.received += len(records)
+        self.last_seq = last
+
+    def close(self) -> dict:
+        return {"received": self.received, "gaps": self.gaps, "missing": self.missing,
+                "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
+                "first_seq": self.first_seq, "last_seq": self.last_seq}

@@ -55,7 +55,7 @@ import threading
 import time
 from pathlib import Path
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt.ipc import record
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
@@ -151,63 +151,27 @@ def default_socket(configured: str = "", *, create: bool = False) -> str:
     return os.path.join(folder, "ctl.sock")
 
 
-# --------------------------------------------------------------------------------------------------
-# consumers
-# --------------------------------------------------------------------------------------------------
-
-class CountingConsumer:
-    """Counts records and checks that ``seq`` goes up by exactly 1 within what it received.
-
-    ``gaps`` counts the places where it does not, and ``missing`` the records those gaps skipped.
-    A jump into a record flagged ``FLAG_OVERRUN`` is the loop skipping late slots (it did not tick,
-    so there was no record to lose): it goes to ``skipped`` and ``skipped_ticks`` instead. The ring's
-    ``dropped`` counter stays the authoritative count of records the loop could not hand off.
-    """
-
-    name = "counting"
-    _FLAGS = R.FIELD_INDEX["flags"]
-
-    def __init__(self) -> None:
-        self.received = 0
-        self.gaps = 0
-        self.missing = 0
-        self.skipped = 0
-        self.skipped_ticks = 0
-        self.first_seq: int | None = None
-        self.last_seq: int | None = None
-
-    def consume(self, records) -> None:
-        if not records:
-            return
-        last = self.last_seq
-        if last is None:
-            self.first_seq = records[0][0]
-            last = self.first_seq - 1
-        fi = self._FLAGS
-        for rec in records:
-            s = rec[0]
-            if s != last + 1:
-                if s > last + 1 and len(rec) > fi and rec[fi] & R.FLAG_OVERRUN:
-                    self.skipped += 1
-                    self.skipped_ticks += s - last - 1
-                else:
-                    self.gaps += 1
-                    if s > last + 1:
-                        self.missing += s - last - 1
-            last = s
-        self.received += len(records)
-        self.last_seq = last
-
-    def close(self) -> dict:
-        return {"received": self.received, "gaps": self.gaps, "missing": self.missing,
-                "skipped": self.skipped, "skipped_ticks": self.skipped_ticks,
-                "first_seq": self.first_seq, "last_seq": self.last_seq}
-
-
 #: consumer names usable in ``Sidecar(consumers=[...])``; values are "module:attr", imported lazily
 CONSUMERS: dict[str, str] = {
-    "counting": "tdfh_rt.sidecar.process:CountingConsumer",
+    "counting": "tdfh_rt.sidecar.consumers:CountingConsumer",
 }
+
+#: "module:attr" spec strings of earlier versions (as older logs and scripts name them) -> their
+#: home now; ``build_consumer`` and ``check_consumer_spec`` accept both
+OLD_SPECS: dict[str, str] = {
+    "tdfh_rt.mcaplog:McapLogger": "tdfh_rt.sidecar.mcaplog:McapLogger",
+    "tdfh_rt.consumers:StatusLine": "tdfh_rt.sidecar.consumers:StatusLine",
+    "tdfh_rt.telemetry:MavlinkTelemetry": "tdfh_rt.sidecar.telemetry:MavlinkTelemetry",
+    "tdfh_rt.viz:FoxgloveLive": "tdfh_rt.sidecar.foxglove:FoxgloveLive",
+    "tdfh_rt.sidecar:CountingConsumer": "tdfh_rt.sidecar.consumers:CountingConsumer",
+    "tdfh_rt.sidecar.process:CountingConsumer": "tdfh_rt.sidecar.consumers:CountingConsumer",
+}
+
+
+def resolve_spec(spec: str) -> str:
+    """A registered name or an old "module:attr" spec -> the "module:attr" spec of today."""
+    spec = CONSUMERS.get(spec, spec)
+    return OLD_SPECS.get(spec, spec)
 
 
 def _resolve_path(spec: str):
@@ -244,7 +208,7 @@ def build_consumer(spec):
     if isinstance(spec, tuple):
         spec, kwargs = spec
     if isinstance(spec, str):
-        factory = _resolve_path(CONSUMERS.get(spec, spec))
+        factory = _resolve_path(resolve_spec(spec))
     else:
         factory = spec
     consumer = factory(**kwargs)
@@ -488,7 +452,7 @@ class ControlServer:
 # --------------------------------------------------------------------------------------------------
 
 _COMMANDS = ("arm", "disarm", "stop", "status", "mode")
-_SIMPLE = {"arm": R.ARM, "disarm": R.DISARM, "stop": R.STOP}
+_SIMPLE = {"arm": record.ARM, "disarm": record.DISARM, "stop": record.STOP}
 
 
 class ConsumerLink:
@@ -520,8 +484,8 @@ class _SidecarCore:
 
     def __init__(self, cfg: dict) -> None:
         self.cfg = cfg
-        self.ring = R.RecordRing.attach(cfg["ring"])
-        self.mailbox = R.Mailbox.attach(cfg["mailbox"]) if cfg["mailbox"] else None
+        self.ring = record.RecordRing.attach(cfg["ring"])
+        self.mailbox = record.Mailbox.attach(cfg["mailbox"]) if cfg["mailbox"] else None
         self.consumers: list[tuple[str, object]] = []
         self.errors: dict[str, str] = {}
         self.server = None
@@ -664,11 +628,11 @@ class _SidecarCore:
         st = {"state": None, "mode": None, "seq": None, "t_loop": None, "t": None}
         rec = self.latest
         if rec is not None:
-            d = R.as_dict(rec)
+            d = record.as_dict(rec)
             s, m = d["state"], d["mode"]
             st = {
-                "state": R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else f"unknown({s})",
-                "mode": R.MODE_NAMES[m] if m < len(R.MODE_NAMES) else f"unknown({m})",
+                "state": record.STATE_NAMES[s] if s < len(record.STATE_NAMES) else f"unknown({s})",
+                "mode": record.MODE_NAMES[m] if m < len(record.MODE_NAMES) else f"unknown({m})",
                 "seq": d["seq"], "t_loop": d["t_loop"], "t": d["t"],
                 "theta": d["theta"], "psi": d["psi"],
                 "theta_ref": d["theta_ref"], "psi_ref": d["psi_ref"],
@@ -676,7 +640,7 @@ class _SidecarCore:
                 "u_theta": d["u_theta"], "u_psi": d["u_psi"], "phi": d["phi"],
                 "pulse_mr": d["pulse_mr"], "pulse_tr": d["pulse_tr"], "pulse_servo": d["pulse_servo"],
                 "theta_true": d["theta_true"], "psi_true": d["psi_true"],
-                "flags": R.flag_names(d["flags"]),
+                "flags": record.flag_names(d["flags"]),
                 "wake_us": d["wake_ns"] / 1000.0, "compute_us": d["compute_ns"] / 1000.0,
                 "completion_us": d["completion_ns"] / 1000.0,
                 "sample_age_us": d["sample_age_ns"] / 1000.0,
@@ -718,14 +682,14 @@ class _SidecarCore:
         if cmd in _SIMPLE:
             return self.forward(cmd, _SIMPLE[cmd])
         mode = req.get("mode")
-        if mode not in R.MODE_NAMES:
+        if mode not in record.MODE_NAMES:
             return {"ok": False, "error": f"mode: {_show(mode)} is not a mode "
-                                          f"(allowed: {', '.join(R.MODE_NAMES)})"}
-        code = R.MODE_NAMES.index(mode)
-        if code != R.MODE_SETPOINT:
+                                          f"(allowed: {', '.join(record.MODE_NAMES)})"}
+        code = record.MODE_NAMES.index(mode)
+        if code != record.MODE_SETPOINT:
             if "theta" in req or "psi" in req:
                 return {"ok": False, "error": f"mode {mode}: takes no theta/psi (only setpoint does)"}
-            return self.forward(cmd, R.MODE, code)
+            return self.forward(cmd, record.MODE, code)
         args = []
         for key in ("theta", "psi"):
             v = req.get(key)
@@ -733,22 +697,22 @@ class _SidecarCore:
                 return {"ok": False, "error": f"mode setpoint: '{key}' must be a finite number in rad, "
                                               f"got {_show(v)}"}
             args.append(float(v))
-        return self.forward(cmd, R.MODE, code, args[0], args[1])
+        return self.forward(cmd, record.MODE, code, args[0], args[1])
 
     def forward(self, cmd: str, code: int, mode: int = 0, a1: float = 0.0, a2: float = 0.0, *,
                 detail: str = "", source: str = "ctl") -> dict:
         if self.mailbox is None:
             return {"ok": False, "error": f"{cmd}: this daemon takes no commands"}
         if self.closing:
-            return {"ok": False, "error": R.REASONS[R.REFUSED_SHUTTING_DOWN]}
+            return {"ok": False, "error": record.REASONS[record.REFUSED_SHUTTING_DOWN]}
         # the socket is up before the loop's first tick (real-time setup, mlockall): a command that
         # comes that early waits for the loop to run instead of timing out in the mailbox
         give_up = time.monotonic() + LOOP_START_WAIT_S
         while self.ring.written == 0 and time.monotonic() < give_up and not self.closing:
             time.sleep(0.01)
         ok, reason = self.mailbox.send(code, mode, a1, a2, timeout=self.cfg["mailbox_timeout"])
-        if not detail and code == R.MODE and mode < len(R.MODE_NAMES):
-            detail = R.MODE_NAMES[mode] + (f" {a1:g} {a2:g}" if mode == R.MODE_SETPOINT else "")
+        if not detail and code == record.MODE and mode < len(record.MODE_NAMES):
+            detail = record.MODE_NAMES[mode] + (f" {a1:g} {a2:g}" if mode == record.MODE_SETPOINT else "")
         what = f"{source}: {cmd}" + (f" {detail}" if detail else "")
         self.note("command", f"{what}: accepted" if ok else f"{what}: refused: {reason}")
         if ok:
@@ -786,7 +750,7 @@ def _child_main(cfg: dict, conn) -> None:
         _leave_realtime(cfg["cpus"])
         core = _SidecarCore(cfg)
     except Exception as e:
-        msg = str(e) if isinstance(e, (SidecarError, R.RingError)) else f"{type(e).__name__}: {e}"
+        msg = str(e) if isinstance(e, (SidecarError, record.RingError)) else f"{type(e).__name__}: {e}"
         try:
             conn.send({"error": msg})
         except OSError:
