@@ -33,7 +33,7 @@ import json
 import math
 import time
 
-from tdfh_rt.ipc import record as R
+from tdfh_rt.ipc import record
 
 SIGNALS_TOPIC = "/tdfh/signals"
 LOG_TOPIC = "/tdfh/log"
@@ -261,10 +261,10 @@ class VizTopics:
         self.reasons = tuple(reasons)
         self.name = name
         self.counts = {t: 0 for t in topics(self.decimation)}
-        self._idx = tuple(R.FIELD_INDEX[n] for n in SIGNAL_FIELDS)
+        self._idx = tuple(record.FIELD_INDEX[n] for n in SIGNAL_FIELDS)
         self._names = SIGNAL_FIELDS
         self._ints = tuple(n in _INTS for n in SIGNAL_FIELDS)
-        I = R.FIELD_INDEX
+        I = record.FIELD_INDEX
         self._i_seq, self._i_state, self._i_flags = I["seq"], I["state"], I["flags"]
         self._i_tloop, self._i_wake, self._i_compl = I["t_loop"], I["wake_ns"], I["completion_ns"]
         self._i_theta, self._i_psi, self._i_phi = I["theta"], I["psi"], I["phi"]
@@ -304,7 +304,7 @@ class VizTopics:
             v = r[i]
             d[name] = v if is_int or math.isfinite(v) else None
         s = r[self._i_state]
-        d["state_name"] = R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s)
+        d["state_name"] = record.STATE_NAMES[s] if s < len(record.STATE_NAMES) else str(s)
         d["wake_us"] = r[self._i_wake] / 1000.0
         d["wake_max_us"] = max(wake_max, r[self._i_wake]) / 1000.0
         d["completion_us"] = r[self._i_compl] / 1000.0
@@ -317,7 +317,7 @@ class VizTopics:
         s = r[self._i_state]
         w, c = r[self._i_wake], r[self._i_compl]
         text = _SIGNALS_TEMPLATE % (*(r[i] for i in self._idx),
-                                    R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s),
+                                    record.STATE_NAMES[s] if s < len(record.STATE_NAMES) else str(s),
                                     w / 1000.0, max(wake_max, w) / 1000.0,
                                     c / 1000.0, max(compl_max, c) / 1000.0)
         if "nan" in text or "inf" in text:     # no field name or state name holds either
@@ -342,7 +342,7 @@ class VizTopics:
             t_loop = r[i_tloop]
             if self._last_seq is not None and seq > self._last_seq + 1:
                 n = seq - self._last_seq - 1
-                if r[self._i_flags] & R.FLAG_OVERRUN:
+                if r[self._i_flags] & record.FLAG_OVERRUN:
                     self.log(WARNING, f"late wake: {n} slot(s) skipped", t_loop)
                 else:
                     self.log(WARNING, f"{n} record(s) lost before tick {seq}", t_loop)
@@ -350,8 +350,8 @@ class VizTopics:
             self._t_loop = t_loop
             state = r[i_state]
             if state != self._last_state:
-                name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
-                if state == R.STATE_FAILSAFE:
+                name = record.STATE_NAMES[state] if state < len(record.STATE_NAMES) else str(state)
+                if state == record.STATE_FAILSAFE:
                     code = r[self._i_flags] >> REASON_SHIFT
                     why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
                     self.log(ERROR, f"FAILSAFE: {why}", t_loop)
@@ -378,9 +378,9 @@ class VizTopics:
         r = self._last
         if r is not None and r[self._i_seq] != self._last_sent:
             self._signals(r)
-        self.log(INFO, "run ended" + (f" in {R.STATE_NAMES[self._last_state]}"
+        self.log(INFO, "run ended" + (f" in {record.STATE_NAMES[self._last_state]}"
                                       if self._last_state is not None and
-                                      self._last_state < len(R.STATE_NAMES) else ""), self._t_loop)
+                                      self._last_state < len(record.STATE_NAMES) else ""), self._t_loop)
 
 
 # ------------------------------------------------------------------------------- live

@@ -46,7 +46,7 @@ from pathlib import Path
 import orjson
 
 from tdfh_rt import __version__
-from tdfh_rt.ipc import record as R
+from tdfh_rt.ipc import record
 from tdfh_rt.sidecar.process import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"
@@ -64,7 +64,7 @@ _INT = set("BHIQq")
 
 def tick_schema() -> dict:
     props = {}
-    for name, code in R.RECORD_FIELDS:
+    for name, code in record.RECORD_FIELDS:
         props[name] = {"type": "integer"} if code in _INT else {"type": ["number", "null"]}
     props["state_name"] = {"type": "string"}
     return {"type": "object", "title": "tdfh.Tick", "properties": props}
@@ -198,13 +198,13 @@ class McapLogger:
         self._last_seq = None
         self._last_tloop = 0.0
         self._last_state = None
-        self._names = R.FIELD_NAMES
-        self._float_idx = [i for i, (_, code) in enumerate(R.RECORD_FIELDS) if code not in _INT]
-        self._i_seq = R.FIELD_INDEX["seq"]
-        self._i_state = R.FIELD_INDEX["state"]
-        self._i_flags = R.FIELD_INDEX["flags"]
-        self._i_tloop = R.FIELD_INDEX["t_loop"]
-        self._i_sseq = R.FIELD_INDEX["sample_seq"]
+        self._names = record.FIELD_NAMES
+        self._float_idx = [i for i, (_, code) in enumerate(record.RECORD_FIELDS) if code not in _INT]
+        self._i_seq = record.FIELD_INDEX["seq"]
+        self._i_state = record.FIELD_INDEX["state"]
+        self._i_flags = record.FIELD_INDEX["flags"]
+        self._i_tloop = record.FIELD_INDEX["t_loop"]
+        self._i_sseq = record.FIELD_INDEX["sample_seq"]
         self.samples_lost = 0     # MCU samples the link lost (sample_seq jumps)
         self._lost_pending = 0    # ... not reported in a 'link' event yet
         self._lost_since = 0.0    # t_loop of the last 'link' event
@@ -268,7 +268,7 @@ class McapLogger:
             seq = r[i_seq]
             if self._last_seq is not None and seq != self._last_seq + 1:
                 n = seq - self._last_seq - 1
-                if n > 0 and r[i_flags] & R.FLAG_OVERRUN:
+                if n > 0 and r[i_flags] & record.FLAG_OVERRUN:
                     # the loop woke late and skipped these slots: no tick ran, nothing is missing
                     self.skipped += 1
                     self.skipped_ticks += n
@@ -290,8 +290,8 @@ class McapLogger:
                 self._link_event(seq, r[i_tloop])
             state = r[i_state]
             if state != self._last_state:
-                name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
-                if state == R.STATE_FAILSAFE:
+                name = record.STATE_NAMES[state] if state < len(record.STATE_NAMES) else str(state)
+                if state == record.STATE_FAILSAFE:
                     code = r[i_flags] >> REASON_SHIFT
                     why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
                     self._event(seq, r[i_tloop], "failsafe", why)
@@ -306,7 +306,7 @@ class McapLogger:
             if bad:
                 d["flags"] = r[i_flags] | FLAG_NULLS
                 self.nulls += 1
-            d["state_name"] = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
+            d["state_name"] = record.STATE_NAMES[state] if state < len(record.STATE_NAMES) else str(state)
             ns = t0 + int(r[i_tloop] * 1e9)
             add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d))
             self.messages += 1
