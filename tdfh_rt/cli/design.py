@@ -325,7 +325,7 @@ def register(sub) -> None:
     e.add_argument("--out", metavar="DIR", help="write table.md, results.json and ise_vs_effort.png there")
     e.set_defaults(func=cmd_study_effort)
 
-    from tdfh_rt.design.identify_study import register as register_identify_study
+    from tdfh_rt.cli.identify import register_identify_study
     register_identify_study(ss)
 
     def no_study(args) -> int:

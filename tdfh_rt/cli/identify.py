@@ -1,10 +1,20 @@
-"""The ``identify`` subcommand's arguments (registered by ``tdfh_rt.cli.main`` through COMMAND_MODULES).
+"""The ``identify`` and ``study identify`` commands: their arguments, checks and output.
 
-Apart from ``tdfh_rt.design.identify`` so that building the parser (``tdfh-rt --help``, every command's
-start-up) does not import numpy; the command itself is ``tdfh_rt.design.identify.cmd_identify``.
+The fits themselves are ``tdfh_rt.design.identify`` and ``tdfh_rt.design.identify_study``; the
+numeric modules are imported when a command runs, so building the parser (``tdfh-rt --help``) imports
+no numpy. See docs/identification.md.
 """
 
 from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+
+from tdfh_rt.cli.main import UsageError, _writable_dir, _writable_file
+from tdfh_rt.design import identify_study
+from tdfh_rt.fileio import write_atomic
 
 
 def register(sub) -> None:
@@ -25,9 +35,119 @@ def register(sub) -> None:
     p.add_argument("--strict", action="store_true", help="exit 1 (and write no --out) on any warning")
     p.add_argument("--out", metavar="FILE", help="write the [plant] section as TOML")
     p.add_argument("--json", action="store_true", help="the fit as one JSON document")
-    p.set_defaults(func=_cmd_identify)
+    p.set_defaults(func=cmd_identify)
 
 
-def _cmd_identify(args) -> int:
-    from tdfh_rt.design.identify import cmd_identify
-    return cmd_identify(args)
+def cmd_identify(args) -> int:
+    from tdfh_rt.design.identify import (  # lazy: numpy and scipy, kept off tdfh-rt --help
+        IdentifyError, format_report, identify, plant_toml)
+    from tdfh_rt.logs.reader import LogError, load  # lazy: numpy, kept off tdfh-rt --help
+    if not (0 < args.mass <= 50):
+        raise UsageError(f"--mass: {args.mass} kg (allowed: 0 < m <= 50)")
+    if not (0 < args.length <= 2):
+        raise UsageError(f"--length: {args.length} m (allowed: 0 < L <= 2)")
+    if not (0 < args.g <= 20):
+        raise UsageError(f"--g: {args.g} (allowed: 0 < g <= 20)")
+    if not (0 <= args.lag <= 2):
+        raise UsageError(f"--lag: {args.lag} s (allowed: 0 <= S <= 2)")
+    if not (0 <= args.esc_hold_ticks <= 1000):
+        raise UsageError(f"--esc-hold-ticks: {args.esc_hold_ticks} (allowed: 0-1000)")
+    if not (0 <= args.delay_ticks <= 100):
+        raise UsageError(f"--delay-ticks: {args.delay_ticks} (allowed: 0-100)")
+    out = _writable_file(args.out, "--out") if args.out else None
+    compare = None
+    if args.config:
+        from tdfh_rt.config import load_file  # lazy: pydantic and numpy, kept off tdfh-rt --help
+        compare = load_file(args.config).plant.model_dump()
+    try:
+        logs = [load(f) for f in args.files]
+    except LogError as e:
+        raise UsageError(str(e)) from None
+    for f, lg in zip(args.files, logs):
+        if not isinstance(lg.config, dict) or "loop" not in (lg.config.get("config") or {}):
+            raise UsageError(f"{f}: not a tdfh-rt run log (no loop settings in its config)")
+    if len(set(args.files)) != len(args.files):
+        raise UsageError("the same log is given twice: each run counts once")
+    try:
+        r = identify(logs, args.mass, args.length, args.g, delay=args.delay_ticks,
+                     hold=args.esc_hold_ticks, lag=args.lag, compare=compare, names=list(args.files))
+    except IdentifyError as e:
+        raise UsageError(f"identify: {e}") from None
+    wrote = None
+    if out is not None and not (args.strict and r.warnings):
+        if out.exists():
+            shutil.copy2(out, out.with_name(out.name + ".bak"))
+        write_atomic(out, plant_toml(r, args.mass, args.length, args.g))
+        wrote = out
+    code = 1 if (args.strict and r.warnings) else 0
+    if args.json:
+        print(json.dumps({"values": r.values, "ci95": r.ci95, "least_squares": r.ls_values,
+                          "windows": r.windows, "held_out": r.held_out,
+                          "validation_fit_percent": {k: {"pitch": a, "yaw": b}
+                                                     for k, (a, b) in r.validation.items()},
+                          "undetermined": r.undetermined, "per_log": r.per_log,
+                          "warnings": r.warnings, "residual_rms": r.residual_rms,
+                          "out": str(wrote) if wrote else None}))
+        return code
+    print(format_report(r, len(logs), args.mass, args.length))
+    if wrote is not None:
+        print(f"wrote {wrote}" + (f" (the previous file is {wrote.name}.bak)"
+                                  if wrote.with_name(wrote.name + ".bak").exists() else ""))
+    elif out is not None:
+        print(f"not written: {out} (--strict and warnings)")
+    return code
+
+
+def register_identify_study(ss) -> None:
+    """``study identify`` under the ``study`` command (called by ``tdfh_rt.cli.design``)."""
+    p = ss.add_parser("identify", help="coverage and accuracy of identify over seeded runs on several plants")
+    p.add_argument("--seeds", type=int, default=20, help="noise seeds per plant (default 20)")
+    p.add_argument("--first-seed", type=int, default=1, help="the first seed (default 1)")
+    p.add_argument("--plants", default=",".join(identify_study.PLANTS), metavar="NAME[,NAME...]",
+                   help=f"plants (default {','.join(identify_study.PLANTS)})")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each run (default 60)")
+    p.add_argument("--one-run-seeds", type=int, default=5, metavar="N",
+                   help="also identify the chirp run alone for the first N seeds of each plant (default 5)")
+    p.add_argument("--jobs", type=int, default=1, help="cases in parallel (default 1)")
+    p.add_argument("--out", metavar="DIR", help="keep the logs and each case's result there (reused by "
+                   "the next study with the same code) and write results.json and table.md")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    p.set_defaults(func=cmd_study_identify)
+
+
+def cmd_study_identify(args) -> int:
+    plants = [p for p in args.plants.split(",") if p]
+    bad = [p for p in plants if p not in identify_study.PLANTS]
+    if bad or not plants:
+        raise UsageError(f"--plants: {','.join(bad) or 'empty'} (allowed: {', '.join(identify_study.PLANTS)})")
+    if not 1 <= args.seeds <= 1000:
+        raise UsageError(f"--seeds: {args.seeds} (allowed: 1-1000)")
+    if not 0 <= args.first_seed <= 10 ** 6:
+        raise UsageError(f"--first-seed: {args.first_seed} (allowed: 0-1000000)")
+    if not 20 <= args.duration <= 600:
+        raise UsageError(f"--duration: {args.duration} s (allowed: 20-600)")
+    if not 0 <= args.one_run_seeds <= args.seeds:
+        raise UsageError(f"--one-run-seeds: {args.one_run_seeds} (allowed: 0-{args.seeds}, the --seeds)")
+    if not 1 <= args.jobs <= 64:
+        raise UsageError(f"--jobs: {args.jobs} (allowed: 1-64)")
+
+    def progress(i, n):
+        print(f"\rstudy identify: {i}/{n} cases", end="" if i < n else "\n", file=sys.stderr, flush=True)
+
+    def go(folder):
+        return identify_study.study(args.seeds, plants, args.duration, folder, args.jobs, args.one_run_seeds,
+                     args.first_seed, progress)
+
+    if args.out:
+        d = _writable_dir(args.out, "--out")
+        res = go(str(d))
+        write_atomic(d / "results.json", json.dumps(res, indent=1))
+        write_atomic(d / "table.md", identify_study.format_tables(res) + "\n")
+    else:
+        with tempfile.TemporaryDirectory(prefix="tdfh-study-identify-") as tmp:
+            res = go(tmp)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(identify_study.format_tables(res))
+    return 0

@@ -31,11 +31,12 @@ the signal that was too small and the run to add.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from tdfh_rt.control.actuation import pulse_to_u, pulse_us
 
 PARAMS = ("J_theta", "J_psi", "B_theta", "B_psi", "k_tt", "k_pt", "k_pp", "k_tp")
 #: which signal each parameter's column is made of (for the "not enough excitation" message)
@@ -97,7 +98,6 @@ def actuator(u: np.ndarray, T: float, delay: int = 0, hold: int = 0, lag: float 
     """What the rotors produced for the logged commands of one ACTIVE stretch (tick 0 = its start):
     ``delay`` ticks of transport, an ESC that latches the pulse (rounded to whole us) every ``hold``
     ticks, and a first-order thrust lag ``lag`` s. The same discrete model as the simulated bench."""
-    from tdfh_rt.control.actuation import pulse_to_u, pulse_us
     x = np.asarray(u, dtype=float)
     if delay:
         x = np.concatenate([np.zeros(delay), x[:-delay]])
@@ -110,7 +110,7 @@ def actuator(u: np.ndarray, T: float, delay: int = 0, hold: int = 0, lag: float 
             held[k] = v
         x = held
     if lag > 0:
-        from scipy.signal import lfilter
+        from scipy.signal import lfilter  # lazy: scipy, kept off --help and the run start-up
         beta = 1.0 - math.exp(-T / lag)
         x = lfilter([beta], [1.0, -(1.0 - beta)], x)   # y[k] = y[k-1] + beta (x[k] - y[k-1])
     return x
@@ -126,7 +126,7 @@ def regressors(ticks: list[dict], m: float, L: float, g: float, T: float, cutoff
     differences of the filtered angles, and the filtered equation holds exactly for the linear terms.
     Only inside the small nonlinear terms (Coriolis, D(q)'s cos^2) are smoothed angles used.
     """
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import butter, sosfiltfilt  # lazy: scipy, kept off --help and the run start-up
     sos = butter(4, cutoff_hz, fs=1.0 / T, output="sos")
     trim = int(round(trim_s / T))
 
@@ -262,7 +262,7 @@ class Windows:
 def windows(logs, *, delay: int = 0, hold: int = 0, lag: float = 0.0, window_s: float = WINDOW_S) -> Windows:
     """Cut the ACTIVE stretches of every log into windows, with the rotor outputs of the actuator
     model computed over each whole stretch (so the ESC phase and the lag state are right)."""
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import butter, sosfiltfilt  # lazy: scipy, kept off --help and the run start-up
     parts = {k: [] for k in ("th", "ps", "r1", "r2", "sphi", "cphi", "x0", "log")}
     for li, log in enumerate(logs):
         cfg = log.config["config"]
@@ -453,7 +453,7 @@ def _blocks(r, Jp, Jx, sig):
 def sandwich_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
     """95 % half-widths from the cluster-robust covariance H^-1 (sum s_w s_w^T) H^-1 n/(n-1), with
     a Student t quantile on n - 1 degrees of freedom (n windows)."""
-    from scipy.special import stdtrit
+    from scipy.special import stdtrit  # lazy: scipy, kept off --help and the run start-up
     n = len(sw)
     Hinv = np.linalg.pinv(Hw.sum(axis=0))
     s = sw - sw.mean(axis=0)
@@ -730,66 +730,3 @@ def format_report(r: Identified, n_logs: int, m: float, L: float) -> str:
     if not r.warnings:
         out.append("no warnings: every parameter determined, the fit is good and the runs agree")
     return "\n".join(out)
-
-
-# ---------------------------------------------------------------------------------------- CLI
-
-def cmd_identify(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_file
-    from tdfh_rt.logs.reader import LogError, load
-    if not (0 < args.mass <= 50):
-        raise UsageError(f"--mass: {args.mass} kg (allowed: 0 < m <= 50)")
-    if not (0 < args.length <= 2):
-        raise UsageError(f"--length: {args.length} m (allowed: 0 < L <= 2)")
-    if not (0 < args.g <= 20):
-        raise UsageError(f"--g: {args.g} (allowed: 0 < g <= 20)")
-    if not (0 <= args.lag <= 2):
-        raise UsageError(f"--lag: {args.lag} s (allowed: 0 <= S <= 2)")
-    if not (0 <= args.esc_hold_ticks <= 1000):
-        raise UsageError(f"--esc-hold-ticks: {args.esc_hold_ticks} (allowed: 0-1000)")
-    if not (0 <= args.delay_ticks <= 100):
-        raise UsageError(f"--delay-ticks: {args.delay_ticks} (allowed: 0-100)")
-    out = _writable_file(args.out, "--out") if args.out else None
-    compare = None
-    if args.config:
-        from tdfh_rt.config import load_file
-        compare = load_file(args.config).plant.model_dump()
-    try:
-        logs = [load(f) for f in args.files]
-    except LogError as e:
-        raise UsageError(str(e)) from None
-    for f, lg in zip(args.files, logs):
-        if not isinstance(lg.config, dict) or "loop" not in (lg.config.get("config") or {}):
-            raise UsageError(f"{f}: not a tdfh-rt run log (no loop settings in its config)")
-    if len(set(args.files)) != len(args.files):
-        raise UsageError("the same log is given twice: each run counts once")
-    try:
-        r = identify(logs, args.mass, args.length, args.g, delay=args.delay_ticks,
-                     hold=args.esc_hold_ticks, lag=args.lag, compare=compare, names=list(args.files))
-    except IdentifyError as e:
-        raise UsageError(f"identify: {e}") from None
-    wrote = None
-    if out is not None and not (args.strict and r.warnings):
-        from tdfh_rt.fileio import write_atomic
-        if out.exists():
-            import shutil
-            shutil.copy2(out, out.with_name(out.name + ".bak"))
-        write_atomic(out, plant_toml(r, args.mass, args.length, args.g))
-        wrote = out
-    code = 1 if (args.strict and r.warnings) else 0
-    if args.json:
-        print(json.dumps({"values": r.values, "ci95": r.ci95, "least_squares": r.ls_values,
-                          "windows": r.windows, "held_out": r.held_out,
-                          "validation_fit_percent": {k: {"pitch": a, "yaw": b}
-                                                     for k, (a, b) in r.validation.items()},
-                          "undetermined": r.undetermined, "per_log": r.per_log,
-                          "warnings": r.warnings, "residual_rms": r.residual_rms,
-                          "out": str(wrote) if wrote else None}))
-        return code
-    print(format_report(r, len(logs), args.mass, args.length))
-    if wrote is not None:
-        print(f"wrote {wrote}" + (f" (the previous file is {wrote.name}.bak)"
-                                  if wrote.with_name(wrote.name + ".bak").exists() else ""))
-    elif out is not None:
-        print(f"not written: {out} (--strict and warnings)")
-    return code

@@ -16,6 +16,7 @@ holds one plant for both.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -23,10 +24,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-# tdfh_rt.design.identify (numpy) is imported where it is used: `tdfh-rt --help` registers this command
-# and should not pay for numpy
+from tdfh_rt.fileio import write_atomic
+
 
 #: factors on Table 1; each perturbed plant moves every constant by 15-30 %, in mixed directions
 PLANTS: dict[str, dict[str, float]] = {
@@ -42,8 +44,8 @@ WORST_MAX = 5.0     # % worst error
 
 
 def true_plant(name: str) -> dict[str, float]:
-    from tdfh_rt.design.identify import PARAMS
-    from tdfh_rt.control.model import PlantParams
+    from tdfh_rt.design.identify import PARAMS  # lazy: numpy, off --help
+    from tdfh_rt.control.model import PlantParams  # lazy: numpy, off --help
     base = PlantParams()
     f = PLANTS[name]
     return {k: getattr(base, k) * f.get(k, 1.0) for k in PARAMS}
@@ -76,13 +78,13 @@ def record(kind: str, plant: str, seed: int, duration: float, folder: Path) -> P
 
 def actuator_model() -> dict:
     """The actuator flags matching ``sim://?actuation=realistic`` (the config's REALISTIC set)."""
-    from tdfh_rt.config import REALISTIC, Config
+    from tdfh_rt.config import REALISTIC, Config  # lazy: pydantic, kept off tdfh-rt --help
     return dict(lag=REALISTIC["rotor_lag"], hold=Config().actuation.esc_period_ticks,
                 delay=REALISTIC["input_delay"])
 
 
 def _score(res, truth: dict) -> dict:
-    from tdfh_rt.design.identify import PARAMS
+    from tdfh_rt.design.identify import PARAMS  # lazy: numpy, off --help
     err = {k: 100.0 * (res.values[k] - truth[k]) / abs(truth[k]) for k in PARAMS}
     cover = {k: bool(abs(res.values[k] - truth[k]) <= res.ci95[k]) for k in PARAMS}
     return {"values": res.values, "ci95": res.ci95, "error_percent": err, "covered": cover,
@@ -92,9 +94,9 @@ def _score(res, truth: dict) -> dict:
 
 def one_case(plant: str, seed: int, duration: float, folder: str, one_run: bool = True) -> dict:
     """Record (or reuse) the two runs of one plant and seed, identify, and score against the truth."""
-    from tdfh_rt.design.identify import PARAMS, REL_CI_WARN, IdentifyError, identify
-    from tdfh_rt.control.model import PlantParams
-    from tdfh_rt.logs.reader import load
+    from tdfh_rt.design.identify import PARAMS, REL_CI_WARN, IdentifyError, identify  # lazy: numpy, off --help
+    from tdfh_rt.control.model import PlantParams  # lazy: numpy, off --help
+    from tdfh_rt.logs.reader import load  # lazy: numpy, off --help
     folder = Path(folder)
     act = actuator_model()
     truth = true_plant(plant)
@@ -123,7 +125,6 @@ def one_case(plant: str, seed: int, duration: float, folder: str, one_run: bool 
 def _method_tag() -> str:
     """A short hash of the identification code as imported: a case result kept in the folder is
     reused only when it was computed by the same ``identify.py``."""
-    import hashlib
     return hashlib.sha256((Path(__file__).parent / "identify.py").read_bytes()).hexdigest()[:10]
 
 
@@ -136,7 +137,6 @@ def cached_case(plant: str, seed: int, duration: float, folder: str, one_run: bo
     if f.exists():
         return json.loads(f.read_text())
     c = one_case(plant, seed, duration, folder, one_run)
-    from tdfh_rt.fileio import write_atomic
     write_atomic(f, json.dumps(c))
     return c
 
@@ -154,7 +154,6 @@ def study(seeds: int, plants: list[str], duration: float, folder: str, jobs: int
             if progress:
                 progress(i + 1, len(tasks))
     else:
-        from concurrent.futures import ProcessPoolExecutor
         with ProcessPoolExecutor(jobs) as ex:
             futs = [ex.submit(cached_case, p, s, duration, folder, one) for p, s, one in tasks]
             for i, f in enumerate(futs):
@@ -166,8 +165,8 @@ def study(seeds: int, plants: list[str], duration: float, folder: str, jobs: int
 
 
 def summarize(cases: list[dict], plants: list[str]) -> dict:
-    from tdfh_rt.design.identify import PARAMS
-    import numpy as np
+    from tdfh_rt.design.identify import PARAMS  # lazy: numpy, off --help
+    import numpy as np  # lazy: numpy, off --help
     cov, acc = {}, {}
     for k in PARAMS:
         cov[k] = {}
@@ -202,7 +201,7 @@ def summarize(cases: list[dict], plants: list[str]) -> dict:
 
 
 def format_tables(res: dict) -> str:
-    from tdfh_rt.design.identify import PARAMS
+    from tdfh_rt.design.identify import PARAMS  # lazy: numpy, off --help
     s = res["summary"]
     plants = res["plants"]
     cols = plants + ["all"]
@@ -234,62 +233,3 @@ def format_tables(res: dict) -> str:
     out += ["", f"identify on the two runs: median {s['identify_seconds_median']:.1f} s wall",
             "verdict: " + ", ".join(f"{k} {'yes' if ok else 'NO'}" for k, ok in v.items())]
     return "\n".join(out)
-
-
-# ---------------------------------------------------------------------------------------- CLI
-
-def register(ss) -> None:
-    """``study identify`` under the ``study`` command (called by tune_cli.register)."""
-    p = ss.add_parser("identify", help="coverage and accuracy of identify over seeded runs on several plants")
-    p.add_argument("--seeds", type=int, default=20, help="noise seeds per plant (default 20)")
-    p.add_argument("--first-seed", type=int, default=1, help="the first seed (default 1)")
-    p.add_argument("--plants", default=",".join(PLANTS), metavar="NAME[,NAME...]",
-                   help=f"plants (default {','.join(PLANTS)})")
-    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each run (default 60)")
-    p.add_argument("--one-run-seeds", type=int, default=5, metavar="N",
-                   help="also identify the chirp run alone for the first N seeds of each plant (default 5)")
-    p.add_argument("--jobs", type=int, default=1, help="cases in parallel (default 1)")
-    p.add_argument("--out", metavar="DIR", help="keep the logs and each case's result there (reused by "
-                   "the next study with the same code) and write results.json and table.md")
-    p.add_argument("--json", action="store_true", help="one JSON document on stdout")
-    p.set_defaults(func=cmd_study_identify)
-
-
-def cmd_study_identify(args) -> int:
-    from tdfh_rt.cli.main import UsageError, _writable_dir
-    from tdfh_rt.fileio import write_atomic
-    plants = [p for p in args.plants.split(",") if p]
-    bad = [p for p in plants if p not in PLANTS]
-    if bad or not plants:
-        raise UsageError(f"--plants: {','.join(bad) or 'empty'} (allowed: {', '.join(PLANTS)})")
-    if not 1 <= args.seeds <= 1000:
-        raise UsageError(f"--seeds: {args.seeds} (allowed: 1-1000)")
-    if not 0 <= args.first_seed <= 10 ** 6:
-        raise UsageError(f"--first-seed: {args.first_seed} (allowed: 0-1000000)")
-    if not 20 <= args.duration <= 600:
-        raise UsageError(f"--duration: {args.duration} s (allowed: 20-600)")
-    if not 0 <= args.one_run_seeds <= args.seeds:
-        raise UsageError(f"--one-run-seeds: {args.one_run_seeds} (allowed: 0-{args.seeds}, the --seeds)")
-    if not 1 <= args.jobs <= 64:
-        raise UsageError(f"--jobs: {args.jobs} (allowed: 1-64)")
-
-    def progress(i, n):
-        print(f"\rstudy identify: {i}/{n} cases", end="" if i < n else "\n", file=sys.stderr, flush=True)
-
-    def go(folder):
-        return study(args.seeds, plants, args.duration, folder, args.jobs, args.one_run_seeds,
-                     args.first_seed, progress)
-
-    if args.out:
-        d = _writable_dir(args.out, "--out")
-        res = go(str(d))
-        write_atomic(d / "results.json", json.dumps(res, indent=1))
-        write_atomic(d / "table.md", format_tables(res) + "\n")
-    else:
-        with tempfile.TemporaryDirectory(prefix="tdfh-study-identify-") as tmp:
-            res = go(tmp)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(format_tables(res))
-    return 0
