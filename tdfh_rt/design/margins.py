@@ -38,6 +38,7 @@ parameter-robustness check covers part of that), nor about the rounding, saturat
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -493,8 +494,7 @@ def loop_margins(ctrl: Controller, plant: PlantParams, timing: Timing, thetas=TH
 def robust_samples(nominal: PlantParams, spread: float = 0.3, n_interior: int = 64,
                    seed: int = 0) -> list[PlantParams]:
     """All 2^8 corners of +-spread on J, B and the k constants, the centre, and seeded interior points."""
-    import itertools
-    from scipy.stats import qmc
+    from scipy.stats import qmc  # lazy: scipy, kept off --help and the run start-up
     out = [nominal]
     for signs in itertools.product((-1.0, 1.0), repeat=len(ROBUST_PARAMS)):
         out.append(nominal.scaled(**{n: 1.0 + s * spread for n, s in zip(ROBUST_PARAMS, signs)}))

@@ -25,13 +25,18 @@ An instability found is a result: it is counted and reported, and the study carr
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from tdfh_rt.sim.batch import RunSpec, build_controller
 from tdfh_rt.sim.executors import LocalExecutor, run_batches
+from tdfh_rt.design.tune import Constraints, Objective, tune
+from tdfh_rt.fileio import write_atomic
 from tdfh_rt.design.margins import ROBUST_PARAMS, Timing, spectral_radius, tick_model
 
 TAIL_ERR_MAX = 0.5
@@ -45,7 +50,7 @@ _CASE_AMP = 0.6
 
 def draw_samples(n: int, seed: int, spread: float, phi_max: float) -> list[dict]:
     """The seeded Latin-hypercube samples: plant factors, phi amplitude and noise seed."""
-    from scipy.stats import qmc
+    from scipy.stats import qmc  # lazy: scipy, kept off --help and the run start-up
     u = qmc.LatinHypercube(d=len(ROBUST_PARAMS) + 1, rng=np.random.default_rng(seed)).random(n)
     noise_seeds = np.random.SeedSequence(seed).generate_state(n)
     out = []
@@ -92,7 +97,6 @@ def robustness(cfg, scenario, controllers, *, samples: int = 256, seed: int = 0,
                phi_max: float = 0.8, duration: float | None = None, executor=None, chunk: int = 256,
                tail: float = 30.0, progress: bool = True) -> dict:
     """Run the study; returns {"meta", "samples", "runs", "summary"} (JSON-ready)."""
-    from tqdm import tqdm
 
     n = samples
     smp = draw_samples(n, seed, spread, phi_max)
@@ -207,10 +211,6 @@ def format_table(res: dict) -> str:
 
 def _write_results(res: dict, out_dir, table: str):
     """results.json and table.md into ``out_dir``, each written atomically; returns the directory."""
-    import json
-    from pathlib import Path
-
-    from tdfh_rt.fileio import write_atomic
     out = Path(out_dir)
     write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
     write_atomic(out / "table.md", table + "\n")
@@ -223,7 +223,7 @@ def write_outputs(res: dict, out_dir) -> None:
 
 
 def figures(res: dict, out) -> None:
-    from tdfh_rt.logs.plots import _save, plt
+    from tdfh_rt.logs.plots import _save, plt  # lazy: matplotlib, only when figures are written
     names = list(res["summary"])
     by = {n: [r for r in res["runs"] if r["controller"] == n] for n in names}
 
@@ -298,8 +298,6 @@ def effort_curve(cfg, scenario, weights, *, budget: int, popsize: int = 32, seed
     for both), and return each chosen design's ISE, effort and chatter: two curves of ISE against
     the effort actually spent, so that the two structures can be compared at equal effort rather
     than at an equal price of it. Lifecycle side (design and reports)."""
-    from tdfh_rt.design.tune import Constraints, Objective, tune
-
     points = {"ffc": [], "lqr": []}
     wall0 = time.perf_counter()
     for w in weights:
@@ -367,7 +365,7 @@ def format_effort_table(res: dict) -> str:
 
 def write_effort_outputs(res: dict, out_dir) -> None:
     """results.json, table.md and ise_vs_effort.png."""
-    from tdfh_rt.logs.plots import _save, plt
+    from tdfh_rt.logs.plots import _save, plt  # lazy: matplotlib, only when figures are written
     out = _write_results(res, out_dir, format_effort_table(res))
     fig, ax = plt.subplots(figsize=(7, 5))
     for k, label in (("ffc", "FFC (tuned)"), ("lqr", "LQR (tuned)")):

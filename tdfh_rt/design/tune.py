@@ -63,7 +63,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
+from tdfh_rt.control.lqr import design_lqr
 from tdfh_rt.sim.batch import ControllerSpec, RunSpec, simulate_batch
 from tdfh_rt.sim.executors import LocalExecutor
 from tdfh_rt.design.margins import THETAS, Timing, loop_margins, robust_stability
@@ -169,7 +171,6 @@ class LQRSpace:
         return np.array([q] * 6 + [r, c], dtype=float)
 
     def decode(self, x, nominal, name: str = "lqr-tuned") -> tuple[ControllerSpec, dict]:
-        from tdfh_rt.control.lqr import design_lqr
         x = [float(v) for v in x]
         Q = [10.0 ** v for v in x[:6]]
         R = [1.0, 10.0 ** x[6]]
@@ -329,7 +330,7 @@ class DifferentialEvolution:
         self._asked: np.ndarray | None = None
 
     def ask(self, k: int = 1) -> np.ndarray:
-        from scipy.stats import qmc
+        from scipy.stats import qmc  # lazy: scipy, kept off --help and the run start-up
         rng = self.rng
         if self.fit is None:
             pts = qmc.LatinHypercube(d=self.dim, rng=rng).random(self.n * k)
@@ -388,8 +389,6 @@ def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int
          executor=None, objective: Objective | None = None, constraints: Constraints | None = None,
          spaces: dict | None = None, duration: float | None = None, progress: bool = True) -> TuneResult:
     """Search each controller kind with its own seeded DE; generations of the kinds run side by side."""
-    from tqdm import tqdm
-
     objective = objective or Objective()
     constraints = constraints or Constraints()
     spaces = spaces or {"ffc": FFCSpace(), "lqr": LQRSpace()}

@@ -9,11 +9,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from tdfh_rt.fileio import atomic_path  # noqa: E402
+
 
 def _save(fig, path: Path) -> None:
     """Write atomically: a temporary file in the same folder, then rename. A new file gets the
     permissions of any new file (0666 less the umask), as the HTML and the logs do."""
-    from tdfh_rt.fileio import atomic_path
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with atomic_path(path) as tmp:

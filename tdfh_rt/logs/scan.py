@@ -17,6 +17,8 @@ order. ``tdfh-rt log info --check``, ``tdfh-rt log recover`` and the log readers
 
 from __future__ import annotations
 
+import inspect
+import mmap
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -169,10 +171,10 @@ def _chunk_parts(b, o: int, end: int):
 
 def _decompress(comp: str, data: bytes, usize: int) -> bytes:
     if comp == "zstd":
-        import zstandard
+        import zstandard  # lazy: optional, only for zstd chunks
         return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
     if comp == "lz4":
-        import lz4.frame
+        import lz4.frame  # lazy: optional, only for lz4 chunks
         return lz4.frame.decompress(data)
     return data
 
@@ -437,7 +439,6 @@ def footer_of(f):
 
 def writer_crcs(writer_cls) -> dict:
     """Writer options that add the data section's CRC (DataEnd), when this mcap release has them."""
-    import inspect
     try:
         ok = "enable_data_crcs" in inspect.signature(writer_cls).parameters
     except (TypeError, ValueError):
@@ -447,7 +448,6 @@ def writer_crcs(writer_cls) -> dict:
 
 def read(path, messages: bool = True, sink=None) -> Scan:
     """Scan the file at ``path`` (mapped into memory, not read into it)."""
-    import mmap
     with open(path, "rb") as f:
         try:
             m = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)

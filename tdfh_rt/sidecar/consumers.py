@@ -54,7 +54,8 @@ class StatusLine:
                 f"late max {self.worst_wake_us:.1f}us")
         self.worst_wake_us = 0.0
         try:
-            print(line, file=self.stream, flush=True)
+            self.stream.write(line + "\n")
+            self.stream.flush()
             self.lines += 1
         except (OSError, ValueError):
             pass

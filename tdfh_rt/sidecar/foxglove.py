@@ -29,11 +29,14 @@ stream; the bytes it publishes are those the log stores.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
+import sys
 import time
 
 from tdfh_rt.ipc import record
+from tdfh_rt.sidecar.process import SidecarError
 
 SIGNALS_TOPIC = "/tdfh/signals"
 LOG_TOPIC = "/tdfh/log"
@@ -413,7 +416,6 @@ def sdk_available() -> bool:
     """Is the foxglove-sdk package installed? Looks it up without importing it (a submodule's
     spec would import the package, its native library with it, into the loop's process).
     Lifecycle side."""
-    import importlib.util
     try:
         spec = importlib.util.find_spec("foxglove")
     except (ImportError, ValueError):
@@ -433,9 +435,8 @@ class FoxgloveLive:
     name = "foxglove"
 
     def __init__(self, host: str, port: int, *, period: float, reasons=(), backlog: int = 1024) -> None:
-        from tdfh_rt.sidecar.process import SidecarError
         try:
-            import foxglove
+            import foxglove  # lazy: foxglove (optional), only with --foxglove
         except ImportError as e:
             raise SidecarError(f"--foxglove: the foxglove-sdk package is missing ({e}): "
                                f"{EXTRA_HINT}") from None
@@ -470,11 +471,11 @@ class FoxgloveLive:
                 message_encoding="json", context=self.ctx, metadata=dict(meta))
         self.sent = 0
         self.viz = VizTopics(self._emit, period=period, t0_ns=time.time_ns(), reasons=reasons)
-        import sys
         exposed = "" if host in _LOOPBACK else (" - reachable from other machines, with no "
                                                  "authentication")
-        print(f"foxglove: serving {self.url}{exposed} (open it in Foxglove: Open connection, "
-              "Foxglove WebSocket)", file=sys.stderr, flush=True)
+        sys.stderr.write(f"foxglove: serving {self.url}{exposed} (open it in Foxglove: Open "
+                         "connection, Foxglove WebSocket)\n")
+        sys.stderr.flush()
 
     def _emit(self, topic: str, ns: int, data: bytes) -> None:
         self.channels[topic].log(data, log_time=ns)

@@ -47,6 +47,8 @@ import orjson
 
 from tdfh_rt import __version__
 from tdfh_rt.ipc import record
+from tdfh_rt.logs.scan import writer_crcs
+from tdfh_rt.sidecar import foxglove as viz
 from tdfh_rt.sidecar.process import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"
@@ -156,9 +158,7 @@ class McapLogger:
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
                  compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
                  replace: bool = True, unique: bool = False, period: float = 0.001) -> None:
-        from mcap.writer import CompressionType, Writer
-
-        from tdfh_rt.sidecar import foxglove as viz
+        from mcap.writer import CompressionType, Writer  # lazy: mcap, off the run start-up
 
         self.reasons = tuple(reasons)
         self._f, p = create_log_file(path, replace=replace, unique=unique)
@@ -166,7 +166,6 @@ class McapLogger:
         self._created = not replace
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
-        from tdfh_rt.logs.scan import writer_crcs
         # the data section's CRC lets ``log info`` see damage outside the chunks too
         self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
         self.w.start(profile="", library=f"tdfh-rt {__version__}")

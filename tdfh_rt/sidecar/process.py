@@ -47,6 +47,7 @@ import collections
 import importlib
 import json
 import math
+import multiprocessing
 import os
 import signal
 import socket
@@ -55,6 +56,7 @@ import threading
 import time
 from pathlib import Path
 
+from tdfh_rt.fileio import write_atomic
 from tdfh_rt.ipc import record
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
@@ -733,7 +735,6 @@ def _leave_realtime(cpus) -> None:
 
 
 def _write_json(path: str, obj) -> None:
-    from tdfh_rt.fileio import write_atomic
     write_atomic(path, json.dumps(obj, indent=1, default=str) + "\n")
 
 
@@ -816,7 +817,6 @@ class Sidecar:
         """Spawn the sidecar and wait until it is attached and listening. Raises SidecarError."""
         if self._proc is not None:
             raise SidecarError("the sidecar is already started")
-        import multiprocessing
         self._cfg["parent_pid"] = os.getpid()
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe(duplex=True)

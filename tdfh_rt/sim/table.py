@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from tqdm import tqdm
 
+from tdfh_rt.sim.logged import simulate_logged
 from tdfh_rt.sim.paper import paper_ise
 from tdfh_rt.sim.scalar import simulate
 
@@ -14,7 +15,6 @@ from tdfh_rt.sim.scalar import simulate
 def _one(job):
     cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir = job
     if log_dir:
-        from tdfh_rt.sim.logged import simulate_logged
         return simulate_logged(cfg, scen, case, ctrl, seed=seed, actuation=actuation,
                                duration=duration, log_dir=log_dir)
     return simulate(cfg, scen, case, ctrl, seed=seed, actuation=actuation, duration=duration,
@@ -41,7 +41,6 @@ def run_many(cfg, scen, specs, *, seed=0, actuation="custom", duration=None, job
         else:
             with ProcessPoolExecutor(max_workers=min(jobs, len(work))) as pool:
                 futures = {pool.submit(_one, job): i for i, job in enumerate(work)}
-                from concurrent.futures import as_completed
                 for fut in as_completed(futures):
                     results[futures[fut]] = fut.result()
                     bar.update(1)
