@@ -18,6 +18,8 @@ import pytest
 from firmware_bridge import codec as C
 from support import PY, Emu, env
 from tdfh_rt import bringup
+from tdfh_rt.cli import bench as bench_cli
+from tdfh_rt.design import servofit
 from tdfh_rt import config as CF
 from tdfh_rt.cli.main import UsageError
 
@@ -126,11 +128,11 @@ def test_servo_fit_recovers_a_known_map_and_its_interval_covers_it():
     rng = np.random.default_rng(3)
     pulses = [1100, 1250, 1400, 1550, 1700, 1850]
     pts = [(p, (p - center) / scale + math.radians(0.3) * rng.standard_normal()) for p in pulses]
-    fit = bringup.fit_servo(pts)
+    fit = servofit.fit_servo(pts)
     assert abs(fit["center_us"] - center) <= fit["center_us_ci95"]
     assert abs(fit["us_per_rad"] - scale) <= fit["us_per_rad_ci95"]
     assert 0 < fit["center_us_ci95"] < 20 and 0 < fit["us_per_rad_ci95"] < 40
-    exact = bringup.fit_servo([(p, (p - center) / scale) for p in pulses])
+    exact = servofit.fit_servo([(p, (p - center) / scale) for p in pulses])
     assert exact["center_us"] == pytest.approx(center, abs=1e-6)
     assert exact["us_per_rad"] == pytest.approx(scale, rel=1e-9)
     assert exact["residual_rms_deg"] < 1e-9
@@ -145,7 +147,7 @@ def test_servo_fit_recovers_a_known_map_and_its_interval_covers_it():
 ])
 def test_servo_fit_refuses_what_it_cannot_support(pts, needle):
     with pytest.raises(ValueError, match=needle):
-        bringup.fit_servo(pts)
+        servofit.fit_servo(pts)
 
 
 def test_write_servo_section_edits_in_place_and_keeps_the_rest(tmp_path):
@@ -428,7 +430,7 @@ def test_calibrate_esc_over_can_in_one_process(monkeypatch, capsys):
     r, w = os.pipe()
     os.write(w, b"props off\nyes\nok\nok\n")
     os.close(w)
-    monkeypatch.setattr(bringup, "INPUT_FD", r)
+    monkeypatch.setattr(bench_cli, "INPUT_FD", r)
     try:
         rc = main(["calibrate", "esc", "--backend", "can://virtual/bringup", "--props-off"])
     finally:

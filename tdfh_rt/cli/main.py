@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
 COMMAND_MODULES: list[str] = ["tdfh_rt.daemon", "tdfh_rt.cli.ctl", "tdfh_rt.logs.reader", "tdfh_rt.service",
                               "tdfh_rt.cli.identify",
                               "tdfh_rt.cli.design", "tdfh_rt.sidecar.telemetry", "tdfh_rt.logs.report",
-                              "tdfh_rt.bringup"]
+                              "tdfh_rt.cli.bench"]
 COMMAND_MODULES.append("hil.cli")   # the HIL emulator: tdfh-rt hil serial|can
 
 
