@@ -53,7 +53,8 @@ class Trace:
 
 class TraceSink:
     """Stands in for the record ring of an offline run: keeps every ``every``-th ACTIVE tick (and the
-    tick that diverged) in a ``Trace``, with the cumulative ISE. Offline only (it allocates)."""
+    tick that diverged) in a ``Trace``, with the loop's cumulative ISE (``loop`` is set once the loop
+    is built). Offline only (it allocates)."""
 
     capacity = 1 << 30
 
@@ -61,7 +62,7 @@ class TraceSink:
         self.trace = Trace(every)
         self.T = T
         self.n = 0
-        self.sq_th = self.sq_ps = 0.0
+        self.loop = None
         self.tripped = False
 
     def pending(self) -> int:
@@ -73,12 +74,10 @@ class TraceSink:
             if rec.state != FAILSAFE or self.tripped:
                 return True
             self.tripped = True
-        e1 = rec.e_theta
-        e2 = rec.e_psi
-        self.sq_th += e1 * e1
-        self.sq_ps += e2 * e2
+        n = self.n
+        self.n = n + 1
         tr = self.trace
-        if self.n % tr.every == 0:
+        if n % tr.every == 0:
             tr.t.append(rec.t)
             tr.theta.append(rec.theta_true)
             tr.psi.append(rec.psi_true)
@@ -87,9 +86,8 @@ class TraceSink:
             tr.u_theta.append(rec.u_theta)
             tr.u_psi.append(rec.u_psi)
             tr.phi.append(rec.phi)
-            tr.ise_theta.append(self.T * self.sq_th)
-            tr.ise_psi.append(self.T * self.sq_ps)
-        self.n += 1
+            tr.ise_theta.append(self.T * self.loop.sq_th)
+            tr.ise_psi.append(self.T * self.loop.sq_ps)
         return True
 
 
@@ -178,6 +176,8 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
         backend.url = f"sim://?seed={seed}"
         loop = build_loop(cfg, scenario, case, ctrl, backend, supervisor=OfflineSupervisor(T),
                           duration=dur, ring=sink, record=TickRecord() if sink else None)
+        if sink is not None:
+            sink.loop = loop
         loop.run()
         sq_th, sq_ps = loop.sq_th, loop.sq_ps
         sq_th_true, sq_ps_true = loop.sq_th_true, loop.sq_ps_true
