@@ -26,10 +26,10 @@ import time
 
 def design(case: int = 5):
     """Everything the loop needs, from the project's default config and the paper scenario."""
-    from tdfh_rt import config as C
+    from tdfh_rt import config
     from tdfh_rt.control.disturbance import phi_case
     from tdfh_rt.control.ffc import AxisDesign
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     T = cfg.loop.period
     pitch = AxisDesign.from_poles(cfg.ffc.pitch.pole_list(), T)
     yaw = AxisDesign.from_poles(cfg.ffc.yaw.pole_list(), T)

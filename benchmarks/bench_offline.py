@@ -48,9 +48,9 @@ def _cli(args, cwd=None, check=True, ok=(0,)):
 
 def sim_case(repeat: int) -> dict:
     """One 150 s case (5, ffc, paper) in the sim's loop, in this process, as ``tdfh-rt sim`` runs it."""
-    from tdfh_rt import config as C
+    from tdfh_rt import config
     from tdfh_rt.sim.scalar import simulate
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     walls = [simulate(cfg, scen, 5, "ffc")["wall_seconds"] for _ in range(repeat)]
     w = statistics.median(walls)
     _, cli = _cli(["sim", "--case", "5", "--json", "--no-progress"])
