@@ -207,6 +207,15 @@ def test_bad_consumer_specs_are_refused(shm):
         Sidecar(ring, consumers=["no_such_module:Thing"]).start()
 
 
+def push_through(sc, ring, n: int) -> dict:
+    """Push records 0..n-1 into the ring of the started sidecar ``sc``; stop it; its summary."""
+    rec = TickRecord()
+    for i in range(n):
+        rec.seq = i
+        assert ring.push(rec)
+    return sc.stop()
+
+
 def test_the_consumer_specs_of_earlier_versions_still_resolve(shm):
     """Older logs and scripts name consumers by their module before the package moved into folders
     (tdfh_rt.mcaplog:McapLogger, ...): each maps to the class of the same name in its new home, and
@@ -221,23 +230,13 @@ def test_the_consumer_specs_of_earlier_versions_still_resolve(shm):
         assert getattr(importlib.import_module(mod), attr).__name__ == attr
     assert resolve_spec("counting") == "tdfh_rt.sidecar.consumers:CountingConsumer"
     ring, _ = shm
-    sc = Sidecar(ring, consumers=["tdfh_rt.sidecar:CountingConsumer"]).start()
-    rec = TickRecord()
-    for i in range(10):
-        rec.seq = i
-        assert ring.push(rec)
-    summary = sc.stop()
+    summary = push_through(Sidecar(ring, consumers=["tdfh_rt.sidecar:CountingConsumer"]).start(), ring, 10)
     assert summary["consumers"]["counting"]["received"] == 10
 
 
 def test_a_failing_consumer_is_reported_and_the_others_go_on(shm):
     ring, _ = shm
-    sc = Sidecar(ring, consumers=[BrokenConsumer, "counting"]).start()
-    rec = TickRecord()
-    for i in range(100):
-        rec.seq = i
-        assert ring.push(rec)
-    summary = sc.stop()
+    summary = push_through(Sidecar(ring, consumers=[BrokenConsumer, "counting"]).start(), ring, 100)
     assert summary["consumers"]["counting"]["received"] == 100
     assert "disk full" in summary["consumers"]["broken"]["error"]
 
