@@ -1,33 +1,9 @@
-"""Batched closed-loop simulation: the closed loop of ``sim.py`` on N runs at once, with numpy.
+"""Batched closed-loop simulation: the closed loop of ``tdfh-rt sim`` on N runs at once, with numpy.
 
-The loop body is the one of ``tdfh_rt.sim.scalar.simulate``, tick for tick: sense (noise, quantization)
--> references and the phi tilt servo (clamp and slew limit) -> controller (FFC of ``ffc.FFC`` or LQR
-of ``lqr.LQR``, then the output stage: clamp and the ``output_average`` moving average) -> actuate
-(input delay, 50 Hz ESC hold with whole-microsecond rounding, rotor lag) -> RK4 step of eq. (10)
-with the inputs held -> pitch end stops. Each of the N runs has its own true plant, disturbance case and scale, noise seed and
-controller gains; they share the scenario (references, duration, initial state), the loop period and
-the actuation set of the config.
-
-The controller gains are read from the scalar controller objects that ``controllers.make_controller``
-(or ``ControllerSpec.build``) constructs, so both paths use the same discrete coefficients. The noise
-of run i is ``numpy.random.default_rng(seed_i).standard_normal`` drawn in blocks of 2 x 8192, as in
-``simplant.SimBench``. ``tests/test_batch.py`` checks the agreement with the scalar path.
-
-Two documented differences from the scalar path:
-
-- numpy's ``sin``/``cos`` may differ from ``math.sin``/``math.cos`` in the last bit; with quantization
-  on, such a bit can flip a rounding (encoder count or ESC microsecond) and the runs then differ by
-  about one count's worth of error from that tick on. With quantization off the two paths agree to
-  rounding error.
-- A run that diverges (|theta| >= 1e3 or |psi| >= 1e6 or not finite) is detected at the end of the
-  recording chunk (``CHUNK`` ticks), not at the exact tick; its ISE is then the value up to the last
-  chunk boundary and ``diverged`` is true, as in the scalar path.
-
-Besides the ``simulate`` keys, each result has ``effort`` (T sum |U - u_ff(theta*)|^2, % PWM^2 s, with
-u_ff the static holding command of the nominal model at the pitch reference), ``chatter``
-(T sum |dU/dt|^2 with dU/dt = (U[k] - U[k-1]) / T, (% PWM/s)^2 s), both of the command the
-controller sends (``u_theta``/``u_psi``: clamped, and averaged when ``output_average`` > 1), and
-tail metrics over the last ``tail`` seconds (largest true error per axis, saturated fraction) used by the robustness study.
+Each run has its own true plant, disturbance case and scale, noise seed and controller gains; they
+share the scenario, the period and the actuation set. The tick, the documented differences from the
+scalar path (last-bit sin/cos, divergence seen at chunk ends) and the extra figures (effort, chatter,
+tail metrics): docs/simulation.md; ``tests/test_batch.py`` holds it to the scalar path.
 """
 
 from __future__ import annotations

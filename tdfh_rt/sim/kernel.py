@@ -1,25 +1,8 @@
-"""The fused scalar kernel of the offline simulation: one function, everything inlined.
+"""The fused scalar kernel of the offline simulation: the daemon's loop arithmetic inlined on locals.
 
-``tdfh_rt.sim.scalar.simulate`` runs one closed loop on the same objects the daemon uses (bench, servo,
-controller, references), a dozen method calls per tick. This kernel does the very same arithmetic, in
-the same order, on local variables: the reference (Horner polynomial of ``tdfh_rt.control.reference.poly``),
-the servo (clamp and slew of ``actuation.Servo.step``), the controller (``FFC.step`` or ``LQR.step``
-with the output stage of ``Controller._output``), the actuation of ``SimBench.actuate`` and the RK4 of
-``model.Plant.step`` with its end stops. Two products are formed once instead of twice, which keeps
-every bit: ``mL2 * sin * cos`` per RK4 stage (``2.0 * mL2 * s * c`` equals ``2.0 * (mL2 * s * c)``
-exactly: a power-of-two scaling) and the squared error (ideal sensing: measured error = true error).
-So its results are equal bit for bit to the object path, which stays the reference:
-``simulate(..., kernel="reference")`` runs it, and ``tests/test_sim.py`` checks the two equal on
-every controller, with end stops, rotor lag, slew, phi_known and trim feed-forward.
-
-Why: the method calls and attribute loads of the object path cost a large part of the tick; the
-figures are in the README's performance section (``benchmarks/bench_offline.py``). The object path
-stays what the daemon's loop runs.
-
-It covers the ideal bench (no encoder quantization, no noise, no input delay, no ESC hold; any
-rotor lag) and the FFC and LQR controllers; ``supported`` says when, and ``simulate`` takes the
-object path otherwise (the output average, realistic actuation). Offline only: it allocates
-nothing per tick, but it is not on the 1 kHz path.
+Equal bit for bit to the loop-based reference of ``tdfh_rt.sim.scalar.simulate`` on the ideal bench
+with FFC or LQR (``supported`` says when), and several times faster; the arithmetic, the two products
+formed once, and the tests that hold it equal: docs/simulation.md. Offline only.
 """
 
 from __future__ import annotations
