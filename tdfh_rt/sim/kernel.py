@@ -17,7 +17,7 @@ _NAN = float("nan")
 
 
 def supported(ctrl, bench, ref_th, ref_ps) -> bool:
-    """True when ``run`` reproduces the object path for these objects (lifecycle side)."""
+    """True when ``run`` reproduces the loop-based reference for these objects (lifecycle side)."""
     if type(ctrl) not in (FFC, LQR) or ctrl.output_average != 1:
         return False
     if type(ref_th) is not Reference or type(ref_ps) is not Reference:
@@ -36,7 +36,7 @@ def _ref_table(ref: Reference):
 
 def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi: float) -> tuple:
     """Run ``n_ticks`` ticks; returns (sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k,
-    diverged) as ``simulate``'s loop computes them, and leaves the objects' states where the object
+    diverged) as ``simulate``'s loop computes them, and leaves the objects' states where the reference
     path would."""
     sin = math.sin
     cos = math.cos
@@ -331,7 +331,7 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
             diverged = True
             break
     ticks = k + 1 if n_ticks else 0
-    # leave every object where the object path would have left it
+    # leave every object where the reference path would have left it
     plant.th = th
     plant.ps = ps
     plant.thd = thd
