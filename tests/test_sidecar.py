@@ -22,7 +22,8 @@ import pytest
 from tdfh_rt import ipc as R
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.ipc import Mailbox, RecordRing, TickRecord
-from tdfh_rt.sidecar.process import CountingConsumer, Sidecar, SidecarError
+from tdfh_rt.sidecar.consumers import CountingConsumer
+from tdfh_rt.sidecar.process import OLD_SPECS, Sidecar, SidecarError, resolve_spec
 from tdfh_rt.errors import EXIT_REFUSED
 
 CTL = ("import sys, tdfh_rt.cli.main as c\n"
@@ -207,14 +208,36 @@ def test_bad_consumer_specs_are_refused(shm):
         Sidecar(ring, consumers=["no_such_module:Thing"]).start()
 
 
-def test_a_failing_consumer_is_reported_and_the_others_go_on(shm):
-    ring, _ = shm
-    sc = Sidecar(ring, consumers=[BrokenConsumer, "counting"]).start()
+def push_through(sc, ring, n: int) -> dict:
+    """Push records 0..n-1 into the ring of the started sidecar ``sc``; stop it; its summary."""
     rec = TickRecord()
-    for i in range(100):
+    for i in range(n):
         rec.seq = i
         assert ring.push(rec)
-    summary = sc.stop()
+    return sc.stop()
+
+
+def test_the_consumer_specs_of_earlier_versions_still_resolve(shm):
+    """Older logs and scripts name consumers by their module before the package moved into folders
+    (tdfh_rt.mcaplog:McapLogger, ...): each maps to the class of the same name in its new home, and
+    a real sidecar builds and runs one given by its old name."""
+    import importlib
+    assert {"tdfh_rt.mcaplog:McapLogger", "tdfh_rt.consumers:StatusLine",
+            "tdfh_rt.telemetry:MavlinkTelemetry", "tdfh_rt.viz:FoxgloveLive",
+            "tdfh_rt.sidecar:CountingConsumer"} <= set(OLD_SPECS)
+    for old in OLD_SPECS:
+        mod, _, attr = resolve_spec(old).partition(":")
+        assert mod != old.partition(":")[0] and attr == old.partition(":")[2]
+        assert getattr(importlib.import_module(mod), attr).__name__ == attr
+    assert resolve_spec("counting") == "tdfh_rt.sidecar.consumers:CountingConsumer"
+    ring, _ = shm
+    summary = push_through(Sidecar(ring, consumers=["tdfh_rt.sidecar:CountingConsumer"]).start(), ring, 10)
+    assert summary["consumers"]["counting"]["received"] == 10
+
+
+def test_a_failing_consumer_is_reported_and_the_others_go_on(shm):
+    ring, _ = shm
+    summary = push_through(Sidecar(ring, consumers=[BrokenConsumer, "counting"]).start(), ring, 100)
     assert summary["consumers"]["counting"]["received"] == 100
     assert "disk full" in summary["consumers"]["broken"]["error"]
 

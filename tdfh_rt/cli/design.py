@@ -11,7 +11,7 @@ import sys
 import tomllib
 
 from tdfh_rt.cli.options import actuation_overrides
-from tdfh_rt.design.identify_study import register as register_identify_study
+from tdfh_rt.cli.identify import register_identify_study
 from tdfh_rt.errors import EXIT_OK, UsageError
 from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
 
@@ -58,7 +58,7 @@ def _duration(v):
 
 
 def _executor(args):
-    from tdfh_rt.sim.batch import make_executor   # lazy: numpy kept off --help
+    from tdfh_rt.sim.executors import make_executor   # lazy: numpy kept off --help
     jobs = args.jobs if args.jobs else min(2, os.cpu_count() or 1)
     _positive_int(jobs, "--jobs", 1, 256)
     try:

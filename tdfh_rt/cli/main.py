@@ -10,8 +10,8 @@ import os
 import sys
 from importlib.metadata import entry_points
 
-from tdfh_rt import __version__, bringup
-from tdfh_rt.cli import ctl, design, identify, logs, run, service, telemetry
+from tdfh_rt import __version__
+from tdfh_rt.cli import bench, ctl, design, identify, logs, run, service, telemetry
 from tdfh_rt.cli.options import actuation_label, actuation_overrides, parse_cases
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError
@@ -154,7 +154,7 @@ def build_parser() -> Parser:
 
 #: the modules that add subcommands, each with ``register(subparsers)``; heavy imports stay in
 #: their handlers so that ``--help`` imports no numpy or pydantic
-COMMANDS = (run, ctl, logs, service, identify, design, telemetry, bringup)
+COMMANDS = (run, ctl, logs, service, identify, design, telemetry, bench)
 #: the entry-point group through which another installed package adds a command (``register(sub)``)
 ENTRY_POINT_GROUP = "tdfh_rt.commands"
 

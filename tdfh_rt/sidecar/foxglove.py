@@ -29,11 +29,14 @@ stream; the bytes it publishes are those the log stores.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
+import sys
 import time
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
+from tdfh_rt.sidecar.process import SidecarError
 
 SIGNALS_TOPIC = "/tdfh/signals"
 LOG_TOPIC = "/tdfh/log"
@@ -43,7 +46,7 @@ SCENE_TOPIC = "/tdfh/scene"
 SIGNAL_RATE_HZ = 100.0
 #: /tdfh/scene is sent again after this many seconds of loop time
 SCENE_EVERY_S = 1.0
-#: the failsafe reason's index (tdfh_rt.rt.supervisor.REASONS) sits in flags bits 10-15
+#: the failsafe reason's index (tdfh_rt.states.FAILSAFE_REASONS) sits in flags bits 10-15
 REASON_SHIFT = 10
 
 # foxglove.LogLevel
@@ -261,10 +264,10 @@ class VizTopics:
         self.reasons = tuple(reasons)
         self.name = name
         self.counts = {t: 0 for t in topics(self.decimation)}
-        self._idx = tuple(R.FIELD_INDEX[n] for n in SIGNAL_FIELDS)
+        self._idx = tuple(ipc.FIELD_INDEX[n] for n in SIGNAL_FIELDS)
         self._names = SIGNAL_FIELDS
         self._ints = tuple(n in _INTS for n in SIGNAL_FIELDS)
-        I = R.FIELD_INDEX
+        I = ipc.FIELD_INDEX
         self._i_seq, self._i_state, self._i_flags = I["seq"], I["state"], I["flags"]
         self._i_tloop, self._i_wake, self._i_compl = I["t_loop"], I["wake_ns"], I["completion_ns"]
         self._i_theta, self._i_psi, self._i_phi = I["theta"], I["psi"], I["phi"]
@@ -304,7 +307,7 @@ class VizTopics:
             v = r[i]
             d[name] = v if is_int or math.isfinite(v) else None
         s = r[self._i_state]
-        d["state_name"] = R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s)
+        d["state_name"] = ipc.STATE_NAMES[s] if s < len(ipc.STATE_NAMES) else str(s)
         d["wake_us"] = r[self._i_wake] / 1000.0
         d["wake_max_us"] = max(wake_max, r[self._i_wake]) / 1000.0
         d["completion_us"] = r[self._i_compl] / 1000.0
@@ -317,7 +320,7 @@ class VizTopics:
         s = r[self._i_state]
         w, c = r[self._i_wake], r[self._i_compl]
         text = _SIGNALS_TEMPLATE % (*(r[i] for i in self._idx),
-                                    R.STATE_NAMES[s] if s < len(R.STATE_NAMES) else str(s),
+                                    ipc.STATE_NAMES[s] if s < len(ipc.STATE_NAMES) else str(s),
                                     w / 1000.0, max(wake_max, w) / 1000.0,
                                     c / 1000.0, max(compl_max, c) / 1000.0)
         if "nan" in text or "inf" in text:     # no field name or state name holds either
@@ -342,7 +345,7 @@ class VizTopics:
             t_loop = r[i_tloop]
             if self._last_seq is not None and seq > self._last_seq + 1:
                 n = seq - self._last_seq - 1
-                if r[self._i_flags] & R.FLAG_OVERRUN:
+                if r[self._i_flags] & ipc.FLAG_OVERRUN:
                     self.log(WARNING, f"late wake: {n} slot(s) skipped", t_loop)
                 else:
                     self.log(WARNING, f"{n} record(s) lost before tick {seq}", t_loop)
@@ -350,8 +353,8 @@ class VizTopics:
             self._t_loop = t_loop
             state = r[i_state]
             if state != self._last_state:
-                name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
-                if state == R.STATE_FAILSAFE:
+                name = ipc.STATE_NAMES[state] if state < len(ipc.STATE_NAMES) else str(state)
+                if state == ipc.STATE_FAILSAFE:
                     code = r[self._i_flags] >> REASON_SHIFT
                     why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
                     self.log(ERROR, f"FAILSAFE: {why}", t_loop)
@@ -378,9 +381,9 @@ class VizTopics:
         r = self._last
         if r is not None and r[self._i_seq] != self._last_sent:
             self._signals(r)
-        self.log(INFO, "run ended" + (f" in {R.STATE_NAMES[self._last_state]}"
+        self.log(INFO, "run ended" + (f" in {ipc.STATE_NAMES[self._last_state]}"
                                       if self._last_state is not None and
-                                      self._last_state < len(R.STATE_NAMES) else ""), self._t_loop)
+                                      self._last_state < len(ipc.STATE_NAMES) else ""), self._t_loop)
 
 
 # ------------------------------------------------------------------------------- live
@@ -413,7 +416,6 @@ def sdk_available() -> bool:
     """Is the foxglove-sdk package installed? Looks it up without importing it (a submodule's
     spec would import the package, its native library with it, into the loop's process).
     Lifecycle side."""
-    import importlib.util
     try:
         spec = importlib.util.find_spec("foxglove")
     except (ImportError, ValueError):
@@ -433,9 +435,8 @@ class FoxgloveLive:
     name = "foxglove"
 
     def __init__(self, host: str, port: int, *, period: float, reasons=(), backlog: int = 1024) -> None:
-        from tdfh_rt.sidecar.process import SidecarError
         try:
-            import foxglove
+            import foxglove  # lazy: foxglove (optional), only with --foxglove
         except ImportError as e:
             raise SidecarError(f"--foxglove: the foxglove-sdk package is missing ({e}): "
                                f"{EXTRA_HINT}") from None
@@ -470,11 +471,11 @@ class FoxgloveLive:
                 message_encoding="json", context=self.ctx, metadata=dict(meta))
         self.sent = 0
         self.viz = VizTopics(self._emit, period=period, t0_ns=time.time_ns(), reasons=reasons)
-        import sys
         exposed = "" if host in _LOOPBACK else (" - reachable from other machines, with no "
                                                  "authentication")
-        print(f"foxglove: serving {self.url}{exposed} (open it in Foxglove: Open connection, "
-              "Foxglove WebSocket)", file=sys.stderr, flush=True)
+        sys.stderr.write(f"foxglove: serving {self.url}{exposed} (open it in Foxglove: Open "
+                         "connection, Foxglove WebSocket)\n")
+        sys.stderr.flush()
 
     def _emit(self, topic: str, ns: int, data: bytes) -> None:
         self.channels[topic].log(data, log_time=ns)

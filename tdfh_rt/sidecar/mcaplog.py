@@ -46,7 +46,10 @@ from pathlib import Path
 import orjson
 
 from tdfh_rt import __version__
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
+from tdfh_rt.states import FAILSAFE_REASONS
+from tdfh_rt.logs.scan import writer_crcs
+from tdfh_rt.sidecar import foxglove as viz
 from tdfh_rt.sidecar.process import SidecarError
 
 TICK_TOPIC = "/tdfh/tick"
@@ -56,7 +59,7 @@ CONFIG_TOPIC = "/tdfh/config"
 SUMMARY_META = "tdfh-rt-summary"
 FLAG_NULLS = 256
 LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples) events at most
-#: the loop puts the index of the failsafe reason (tdfh_rt.rt.supervisor.REASONS) in flags bits 10-15
+#: the loop puts the index of the failsafe reason (tdfh_rt.states.FAILSAFE_REASONS) in flags bits 10-15
 REASON_SHIFT = 10
 
 _INT = set("BHIQq")
@@ -64,7 +67,7 @@ _INT = set("BHIQq")
 
 def tick_schema() -> dict:
     props = {}
-    for name, code in R.RECORD_FIELDS:
+    for name, code in ipc.RECORD_FIELDS:
         props[name] = {"type": "integer"} if code in _INT else {"type": ["number", "null"]}
     props["state_name"] = {"type": "string"}
     return {"type": "object", "title": "tdfh.Tick", "properties": props}
@@ -172,9 +175,7 @@ class McapLogger:
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
                  compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
                  replace: bool = True, unique: bool = False, period: float = 0.001) -> None:
-        from mcap.writer import CompressionType, Writer
-
-        from tdfh_rt.sidecar import foxglove as viz
+        from mcap.writer import CompressionType, Writer  # lazy: mcap, off the run start-up
 
         self.reasons = tuple(reasons)
         self._f, p = create_log_file(path, replace=replace, unique=unique)
@@ -182,7 +183,6 @@ class McapLogger:
         self._created = not replace
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
-        from tdfh_rt.logs.scan import writer_crcs
         # the data section's CRC lets ``log info`` see damage outside the chunks too
         self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
         self.w.start(profile="", library=f"tdfh-rt {__version__}")
@@ -214,13 +214,13 @@ class McapLogger:
         self._last_seq = None
         self._last_tloop = 0.0
         self._last_state = None
-        self._names = R.FIELD_NAMES
-        self._float_idx = [i for i, (_, code) in enumerate(R.RECORD_FIELDS) if code not in _INT]
-        self._i_seq = R.FIELD_INDEX["seq"]
-        self._i_state = R.FIELD_INDEX["state"]
-        self._i_flags = R.FIELD_INDEX["flags"]
-        self._i_tloop = R.FIELD_INDEX["t_loop"]
-        self._i_sseq = R.FIELD_INDEX["sample_seq"]
+        self._names = ipc.FIELD_NAMES
+        self._float_idx = [i for i, (_, code) in enumerate(ipc.RECORD_FIELDS) if code not in _INT]
+        self._i_seq = ipc.FIELD_INDEX["seq"]
+        self._i_state = ipc.FIELD_INDEX["state"]
+        self._i_flags = ipc.FIELD_INDEX["flags"]
+        self._i_tloop = ipc.FIELD_INDEX["t_loop"]
+        self._i_sseq = ipc.FIELD_INDEX["sample_seq"]
         self.samples_lost = 0     # MCU samples the link lost (sample_seq jumps)
         self._lost_pending = 0    # ... not reported in a 'link' event yet
         self._lost_since = 0.0    # t_loop of the last 'link' event
@@ -284,7 +284,7 @@ class McapLogger:
             seq = r[i_seq]
             if self._last_seq is not None and seq != self._last_seq + 1:
                 n = seq - self._last_seq - 1
-                if n > 0 and r[i_flags] & R.FLAG_OVERRUN:
+                if n > 0 and r[i_flags] & ipc.FLAG_OVERRUN:
                     # the loop woke late and skipped these slots: no tick ran, nothing is missing
                     self.skipped += 1
                     self.skipped_ticks += n
@@ -306,8 +306,8 @@ class McapLogger:
                 self._link_event(seq, r[i_tloop])
             state = r[i_state]
             if state != self._last_state:
-                name = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
-                if state == R.STATE_FAILSAFE:
+                name = ipc.STATE_NAMES[state] if state < len(ipc.STATE_NAMES) else str(state)
+                if state == ipc.STATE_FAILSAFE:
                     code = r[i_flags] >> REASON_SHIFT
                     why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
                     self._event(seq, r[i_tloop], "failsafe", why)
@@ -322,7 +322,7 @@ class McapLogger:
             if bad:
                 d["flags"] = r[i_flags] | FLAG_NULLS
                 self.nulls += 1
-            d["state_name"] = R.STATE_NAMES[state] if state < len(R.STATE_NAMES) else str(state)
+            d["state_name"] = ipc.STATE_NAMES[state] if state < len(ipc.STATE_NAMES) else str(state)
             ns = t0 + int(r[i_tloop] * 1e9)
             add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d))
             self.messages += 1
@@ -377,3 +377,19 @@ class McapLogger:
         except OSError:
             pass
         return out
+
+
+def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep,
+                excitation=None, replace=True, unique=False, reasons=FAILSAFE_REASONS) -> tuple:
+    """The sidecar consumer spec of the MCAP logger (``replace``/``unique``: see ``create_log_file``;
+    ``reasons``: the failsafe reason names, by number). Lifecycle side."""
+    meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
+                        seed=seed)
+    meta["lockstep"] = str(bool(lockstep))
+    config = {"config": cfg.model_dump(mode="json"), "scenario": scen.model_dump(mode="json"),
+              "controller": controller, "case": case, "seed": seed, "backend": backend,
+              "lockstep": bool(lockstep), "excitation": excitation}
+    return ("tdfh_rt.sidecar.mcaplog:McapLogger",
+            {"path": str(path), "config": config, "metadata": meta,
+             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(reasons),
+             "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})

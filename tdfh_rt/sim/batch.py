@@ -1,33 +1,9 @@
-"""Batched closed-loop simulation: the closed loop of ``sim.py`` on N runs at once, with numpy.
+"""Batched closed-loop simulation: the closed loop of ``tdfh-rt sim`` on N runs at once, with numpy.
 
-The loop body is the one of ``tdfh_rt.sim.scalar.simulate``, tick for tick: sense (noise, quantization)
--> references and the phi tilt servo (clamp and slew limit) -> controller (FFC of ``ffc.FFC`` or LQR
-of ``lqr.LQR``, then the output stage: clamp and the ``output_average`` moving average) -> actuate
-(input delay, 50 Hz ESC hold with whole-microsecond rounding, rotor lag) -> RK4 step of eq. (10)
-with the inputs held -> pitch end stops. Each of the N runs has its own true plant, disturbance case and scale, noise seed and
-controller gains; they share the scenario (references, duration, initial state), the loop period and
-the actuation set of the config.
-
-The controller gains are read from the scalar controller objects that ``controllers.make_controller``
-(or ``ControllerSpec.build``) constructs, so both paths use the same discrete coefficients. The noise
-of run i is ``numpy.random.default_rng(seed_i).standard_normal`` drawn in blocks of 2 x 8192, as in
-``simplant.SimBench``. ``tests/test_batch.py`` checks the agreement with the scalar path.
-
-Two documented differences from the scalar path:
-
-- numpy's ``sin``/``cos`` may differ from ``math.sin``/``math.cos`` in the last bit; with quantization
-  on, such a bit can flip a rounding (encoder count or ESC microsecond) and the runs then differ by
-  about one count's worth of error from that tick on. With quantization off the two paths agree to
-  rounding error.
-- A run that diverges (|theta| >= 1e3 or |psi| >= 1e6 or not finite) is detected at the end of the
-  recording chunk (``CHUNK`` ticks), not at the exact tick; its ISE is then the value up to the last
-  chunk boundary and ``diverged`` is true, as in the scalar path.
-
-Besides the ``simulate`` keys, each result has ``effort`` (T sum |U - u_ff(theta*)|^2, % PWM^2 s, with
-u_ff the static holding command of the nominal model at the pitch reference), ``chatter``
-(T sum |dU/dt|^2 with dU/dt = (U[k] - U[k-1]) / T, (% PWM/s)^2 s), both of the command the
-controller sends (``u_theta``/``u_psi``: clamped, and averaged when ``output_average`` > 1), and
-tail metrics over the last ``tail`` seconds (largest true error per axis, saturated fraction) used by the robustness study.
+Each run has its own true plant, disturbance case and scale, noise seed and controller gains; they
+share the scenario, the period and the actuation set. The tick, the documented differences from the
+scalar path (last-bit sin/cos, divergence seen at chunk ends) and the extra figures (effort, chatter,
+tail metrics): docs/simulation.md; ``tests/test_batch.py`` holds it to the scalar path.
 """
 
 from __future__ import annotations
@@ -44,7 +20,9 @@ from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.control.ffc import FFC, AxisDesign, Controller
 from tdfh_rt.control.lqr import LQR
 from tdfh_rt.control.model import PlantParams, steady_input
+from tdfh_rt.controllers import make_controller
 from tdfh_rt.sim.plant import NOISE_BLOCK, TWO_PI
+from tdfh_rt.sim.scalar import references
 
 #: ticks recorded between reductions (and divergence checks)
 CHUNK = 500
@@ -117,7 +95,6 @@ class RunSpec:
 def build_controller(ctrl: str | ControllerSpec, cfg: Config) -> Controller:
     if isinstance(ctrl, ControllerSpec):
         return ctrl.build(cfg)
-    from tdfh_rt.controllers import make_controller
     return make_controller(ctrl, cfg)
 
 
@@ -131,7 +108,6 @@ def _label(ctrl: str | ControllerSpec) -> str:
 
 def _scenario_signals(cfg: Config, scenario: ScenarioConfig, n: int, cases) -> dict:
     """References, phi shapes and the feed-forward reference command, evaluated with the scalar code."""
-    from tdfh_rt.sim.scalar import references
     T = cfg.loop.period
     ref_th, ref_ps = references(scenario)
     R = np.empty((n, 3, 2, 1))
@@ -633,140 +609,3 @@ def _reduce(j, k0, b_em, b_et, b_raw, b_u, uff, sq_m, sq_t, effort, chatter, n_s
         err = np.abs(et[s:]).max(axis=0)
         np.copyto(tail_err, np.maximum(tail_err, err), where=alive[None, :])
         tail_sat += sat[s:].sum(axis=0) * w
-
-
-# --------------------------------------------------------------------------------------------------
-# executors: where batches run
-# --------------------------------------------------------------------------------------------------
-
-def _batch_task(task) -> list[dict]:
-    """Picklable unit of work: (cfg, scenario, runs, duration, tail) -> results."""
-    cfg, scenario, runs, duration, tail = task
-    return simulate_batch(cfg, scenario, runs, duration=duration, tail=tail)
-
-
-def chunks(items: list, size: int) -> list[list]:
-    """Split into consecutive chunks of at most ``size``; depends only on len(items) and size, so the
-    work units (and therefore the results) are the same on every executor."""
-    if size < 1:
-        raise ValueError("chunk size must be >= 1")
-    return [items[i:i + size] for i in range(0, len(items), size)]
-
-
-class LocalExecutor:
-    """Runs tasks in this process (jobs = 1) or in a pool of ``jobs`` worker processes."""
-
-    name = "local"
-
-    def __init__(self, jobs: int = 1) -> None:
-        self.jobs = max(1, int(jobs))
-        self._pool = None
-        if self.jobs > 1:
-            from concurrent.futures import ProcessPoolExecutor
-            self._pool = ProcessPoolExecutor(max_workers=self.jobs)
-
-    def submit(self, fn, arg):
-        if self._pool is None:
-            from concurrent.futures import Future
-            fut: Future = Future()
-            try:
-                fut.set_result(fn(arg))
-            except BaseException as e:  # delivered on .result(), as a pool would
-                fut.set_exception(e)
-            return fut
-        return self._pool.submit(fn, arg)
-
-    def map(self, fn, args) -> list:
-        return [f.result() for f in [self.submit(fn, a) for a in args]]
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-class DaskExecutor:
-    """Runs tasks on a Dask distributed scheduler (optional extra ``tdfh-rt[cluster]``).
-
-    ``address`` is the scheduler (``tcp://HOST:PORT``), or a ``distributed.Client`` to use as is.
-    Task results are the same as with the local executor: the work units do not depend on the
-    executor and every task is deterministic.
-    """
-
-    name = "dask"
-
-    def __init__(self, address, timeout: float = 10.0) -> None:
-        from distributed import Client
-        if isinstance(address, Client):
-            self.client = address
-            self._own = False
-        else:
-            self.client = Client(address, timeout=timeout, set_as_default=False)
-            self._own = True
-
-    def submit(self, fn, arg):
-        return self.client.submit(fn, arg, pure=False)
-
-    def map(self, fn, args) -> list:
-        futs = [self.submit(fn, a) for a in args]
-        return self.client.gather(futs)
-
-    def close(self) -> None:
-        if self._own:
-            self.client.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-def parse_executor(spec: str) -> tuple[str, str | None]:
-    """``local`` or ``dask://HOST:PORT`` -> (kind, tcp address). Raises ValueError with the reason."""
-    if spec == "local":
-        return "local", None
-    if spec.startswith("dask://"):
-        rest = spec[len("dask://"):]
-        host, sep, port = rest.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"--executor: '{spec}' (allowed: local or dask://HOST:PORT, "
-                             "PORT in 1-65535)")
-        return "dask", f"tcp://{host}:{int(port)}"
-    raise ValueError(f"--executor: '{spec}' (allowed: local or dask://HOST:PORT)")
-
-
-def make_executor(spec: str, jobs: int = 1):
-    """Build the executor named by ``--executor``; ValueError for a bad spec or unreachable scheduler."""
-    kind, address = parse_executor(spec)
-    if kind == "local":
-        return LocalExecutor(jobs)
-    try:
-        import distributed  # noqa: F401
-    except ImportError:
-        raise ValueError("--executor dask://...: Dask distributed is not installed "
-                         "(install the optional extra: pip install 'tdfh-rt[cluster]')") from None
-    try:
-        return DaskExecutor(address)
-    except (OSError, TimeoutError) as e:
-        raise ValueError(f"--executor: cannot reach the Dask scheduler at {address}: {e}") from None
-
-
-def run_batches(executor, cfg: Config, scenario: ScenarioConfig, runs: list[RunSpec], *,
-                chunk: int = 128, duration: float | None = None, tail: float = 30.0,
-                progress=None) -> list[dict]:
-    """Simulate ``runs`` in chunks of ``chunk`` on ``executor``; results keep the order of ``runs``."""
-    parts = chunks(list(runs), chunk)
-    futs = [executor.submit(_batch_task, (cfg, scenario, part, duration, tail)) for part in parts]
-    out: list[dict] = []
-    for part, f in zip(parts, futs):
-        out.extend(f.result())
-        if progress is not None:
-            progress(len(part))
-    return out
