@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import ipaddress
 import math
 import tomllib
 import typing
@@ -306,7 +307,6 @@ def parse_endpoint(text: str) -> tuple[str, str, int]:
     """``udpout:HOST:PORT`` (send to a ground station listening there) or ``udpin:HOST:PORT`` (listen
     there, answer whoever sent last) -> (kind, host, port). HOST is an IPv4 address or ``localhost``.
     Raises ValueError with the allowed forms."""
-    import ipaddress
     allowed = "allowed: udpout:HOST:PORT or udpin:HOST:PORT, HOST an IPv4 address or localhost"
     parts = text.split(":") if isinstance(text, str) else []
     if len(parts) != 3 or parts[0] not in ("udpout", "udpin"):

@@ -13,10 +13,18 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from tdfh_rt.config import ConfigError, ScenarioConfig, deep_merge, read_toml, validate_config
+from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
-from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
-from tdfh_rt.logs.scan import MAGIC
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
+from tdfh_rt.logs import scan as mcapscan
+from tdfh_rt.logs.scan import MAGIC, footer_of
+from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
+from tdfh_rt.sim.scalar import simulate
 
 
 class LogError(SetupError):
@@ -51,8 +59,6 @@ def recover_hint(p: Path) -> str:
 
 
 def _summary_or_hint(p: Path):
-    from mcap.reader import make_reader
-    from tdfh_rt.logs.scan import footer_of
     with open(p, "rb") as f:
         if footer_of(f) is None:
             raise LogError(f"{p}: unfinished or cut MCAP (no footer at its end); {recover_hint(p)}")
@@ -87,7 +93,6 @@ def clean_end(meta: dict) -> bool:
 def info(path, *, check: bool = False) -> dict:
     """Channels, counts, time range and the writer's drop counters; with ``check``, every record of
     the file is read and every chunk's CRC checked (``out["check"]``)."""
-    from mcap.reader import make_reader
     p = _open(path)
     summary = _summary_or_hint(p)
     st = summary.statistics
@@ -126,7 +131,6 @@ def info(path, *, check: bool = False) -> dict:
 def check_file(path) -> dict:
     """Read every record of a file, decompress every chunk and check its CRC, the data section's
     CRC and the summary's; ``ok`` is True when nothing is damaged."""
-    from tdfh_rt.logs import scan as mcapscan
     p = Path(path)
     s = mcapscan.read(p, messages=False)
     damage = [{"offset": d.offset, "bytes": d.length, "what": d.what, "chunk": d.chunk}
@@ -287,8 +291,6 @@ def recover(src, dst) -> dict:
     """Copy every message of the intact chunks of ``src`` into a new, finished file ``dst``; a
     damaged chunk is skipped, and the result says how many ticks were lost and where. Nothing is
     written when no tick and no config survive (LogError)."""
-    from mcap.writer import CompressionType, Writer
-    from tdfh_rt.logs import scan as mcapscan
     p = _open_for_recovery(src)
     out = Path(dst)
     if out.resolve() == p.resolve():
@@ -371,7 +373,6 @@ def load(path) -> RunLog:
     """Read a whole run log (ticks in sequence order). Every chunk is decompressed and its CRC
     checked (``tdfh_rt.logs.scan``): an unfinished, cut or damaged file raises LogError with the
     ``log recover`` hint instead of yielding wrong data."""
-    from tdfh_rt.logs import scan as mcapscan
     p = _open(path)
     s = mcapscan.read(p)
     if s.damage:
@@ -387,7 +388,6 @@ def load(path) -> RunLog:
     ticks: list[dict] = []
     events: list[dict] = []
     config = None
-    import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
     loads = orjson.loads
     try:
         for cid, _, _, _, data in s.messages:
@@ -407,7 +407,6 @@ def load(path) -> RunLog:
 
 
 def _config_of(log: RunLog):
-    from tdfh_rt.config import ConfigError, ScenarioConfig, validate_config
     try:
         cfg = validate_config(log.config["config"], source=f"{log.path} {CONFIG_TOPIC}")
         scen = ScenarioConfig.model_validate(log.config["scenario"])
@@ -511,7 +510,6 @@ def verify(path) -> dict:
     the gap (``_resume``), and the result says how many ticks were lost and how many could not be
     checked for it.
     """
-    from tdfh_rt.controllers import make_controller
     log = load(path)
     cfg, _ = _config_of(log)
     name = log.config["controller"]
@@ -554,9 +552,6 @@ def verify(path) -> dict:
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
     """Open-loop command differences with other gains, and the closed-loop ISE change."""
-    from tdfh_rt.config import deep_merge, read_toml, validate_config
-    from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim.scalar import simulate
     log = load(path)
     cfg, scen = _config_of(log)
     base_name = log.config["controller"]

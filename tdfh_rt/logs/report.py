@@ -11,6 +11,11 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
+
+from tdfh_rt.ipc.layout import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
+from tdfh_rt.logs.reader import load
+
 ACTIVE = 2
 _SELECT = re.compile(r"scenario (\S+) case (\d+)")
 FIGURES = (("angles.png", "theta and psi against their references"), ("u.png", "U"),
@@ -24,7 +29,6 @@ def _f(v) -> float:
 
 def series(log) -> dict:
     """Column arrays of the ticks (NaN for nulls), the ACTIVE segments and the cumulative ISE."""
-    import numpy as np
     ticks = log.ticks
     cols = {}
     for key in ("t_loop", "t", "theta", "psi", "theta_ref", "psi_ref", "u_theta", "u_psi", "phi",
@@ -66,7 +70,6 @@ def _period(log) -> float:
 
 
 def _masked(values, mask):
-    import numpy as np
     out = np.array(values, dtype=float)
     out[~mask] = np.nan
     return out
@@ -79,13 +82,12 @@ def _decimate(n: int, limit: int = 20000) -> slice:
 def tail_bins(v):
     """Log-spaced bin edges (us) from the least to the largest value of ``v``: the tail is on the
     axis and every outlier is counted in a bin, none clipped or cut."""
-    import numpy as np
     lo = max(float(v.min()), 0.01)
     return np.geomspace(lo * 0.9999, max(float(v.max()), lo * 2) * 1.0001, 80)
 
 
 def write_figures(s: dict, out: Path, title: str) -> None:
-    from tdfh_rt.logs.plots import finish_axes, panel_angle, panel_ise, panel_phi, panel_u, plt, _save
+    from tdfh_rt.logs.plots import finish_axes, panel_angle, panel_ise, panel_phi, panel_u, plt, _save  # lazy: matplotlib, only to draw
     d = _decimate(len(s["t_loop"]))
     t = s["t_loop"][d]
     act = s["active"][d]
@@ -116,7 +118,6 @@ def write_figures(s: dict, out: Path, title: str) -> None:
                                    ("completion_ns", "tick completion"))):
         v = s[key][s[key] > 0] / 1000.0
         if v.size:
-            import numpy as np
             edges = tail_bins(v)
             hi = float(v.max())
             a.hist(v, bins=edges, color="tab:blue", log=True)
@@ -141,7 +142,6 @@ def _shade(ax, s) -> None:
 
 
 def _pcts(values_ns) -> dict:
-    import numpy as np
     v = values_ns[values_ns > 0] / 1000.0
     if not v.size:
         return {"p50": None, "p99": None, "p999": None, "max": None}
@@ -151,8 +151,6 @@ def _pcts(values_ns) -> dict:
 
 def summarize(log, s: dict) -> dict:
     """The run's summary: what ran, each arm's ISE, the loop timing, the drops and the events."""
-    import numpy as np
-    from tdfh_rt.ipc.layout import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
     cfg = log.config
     meta = log.meta.get("tdfh-rt", {})
     T = s["period"]
@@ -252,7 +250,6 @@ figure{{margin:1em 0}}</style></head><body>
 def report(path, out_dir, log=None) -> dict:
     """Write the figures and index.html for one log (``log``: it already loaded); returns the
     summary. Raises LogError."""
-    from tdfh_rt.logs.reader import load
     log = log if log is not None else load(path)
     out = Path(out_dir)
     s = series(log)
