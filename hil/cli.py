@@ -131,8 +131,7 @@ def _check(args):
     if not 0 <= args.transport_delay_ms <= 1000 or args.seed < 0:
         raise UsageError("--transport-delay-ms (0-1000) or --seed (>= 0) out of range")
     if getattr(args, "mcu", "python") == "sitl":
-        fixed = [("--protocol-version", args.protocol_version is not None), ("--seq0", args.seq0 != 0),
-                 ("--drift-ppm", args.drift_ppm != 0.0), ("--transport-delay-ms", args.transport_delay_ms != 0)]
+        fixed = [("--drift-ppm", args.drift_ppm != 0.0), ("--transport-delay-ms", args.transport_delay_ms != 0)]
         for flag, given in fixed:
             if given:
                 raise UsageError(f"{flag}: the SITL firmware has it built in (leave it out, or use "

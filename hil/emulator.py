@@ -296,7 +296,7 @@ class Emulator:
         if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
             self.outputs_zero_ticks += 1
             for f in self.faults:
-                if f.injected_ns and f.outputs_zero_ms is None:
+                if f.injected_ns and f.outputs_zero_ms is None and now >= f.injected_ns:
                     f.outputs_zero_ms = (now - f.injected_ns) / 1e6
 
     def tick(self, now: int) -> None:

@@ -17,7 +17,7 @@ class Mcu:
 
     def __init__(self, *, wd_ms: int = 50, enc_stuck_ms: int = 0, status_period_ms: int = 100,
                  servo_center_us: int = 1500, pitch_cpr: int = 4096, yaw_cpr: int = 4096,
-                 seed: int = 12345, proto: int = C.PROTOCOL_VERSION) -> None:
+                 seed: int = 12345, proto: int = C.PROTOCOL_VERSION, seq0: int = 0) -> None:
         self.wd_ms = wd_ms
         self.enc_stuck_ms = enc_stuck_ms
         self.status_period_ms = status_period_ms
@@ -42,7 +42,7 @@ class Mcu:
         self.wd_trips = 0          # not wrapped here; the STATUS field wraps at 256
         self.rx_bad = 0
         self.rx_ok = 0
-        self.seq = 0
+        self.seq = seq0 & 0xFFFF
         self.frame_seq = 0
         self.last_pitch = self.last_yaw = 0
         self.pitch_same = self.yaw_same = 0

@@ -31,6 +31,7 @@ import shutil
 import socket
 import struct
 import subprocess
+import termios
 import time
 import tty
 from pathlib import Path
@@ -42,8 +43,14 @@ from hil.faults import Fault
 FW_DIR = Path(__file__).resolve().parents[1] / "firmware_bridge" / "firmware"
 DEFAULT_BINARY = FW_DIR / "build" / "tdfh-sitl"
 BUILD_COMMAND = "make -C firmware_bridge/firmware sitl"
-WORLD_IN = struct.Struct("<iiBBH")     # pitch, yaw counts, e-stop open, encoder-fault line, 0
-WORLD_OUT = struct.Struct("<IHHHH")    # tick, main-rotor, tail-rotor, servo widths (us), ticks skipped
+WORLD_IN = struct.Struct("<iiBBBB")    # pitch, yaw counts, e-stop open, encoder-fault line, kind, 0
+WORLD_OUT = struct.Struct("<IHHHHQI")  # tick, main-rotor, tail-rotor, servo widths (us), ticks skipped,
+                                       # CLOCK_MONOTONIC ns when the firmware set those widths,
+                                       # serial bytes the firmware had received (u32, wrapping)
+ANSWER, INPUTS = 0, 1                  # kinds of world datagram: the answer to a tick, an input change
+#: faults that change a board input: the change goes to the firmware at once (a kind-1 datagram), so
+#: that its next tick sees it, as a pin read by the real board would be
+BOARD_INPUTS = frozenset({"estop", "enc-fault", "freeze", "envelope"})
 HOST_BUF_MAX = 4 * C.MAX_WIRE          # bytes from the host with no delimiter: forwarded as they are
 
 
@@ -136,7 +143,15 @@ class SitlEmulator(SerialEmulator):
         mk = self._mcu_kw
         self.mcu = FirmwareView(mk["wd_ms"], mk["servo_center_us"])
         self._env = {"TDFH_SITL_WD_MS": str(mk["wd_ms"]), "TDFH_SITL_ENC_STUCK_MS": str(mk["enc_stuck_ms"]),
-                     "TDFH_SITL_CPR": str(mk["pitch_cpr"]), "TDFH_SITL_T0_US": str(self.t0_us & 0xFFFFFFFF)}
+                     "TDFH_SITL_CPR": str(mk["pitch_cpr"]), "TDFH_SITL_T0_US": str(self.t0_us & 0xFFFFFFFF),
+                     "TDFH_SITL_SEQ0": str(kw.get("seq0", 0) & 0xFFFF)}
+        # --protocol-version N: the firmware's HELLO reaches the host as an MCU of version N answers
+        self.proto = None if mk["proto"] == C.PROTOCOL_VERSION else mk["proto"]
+        self._stall_left = 0       # SENSOR frames a stall still withholds (one per firmware tick)
+        self._fw_tx = 0            # bytes relayed to the firmware since it booted (u32)
+        self._cmd_end: int | None = None   # where the last command relayed ends in that stream
+        self._cmd_tick: int | None = None  # the firmware tick that received it (from its rx count)
+        self._payload = b""
         m, s = pty.openpty()
         tty.setraw(s)
         tty.setraw(m)
@@ -148,7 +163,6 @@ class SitlEmulator(SerialEmulator):
         self._fw_buf = bytearray()
         self._host_buf = bytearray()
         self._drop_hello = False
-        self._host_k = 0           # the world's tick when the last command went to the firmware
         self._k0_ns = 0            # when the firmware's tick 0 ran (for the lateness)
         self.proc: subprocess.Popen | None = None
         self.world: socket.socket | None = None
@@ -171,10 +185,10 @@ class SitlEmulator(SerialEmulator):
             yc = (yc - self.count0[1] + 0x80000000) % 0x100000000 - 0x80000000
         return pc, yc
 
-    def _send_world(self) -> None:
+    def _send_world(self, kind: int = ANSWER) -> None:
         pc, yc = self._counts()
         try:
-            self.world.send(WORLD_IN.pack(pc, yc, 1 if self.estop else 0, 1 if self.enc_line else 0, 0))
+            self.world.send(WORLD_IN.pack(pc, yc, 1 if self.estop else 0, 1 if self.enc_line else 0, kind, 0))
         except (BlockingIOError, BrokenPipeError, ConnectionResetError):
             self.world_bad += 1
 
@@ -217,6 +231,16 @@ class SitlEmulator(SerialEmulator):
     def _inject(self, f: Fault, now: int) -> None:
         f.tick = self.k              # the world's tick: outputs_zero_ticks counts from here
         super()._inject(f, now)
+        if f.kind == "stall":        # ARG ms of the firmware's clock: its next ARG SENSOR frames
+            self.stall_until = 0
+            self._stall_left = int(f.arg)
+        elif f.kind in BOARD_INPUTS and self.world is not None:
+            self._send_world(INPUTS)
+
+    def _end(self, f: Fault, now: int) -> None:
+        super()._end(f, now)
+        if f.kind in BOARD_INPUTS and self.world is not None:
+            self._send_world(INPUTS)
 
     def _fault_report(self, f: Fault) -> dict:
         """As the Python MCU's, with ``outputs_zero_ticks``: firmware ticks from the fault to the
@@ -234,10 +258,18 @@ class SitlEmulator(SerialEmulator):
             pass
         self._fw_buf.clear()
         self._cls.reset()
+        try:    # what the old firmware had not read is not the new one's
+            termios.tcflush(self.fw_slave, termios.TCIFLUSH)
+        except termios.error:
+            pass
+        self._fw_tx = 0
+        self._cmd_end = self._cmd_tick = None
         self.mcu = FirmwareView(self.mcu.wd_ms, self.mcu.out_servo)
         if f.kind == "reset-zero":
             self.count0 = (self.plant.pc, self.plant.yc)
         self._drop_hello = f.kind == "reset-silent"
+        # the rebooted MCU's clock and sequence start from 0
+        self._env.update(TDFH_SITL_T0_US="0", TDFH_SITL_SEQ0="0")
         self._wd_seen = 0
         f.notes.update({"counts": "restart" if f.kind == "reset-zero" else "continue",
                         "boot_hello": f.kind != "reset-silent", "max_esc_us_after": C.ESC_ZERO_US,
@@ -248,6 +280,7 @@ class SitlEmulator(SerialEmulator):
 
     # ------------------------------------------------------------------ firmware -> host
     def _from_fw(self, p) -> None:
+        self._payload = p
         t = self._ftype = p[0]
         m = self.mcu
         if t == C.SENSOR:
@@ -255,10 +288,15 @@ class SitlEmulator(SerialEmulator):
             if flags & C.F_WATCHDOG and not m.flags & C.F_WATCHDOG:
                 m.wd_trips += 1
                 now = time.perf_counter_ns()
+                # in the firmware's ticks: the one that sent this frame (from its timestamp) and the
+                # one whose receive took the last command (from the firmware's byte count)
+                t_us = C.SENSOR_S.unpack(p)[3]
+                k_trip = ((t_us - int(self._env["TDFH_SITL_T0_US"])) & 0xFFFFFFFF) // 1000
                 self.watchdog.append({"t_s": round(self.now_s(now), 4),
                                       "since_last_command_ms": round((now - self.last_cmd_ns) / 1e6, 3)
                                       if self.last_cmd_ns else None,
-                                      "mcu_ticks_since_last_command": self.k - self._host_k})
+                                      "mcu_ticks_since_last_command": None if self._cmd_tick is None
+                                      else k_trip + 1 - self._cmd_tick})
                 self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
             m.flags = flags
             m.armed = bool(flags & C.F_ARMED)
@@ -279,6 +317,9 @@ class SitlEmulator(SerialEmulator):
             if t == C.HELLO and self._drop_hello:
                 self._drop_hello = False          # reset-silent: the boot HELLO is lost
                 continue
+            if t == C.HELLO and self.proto is not None:
+                h = C.fields(self._payload)
+                frame = bytes(C.frame(C.hello_payload(self.proto, h["wd_ms"], h["pitch_cpr"], h["yaw_cpr"])))
             garbage = b""
             if t == C.SENSOR:
                 if self.garbage_rate and self.rng.random() < self.garbage_rate * 1e-3:
@@ -290,8 +331,10 @@ class SitlEmulator(SerialEmulator):
             if not online:
                 self.frames_offline += t == C.SENSOR
                 continue
-            if now < self.stall_until:
-                self.frames_stalled += t == C.SENSOR
+            if self._stall_left:
+                if t == C.SENSOR:
+                    self.frames_stalled += 1
+                    self._stall_left -= 1
                 continue
             frame = self._tx_faults(frame)
             if frame is None:
@@ -324,22 +367,26 @@ class SitlEmulator(SerialEmulator):
                 self.commands_dropped += 1
                 continue
             out += frame
+            n = len(self._rx)
             self.dec.feed(frame)
+            if len(self._rx) > n and self._rx[-1][0] == C.COMMAND:
+                self._cmd_end = (self._fw_tx + len(out)) & 0xFFFFFFFF
         if len(buf) > HOST_BUF_MAX:     # no delimiter in sight: the firmware's decoder sorts it out
             out += buf
             self.dec.feed(bytes(buf))
             buf.clear()
         if out:
             try:
-                if os.write(self.fw_master, out) < len(out):
-                    self.fw_rx_overflow += 1
+                n = os.write(self.fw_master, out)
             except OSError:
+                n = 0
+            self._fw_tx = (self._fw_tx + n) & 0xFFFFFFFF
+            if n < len(out):
                 self.fw_rx_overflow += 1
         for p in self._rx:
             t = p[0]
             if t == C.COMMAND:
                 _, _seq, mr, tr, word = C.COMMAND_S.unpack(p)
-                self._host_k = self.k
                 self._count_command(mr, tr, bool(word & C.CMD_ARMED), now)
             else:
                 self._count_request(t)
@@ -361,7 +408,10 @@ class SitlEmulator(SerialEmulator):
             if len(d) != WORLD_OUT.size:
                 self.world_bad += 1
                 continue
-            k, mr, tr, servo, skipped = WORLD_OUT.unpack(d)
+            k, mr, tr, servo, skipped, fw_ns, rx = WORLD_OUT.unpack(d)
+            if self._cmd_end is not None and (rx - self._cmd_end) & 0xFFFFFFFF < 0x80000000:
+                self._cmd_tick = k           # this tick's receive took the last command
+                self._cmd_end = None
             self.skipped_ticks = self._skipped_before + skipped
             m = self.mcu
             m.tick, m.out_mr, m.out_tr, m.out_servo = k, mr, tr, servo
@@ -373,11 +423,13 @@ class SitlEmulator(SerialEmulator):
                     self.late_ticks += 1
                 if late > self.max_late_ns:
                     self.max_late_ns = late
+            # on the firmware's clock: when it set these widths (outputs_zero_ms is the time from
+            # the fault to the tick that drove the zero widths, not to this process seeing them)
             self._track_outputs(mr, tr, servo, C.CAL_ACTIVE if m.flags & C.F_CALIB else C.CAL_OFF,
-                                m.armed, now)
+                                m.armed, fw_ns)
             if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
                 for f in self.faults:
-                    if f.injected_ns and getattr(f, "zero_ticks", None) is None:
+                    if f.injected_ns and fw_ns >= f.injected_ns and getattr(f, "zero_ticks", None) is None:
                         f.zero_ticks = self.k - f.tick
             pl = self.plant
             pl.actuate(mr, tr, servo)
@@ -405,6 +457,12 @@ class SitlEmulator(SerialEmulator):
             except InterruptedError:
                 continue
             t = now()
+            # the host's bytes first: a command relayed before the world's answer reaches the
+            # firmware's next tick (it reads its serial after the answer), as a UART would have it
+            if self.master >= 0 and self.master in ready:
+                self._relay_from_host(t)
+            if self.fw_master in ready:
+                self._relay_from_fw(t)
             if self.world in ready and not self._world_step(t):
                 code = self.proc.wait(timeout=10)
                 self.exit_codes.append(code)
@@ -412,10 +470,6 @@ class SitlEmulator(SerialEmulator):
                 self.log(f"the SITL firmware exited by itself (status {code})")
                 self.proc = None
                 break
-            if self.fw_master in ready:
-                self._relay_from_fw(t)
-            if self.master >= 0 and self.master in ready:
-                self._relay_from_host(t)
         return self.summary()
 
     def close(self) -> None:

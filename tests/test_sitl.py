@@ -147,7 +147,7 @@ def test_faults_latch_failsafe_through_the_real_firmware(trips, kind):
 @pytest.mark.parametrize("args,needle", [
     (["--mcu", "sitl", "--firmware", "/nonexistent/tdfh-sitl"], "--firmware: '/nonexistent/tdfh-sitl' is "
      "not an executable file (build one with: make -C firmware_bridge/firmware sitl"),
-    (["--mcu", "sitl", "--seq0", "7"], "--seq0: the SITL firmware has it built in"),
+    (["--mcu", "sitl", "--drift-ppm", "5"], "--drift-ppm: the SITL firmware has it built in"),
     (["--firmware", "x"], "--firmware: only with --mcu sitl"),
 ])
 def test_bad_sitl_options_exit_2_with_one_message(tmp_path, args, needle):

@@ -19,6 +19,7 @@
 #define CFG_SERVO_CENTER_US 1500u
 #define CFG_PITCH_CPR 4096u
 #define CFG_YAW_CPR 4096u
+#define CFG_SEQ0 0u
 
 static tdfh_mcu_t mcu;
 
@@ -86,6 +87,7 @@ int main(void)
     cfg.servo_center_us = CFG_SERVO_CENTER_US;
     cfg.pitch_cpr = CFG_PITCH_CPR;
     cfg.yaw_cpr = CFG_YAW_CPR;
+    cfg.seq0 = CFG_SEQ0;
     board_config(&cfg);
     board_init(CFG_SERVO_CENTER_US);
     tdfh_mcu_init(&mcu, &cfg, board_seed());

@@ -17,6 +17,7 @@ void tdfh_mcu_init(tdfh_mcu_t *m, const tdfh_mcu_config_t *cfg, uint32_t seed)
     m->cfg = *cfg;
     m->rng = seed;
     m->boot = 1;
+    m->seq = cfg->seq0;
     m->out.mr_us = TDFH_ESC_ZERO_US;
     m->out.tr_us = TDFH_ESC_ZERO_US;
     m->out.servo_us = cfg->servo_center_us;

@@ -33,6 +33,7 @@ typedef struct {
     uint16_t status_period_ms; /* STATUS every this many ticks */
     uint16_t servo_center_us;
     uint32_t pitch_cpr, yaw_cpr;
+    uint16_t seq0;             /* the first SENSOR sequence number (0 on a board; wraps at 2^16) */
 } tdfh_mcu_config_t;
 
 typedef struct {

@@ -26,6 +26,7 @@ static void start(run_t *r, const tokens_t *t)
     cfg.servo_center_us = (uint16_t)get_int(t, "servo_center_us", 1500);
     cfg.pitch_cpr = (uint32_t)get_int(t, "pitch_cpr", 4096);
     cfg.yaw_cpr = (uint32_t)get_int(t, "yaw_cpr", 4096);
+    cfg.seq0 = (uint16_t)get_int(t, "seq0", 0);
     memset(r, 0, sizeof(*r));
     tdfh_mcu_init(&r->mcu, &cfg, 12345u);
     strncpy(r->name, name, sizeof r->name - 1);

@@ -14,16 +14,22 @@
  *             opens PATH directly, a still world)
  *   world     TDFH_SITL_WORLD=FD: an inherited AF_UNIX SOCK_SEQPACKET socket (see below); unset:
  *             a still world (counts 0, e-stop closed, no encoder fault)
- *   config    TDFH_SITL_WD_MS, TDFH_SITL_ENC_STUCK_MS, TDFH_SITL_CPR override main.c's defaults
+ *   config    TDFH_SITL_WD_MS, TDFH_SITL_ENC_STUCK_MS, TDFH_SITL_CPR, TDFH_SITL_SEQ0 override main.c's
+ *             defaults
  *   CAN       none (board_can_* receive and send nothing); watchdog: none (the host has its own)
  *
  * The world link, one datagram per message, little-endian:
  *   world -> firmware, 12 bytes: int32 pitch, int32 yaw counts, uint8 e-stop open, uint8 encoder
- *     fault line, uint16 0. The board keeps the newest one; the counts of tick k are the newest
- *     datagram when tick k runs.
- *   firmware -> world, 12 bytes: uint32 tick number (from 0 at boot), uint16 main-rotor, tail-rotor
- *     and servo widths in us, uint16 ticks skipped so far (saturating): sent by board_set_pulses,
- *     once per tick. The world answers every one with exactly one datagram, and sends one first.
+ *     fault line, uint8 kind, uint8 0. The board keeps the newest one; the inputs of tick k are the
+ *     newest datagram when tick k runs. Kind 0 is the answer to a tick (the lockstep counts those);
+ *     kind 1 is an input change between two answers (a pin that changes mid-period: an e-stop
+ *     opening reaches the next tick, as the real board's input does, not the one after).
+ *   firmware -> world, 24 bytes: uint32 tick number (from 0 at boot), uint16 main-rotor, tail-rotor
+ *     and servo widths in us, uint16 ticks skipped so far (saturating), uint64 CLOCK_MONOTONIC ns
+ *     when the widths were set (what the outputs did when, whatever the world's own delays), uint32
+ *     serial bytes received so far (wrapping; the world learns in which tick a command arrived):
+ *     sent by board_set_pulses, once per tick. The world answers every one with exactly one kind-0
+ *     datagram, and sends one first.
  * The board exits (status 0) when the world's end of the link closes, and waits at most 5 s for
  * the world's first datagram at start.
  */
@@ -45,12 +51,12 @@
 #define CATCH_UP_NS 100000000L
 #define WORLD_WAIT_MS 100
 #define WORLD_IN_LEN 12
-#define WORLD_OUT_LEN 12
+#define WORLD_OUT_LEN 24
 
 static int serial_fd = -1, world_fd = -1;
 static struct timespec deadline;
 static int tick_due;
-static uint32_t tick_count, t0_us, world_count, skipped;
+static uint32_t tick_count, t0_us, world_count, skipped, rx_bytes;
 static int32_t enc_pitch, enc_yaw;
 static int estop_open, enc_fault;
 
@@ -81,6 +87,7 @@ void board_config(tdfh_mcu_config_t *cfg)
     cfg->wd_ms = (uint16_t)env_num("TDFH_SITL_WD_MS", 1, 255, cfg->wd_ms);
     cfg->enc_stuck_ms = (uint16_t)env_num("TDFH_SITL_ENC_STUCK_MS", 0, 60000, cfg->enc_stuck_ms);
     cfg->pitch_cpr = cfg->yaw_cpr = (uint32_t)env_num("TDFH_SITL_CPR", 16, 16777215, cfg->pitch_cpr);
+    cfg->seq0 = (uint16_t)env_num("TDFH_SITL_SEQ0", 0, 65535, cfg->seq0);
     t0_us = (uint32_t)env_num("TDFH_SITL_T0_US", 0, 4294967295ul, 0);
 }
 
@@ -133,9 +140,10 @@ static void world_poll(void)
         return;
     for (;;) {
         n = recv(world_fd, d, sizeof d, MSG_DONTWAIT);
-        if (n == WORLD_IN_LEN) {
+        if (n == WORLD_IN_LEN && d[10] <= 1u) {
             world_take(d);
-            world_count++;
+            if (d[10] == 0u)
+                world_count++;
         }
         else if (n == 0)
             exit(0);
@@ -146,9 +154,30 @@ static void world_poll(void)
                 continue;
             exit(0);
         } else {
-            fprintf(stderr, "sitl: world datagram of %ld bytes (want %d)\n", (long)n, WORLD_IN_LEN);
+            fprintf(stderr, "sitl: world datagram of %ld bytes, kind %u (want %d bytes, kind 0 or 1)\n",
+                    (long)n, n > 10 ? (unsigned)d[10] : 0u, WORLD_IN_LEN);
             exit(2);
         }
+    }
+}
+
+/* before a tick: the world's answer to the last one (at most WORLD_WAIT_MS; else the tick runs on
+ * the last inputs) */
+static void world_wait(void)
+{
+    int waited_ms = 0;
+    world_poll();
+    while (world_fd >= 0 && world_count < tick_count + 1u && waited_ms < WORLD_WAIT_MS) {
+        struct pollfd p;
+        struct timespec t1, t2;
+        p.fd = world_fd;
+        p.events = POLLIN;
+        clock_gettime(CLOCK_MONOTONIC, &t1);
+        if (poll(&p, 1, WORLD_WAIT_MS - waited_ms) != 1)
+            return;
+        world_poll(); /* an answer, or an input change (then wait on for the answer) */
+        clock_gettime(CLOCK_MONOTONIC, &t2);
+        waited_ms += (int)((t2.tv_sec - t1.tv_sec) * 1000 + (t2.tv_nsec - t1.tv_nsec) / 1000000);
     }
 }
 
@@ -194,7 +223,9 @@ int board_tick_pending(void)
             deadline = now;
         }
     }
-    /* the bytes that came during the sleep are read (main.c's receive) before this tick runs */
+    world_wait();
+    /* the bytes that came during the sleep and the wait are read (main.c's receive) before this
+     * tick runs: a command the world relayed before its answer reaches this tick */
     tick_due = 1;
     return 0;
 }
@@ -203,14 +234,7 @@ uint32_t board_micros(void) { return t0_us + tick_count * 1000u; }
 
 void board_encoders(int32_t *pitch, int32_t *yaw)
 {
-    world_poll();
-    if (world_fd >= 0 && world_count < tick_count + 1u) { /* the world's answer to the last tick */
-        struct pollfd p;
-        p.fd = world_fd;
-        p.events = POLLIN;
-        if (poll(&p, 1, WORLD_WAIT_MS) == 1)
-            world_poll(); /* else: the tick runs on the last counts */
-    }
+    world_poll(); /* an input change that came since the wait */
     *pitch = enc_pitch;
     *yaw = enc_yaw;
 }
@@ -223,6 +247,15 @@ void board_set_pulses(uint16_t mr_us, uint16_t tr_us, uint16_t servo_us)
 {
     uint8_t d[WORLD_OUT_LEN];
     uint32_t k = tick_count++;
+    struct timespec now;
+    uint64_t ns;
+    int i;
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    ns = (uint64_t)now.tv_sec * 1000000000u + (uint64_t)now.tv_nsec;
+    for (i = 0; i < 8; i++)
+        d[12 + i] = (uint8_t)(ns >> (8 * i));
+    for (i = 0; i < 4; i++)
+        d[20 + i] = (uint8_t)(rx_bytes >> (8 * i));
     d[0] = (uint8_t)k;
     d[1] = (uint8_t)(k >> 8);
     d[2] = (uint8_t)(k >> 16);
@@ -243,7 +276,10 @@ void board_set_pulses(uint16_t mr_us, uint16_t tr_us, uint16_t servo_us)
 size_t board_serial_read(uint8_t *buf, size_t cap)
 {
     ssize_t n = read(serial_fd, buf, cap);
-    return n > 0 ? (size_t)n : 0u; /* EAGAIN, or no peer on the pty: nothing received */
+    if (n <= 0)
+        return 0u; /* EAGAIN, or no peer on the pty: nothing received */
+    rx_bytes += (uint32_t)n;
+    return (size_t)n;
 }
 
 void board_serial_write(const uint8_t *buf, size_t n)
