@@ -32,9 +32,10 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
         p.add_argument("daemon_args", nargs=argparse.REMAINDER, metavar="-- RUN-ARGS",
                        help="virtual: arguments of 'tdfh-rt run' for the daemon run in this process")
     if transport == "serial":
-        p.add_argument("--mcu", choices=("python", "sitl"), default="python",
-                       help="the MCU: python (the rules in hil/mcu.py, default) or sitl (the compiled "
-                            "firmware, main.c on the host board, built on demand; docs/hil.md)")
+        p.add_argument("--mcu", choices=("sitl", "python"), default="sitl",
+                       help="the MCU: sitl (the compiled firmware, main.c on the host board, built on "
+                            "demand with gcc and make; default; docs/hil.md) or python (the rules' "
+                            "Python twin, hil/mcu.py)")
         p.add_argument("--firmware", metavar="PATH", help="--mcu sitl: this binary (default: "
                        "firmware_bridge/firmware/build/tdfh-sitl, built when missing or out of date)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")

@@ -163,7 +163,6 @@ class SitlEmulator(SerialEmulator):
         self._fw_buf = bytearray()
         self._host_buf = bytearray()
         self._drop_hello = False
-        self._k0_ns = 0            # when the firmware's tick 0 ran (for the lateness)
         self.proc: subprocess.Popen | None = None
         self.world: socket.socket | None = None
         self.restarts = 0
@@ -215,7 +214,6 @@ class SitlEmulator(SerialEmulator):
                 os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
             except OSError:
                 pass
-        self._k0_ns = 0
         self.log(f"SITL firmware {self.binary} pid {self.proc.pid} on {self.fw_pty}")
 
     def _kill(self) -> None:
@@ -415,14 +413,11 @@ class SitlEmulator(SerialEmulator):
             self.skipped_ticks = self._skipped_before + skipped
             m = self.mcu
             m.tick, m.out_mr, m.out_tr, m.out_servo = k, mr, tr, servo
-            if k == 0:
-                self._k0_ns = now
-            elif self._k0_ns:          # lateness against the firmware's clock (skipped ticks in)
-                late = now - self._k0_ns - (k + skipped) * PERIOD_NS
-                if late > PERIOD_NS:
-                    self.late_ticks += 1
-                if late > self.max_late_ns:
-                    self.max_late_ns = late
+            late = now - fw_ns           # the world's delay: the firmware's tick to this step
+            if late > PERIOD_NS:
+                self.late_ticks += 1
+            if late > self.max_late_ns:
+                self.max_late_ns = late
             # on the firmware's clock: when it set these widths (outputs_zero_ms is the time from
             # the fault to the tick that drove the zero widths, not to this process seeing them)
             self._track_outputs(mr, tr, servo, C.CAL_ACTIVE if m.flags & C.F_CALIB else C.CAL_OFF,

@@ -21,8 +21,9 @@ def env():
             if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
 
 
-#: ``TDFH_TEST_MCU=sitl`` runs every emulator of the tests with ``--mcu sitl`` (the compiled firmware
-#: as the MCU, docs/hil.md); unset, each test's own choice (the Python MCU by default)
+#: ``TDFH_TEST_MCU=python`` runs every emulator of the tests with ``--mcu python`` (the Python twin of
+#: the MCU's rules); unset, each test's own choice: the emulator's default, the compiled firmware
+#: (``--mcu sitl``, docs/hil.md)
 TEST_MCU = os.environ.get("TDFH_TEST_MCU", "")
 
 

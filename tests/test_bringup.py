@@ -384,7 +384,11 @@ def test_check_sensors_watch_shows_the_rest_angle_and_the_guided_check_fails_wit
     op.answer("lower stop", "")
     op.answer("Lift the nose", "")
     op.answer("counter-clockwise", "")
-    op.answer("Is it tilted", "y")
+    op.expect("Is it tilted")
+    # the operator looks at the servo before answering: the MCU drives the pulse from its next tick,
+    # and an answer typed within that millisecond would recentre it before any tick drove it
+    time.sleep(0.05)
+    op.type("y")
     rc, out, _ = op.finish()
     s = emu.stop()
     assert rc == 1
