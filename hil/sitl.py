@@ -151,6 +151,7 @@ class SitlEmulator(SerialEmulator):
         self._fw_tx = 0            # bytes relayed to the firmware since it booted (u32)
         self._cmd_end: int | None = None   # where the last command relayed ends in that stream
         self._cmd_tick: int | None = None  # the firmware tick that received it (from its rx count)
+        self._zero_end: int | None = None  # where the first zero command after a fault ends
         self._payload = b""
         m, s = pty.openpty()
         tty.setraw(s)
@@ -228,6 +229,7 @@ class SitlEmulator(SerialEmulator):
 
     def _inject(self, f: Fault, now: int) -> None:
         f.tick = self.k              # the world's tick: outputs_zero_ticks counts from here
+        f.zero_command_ticks = None
         super()._inject(f, now)
         if f.kind == "stall":        # ARG ms of the firmware's clock: its next ARG SENSOR frames
             self.stall_until = 0
@@ -242,8 +244,10 @@ class SitlEmulator(SerialEmulator):
 
     def _fault_report(self, f: Fault) -> dict:
         """As the Python MCU's, with ``outputs_zero_ticks``: firmware ticks from the fault to the
-        first tick whose ESC widths were both 800 us (load-independent, unlike the wall clock)."""
-        return {**super()._fault_report(f), "outputs_zero_ticks": getattr(f, "zero_ticks", None)}
+        first tick whose ESC widths were both 800 us, and ``zero_command_ticks``: to the tick whose
+        receive took the host's first zero command (the MCU's clock, which a loaded host slows)."""
+        return {**super()._fault_report(f), "outputs_zero_ticks": getattr(f, "zero_ticks", None),
+                "zero_command_ticks": getattr(f, "zero_command_ticks", None)}
 
     def _reboot(self, f: Fault, now: int) -> None:
         """The MCU reboots: the firmware process is killed and started again on the same pty; what
@@ -261,7 +265,7 @@ class SitlEmulator(SerialEmulator):
         except termios.error:
             pass
         self._fw_tx = 0
-        self._cmd_end = self._cmd_tick = None
+        self._cmd_end = self._cmd_tick = self._zero_end = None
         self.mcu = FirmwareView(self.mcu.wd_ms, self.mcu.out_servo)
         if f.kind == "reset-zero":
             self.count0 = (self.plant.pc, self.plant.yc)
@@ -369,6 +373,10 @@ class SitlEmulator(SerialEmulator):
             self.dec.feed(frame)
             if len(self._rx) > n and self._rx[-1][0] == C.COMMAND:
                 self._cmd_end = (self._fw_tx + len(out)) & 0xFFFFFFFF
+                _, _seq, mr, tr, word = C.COMMAND_S.unpack(self._rx[-1])
+                if (self._zero_end is None and not word & C.CMD_ARMED and mr == tr == C.ESC_ZERO_US
+                        and any(f.injected_ns and f.zero_command_ticks is None for f in self.faults)):
+                    self._zero_end = self._cmd_end
         if len(buf) > HOST_BUF_MAX:     # no delimiter in sight: the firmware's decoder sorts it out
             out += buf
             self.dec.feed(bytes(buf))
@@ -410,6 +418,11 @@ class SitlEmulator(SerialEmulator):
             if self._cmd_end is not None and (rx - self._cmd_end) & 0xFFFFFFFF < 0x80000000:
                 self._cmd_tick = k           # this tick's receive took the last command
                 self._cmd_end = None
+            if self._zero_end is not None and (rx - self._zero_end) & 0xFFFFFFFF < 0x80000000:
+                self._zero_end = None        # and the first zero command after a fault
+                for f in self.faults:
+                    if f.injected_ns and f.zero_command_ticks is None:
+                        f.zero_command_ticks = k - f.tick
             self.skipped_ticks = self._skipped_before + skipped
             m = self.mcu
             m.tick, m.out_mr, m.out_tr, m.out_servo = k, mr, tr, servo

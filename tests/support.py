@@ -53,16 +53,30 @@ class Emu:
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env=env())
         Emu.running.append(self)
+        self._err = ""
         t0 = time.monotonic()
         while not self.link.is_symlink():
             if self.p.poll() is not None or time.monotonic() - t0 > 30:
                 raise AssertionError(f"emulator did not start: {self.p.communicate()}")
             time.sleep(0.02)
 
+    def wait_log(self, needle: str, timeout: float) -> None:
+        """Wait until the emulator's stderr has a line with ``needle`` (kept for ``stop``)."""
+        import select
+        fd = self.p.stderr.fileno()
+        t0 = time.monotonic()
+        while needle not in self._err:
+            left = timeout - (time.monotonic() - t0)
+            if left <= 0 or self.p.poll() is not None:
+                raise AssertionError(f"the emulator never logged {needle!r}: {self._err}")
+            if select.select([fd], [], [], min(left, 0.5))[0]:
+                self._err += os.read(fd, 65536).decode(errors="replace")
+
     def stop(self) -> dict:
         if self.p.poll() is None:
             self.p.send_signal(signal.SIGINT)
         out, err = self.p.communicate(timeout=30)
+        err = self._err + err
         assert self.p.returncode == 0, err
         assert "Traceback" not in err
         self.stderr = err

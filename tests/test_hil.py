@@ -197,9 +197,16 @@ def test_fault_trips_the_failsafe_and_the_zero_command_follows(trip_runs, kind):
     assert out["final_state"] == "FAILSAFE" and out["failsafe_reason"] == reason, out["events"]
     f = r["emu"]["faults"][0]
     assert f["kind"] == kind.split("-")[0] and f["injected_s"] is not None
-    if zero_ms is not None:
-        assert f["zero_command_ms"] is not None and f["zero_command_ms"] <= zero_ms, f
-    assert f["outputs_zero_ms"] is not None and f["outputs_zero_ms"] <= outputs_ms, f
+    if kind == "freeze" and "zero_command_ticks" in f:
+        # the frozen encoder is found by the MCU's 500-tick detector: over SITL those ticks are the
+        # firmware's, which a loaded host slows (it waits for its world), so both bounds are on the
+        # firmware's clock (docs/hil.md)
+        assert f["zero_command_ticks"] is not None and f["zero_command_ticks"] <= zero_ms, f
+        assert f["outputs_zero_ticks"] is not None and f["outputs_zero_ticks"] <= outputs_ms, f
+    else:
+        if zero_ms is not None:
+            assert f["zero_command_ms"] is not None and f["zero_command_ms"] <= zero_ms, f
+        assert f["outputs_zero_ms"] is not None and f["outputs_zero_ms"] <= outputs_ms, f
     # the trip came after the fault, not before
     t_trip = [e["t"] for e in out["events"] if e["kind"] == "failsafe"][0]
     assert t_trip > 0.5
@@ -272,7 +279,7 @@ def test_sigkill_of_the_daemon_and_the_mcu_watchdog_zeroes_the_pulses(tmp_path, 
         time.sleep(0.5)
         d.send_signal(signal.SIGKILL)
         d.wait(10)
-        time.sleep(0.4)
+        emu.wait_log("MCU watchdog tripped", 30)
     finally:
         if d.poll() is None:
             d.kill()

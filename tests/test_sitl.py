@@ -148,7 +148,7 @@ def test_faults_latch_failsafe_through_the_real_firmware(trips, kind):
     (["--mcu", "sitl", "--firmware", "/nonexistent/tdfh-sitl"], "--firmware: '/nonexistent/tdfh-sitl' is "
      "not an executable file (build one with: make -C firmware_bridge/firmware sitl"),
     (["--mcu", "sitl", "--drift-ppm", "5"], "--drift-ppm: the SITL firmware has it built in"),
-    (["--firmware", "x"], "--firmware: only with --mcu sitl"),
+    (["--mcu", "python", "--firmware", "x"], "--firmware: only with --mcu sitl"),
 ])
 def test_bad_sitl_options_exit_2_with_one_message(tmp_path, args, needle):
     r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "x.pty"), *args],

@@ -3,10 +3,11 @@
  * simulated world of the HIL emulator (hil/sitl.py) around it. Not real-time side: this is the board.
  *
  *   tick      CLOCK_MONOTONIC, absolute deadlines (clock_nanosleep TIMER_ABSTIME, next += 1 ms);
- *             a host up to 100 ms late runs the missed ticks back to back; beyond that they are
+ *             a host up to 100 ms late runs the missed ticks 0.25 ms apart; beyond that they are
  *             skipped and counted (the MCU's clock pauses with its host, as the Python MCU's does)
- *   lockstep  the firmware never runs ahead of its world: before tick k it waits for the world's
- *             answer to tick k-1, at most 100 ms (then the tick runs on the last counts)
+ *   lockstep  the firmware never runs far ahead of its world: before tick k it waits for the world's
+ *             answer to tick k-5 at least, at most 100 ms (then the tick runs on the last counts);
+ *             the inputs of a tick are the newest the world has sent
  *   micros    the scheduled time of the current tick (a SysTick that fires on time), from
  *             TDFH_SITL_T0_US (default 0), wrapping at 2^32
  *   serial    TDFH_SITL_SERIAL=PATH: a tty (a pty's slave) opened raw and non-blocking; unset: the
@@ -49,12 +50,14 @@
 
 #define PERIOD_NS 1000000L
 #define CATCH_UP_NS 100000000L
+#define CATCH_UP_GAP_NS 250000L
 #define WORLD_WAIT_MS 100
+#define WORLD_AHEAD 4u
 #define WORLD_IN_LEN 12
 #define WORLD_OUT_LEN 24
 
 static int serial_fd = -1, world_fd = -1;
-static struct timespec deadline;
+static struct timespec deadline, last_tick;
 static int tick_due;
 static uint32_t tick_count, t0_us, world_count, skipped, rx_bytes;
 static int32_t enc_pitch, enc_yaw;
@@ -161,13 +164,15 @@ static void world_poll(void)
     }
 }
 
-/* before a tick: the world's answer to the last one (at most WORLD_WAIT_MS; else the tick runs on
- * the last inputs) */
+/* before tick k: the world's answer to tick k - WORLD_AHEAD at least (at most WORLD_WAIT_MS; else
+ * the tick runs on the last inputs). The few ticks of slack let the firmware keep its clock through
+ * the world's jitter (one wake-up of the world can answer several ticks); on a quiet host the
+ * answer to the last tick is there first. */
 static void world_wait(void)
 {
     int waited_ms = 0;
     world_poll();
-    while (world_fd >= 0 && world_count < tick_count + 1u && waited_ms < WORLD_WAIT_MS) {
+    while (world_fd >= 0 && world_count + WORLD_AHEAD < tick_count + 1u && waited_ms < WORLD_WAIT_MS) {
         struct pollfd p;
         struct timespec t1, t2;
         p.fd = world_fd;
@@ -211,8 +216,22 @@ int board_tick_pending(void)
         deadline.tv_nsec -= 1000000000L;
         deadline.tv_sec++;
     }
-    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &deadline, NULL) == EINTR)
-        ;
+    {
+        /* behind its deadlines (the world was late), the board runs the missed ticks at most 4 to
+         * the millisecond: fast enough to catch up, slow enough that the host's commands, which the
+         * catch-up's frames call for, reach it in between (back to back, 50 ticks of its watchdog
+         * would pass in about a millisecond with no command able to arrive) */
+        struct timespec wake = last_tick;
+        wake.tv_nsec += CATCH_UP_GAP_NS;
+        if (wake.tv_nsec >= 1000000000L) {
+            wake.tv_nsec -= 1000000000L;
+            wake.tv_sec++;
+        }
+        if (wake.tv_sec < deadline.tv_sec || (wake.tv_sec == deadline.tv_sec && wake.tv_nsec < deadline.tv_nsec))
+            wake = deadline;
+        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake, NULL) == EINTR)
+            ;
+    }
     {
         struct timespec now;
         long late;
@@ -222,6 +241,7 @@ int board_tick_pending(void)
             skipped += (uint32_t)(late / PERIOD_NS);
             deadline = now;
         }
+        last_tick = now;
     }
     world_wait();
     /* the bytes that came during the sleep and the wait are read (main.c's receive) before this
