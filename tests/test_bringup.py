@@ -272,6 +272,9 @@ def test_calibrate_esc_abort_at_max_and_end_of_input_zero_the_escs(tmp_path, cfg
     op.answer("Type 'props off'", "props off")
     op.answer("unpowered?", "yes")
     op.expect("max-throttle tones")
+    # the operator hears the tones first: the MCU drives the max pulse from its next tick, and an
+    # input ending within that millisecond would have the calibration exit before any tick drove it
+    time.sleep(0.05)
     rc, out, _ = op.finish()          # the input ends at the max step
     time.sleep(0.2)
     s = emu.stop()
