@@ -274,6 +274,9 @@ def test_calibrate_esc_abort_at_max_and_end_of_input_zero_the_escs(tmp_path, cfg
     op.answer("Type 'props off'", "props off")
     op.answer("unpowered?", "yes")
     op.expect("max-throttle tones")
+    # the operator hears the tones first: the MCU drives the max pulse from its next tick, and an
+    # input ending within that millisecond would have the calibration exit before any tick drove it
+    time.sleep(0.05)
     rc, out, _ = op.finish()          # the input ends at the max step
     time.sleep(0.2)
     s = emu.stop()
@@ -386,7 +389,11 @@ def test_check_sensors_watch_shows_the_rest_angle_and_the_guided_check_fails_wit
     op.answer("lower stop", "")
     op.answer("Lift the nose", "")
     op.answer("counter-clockwise", "")
-    op.answer("Is it tilted", "y")
+    op.expect("Is it tilted")
+    # the operator looks at the servo before answering: the MCU drives the pulse from its next tick,
+    # and an answer typed within that millisecond would recentre it before any tick drove it
+    time.sleep(0.05)
+    op.type("y")
     rc, out, _ = op.finish()
     s = emu.stop()
     assert rc == EXIT_FAILED
