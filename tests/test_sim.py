@@ -137,15 +137,54 @@ def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
     assert simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
 
 
+@pytest.mark.parametrize("ctrl", ["ffc", "lqr-paper"])
+def test_fused_kernel_traces_what_the_daemons_loop_records(ctrl):
+    """``sim --plot`` runs the fused kernel too: its trace (every 7th tick: time, true angles,
+    references, commands, phi, cumulative ISE) is equal as floats to the one the reference path takes
+    from the loop's records, and the run's figures are unchanged by tracing."""
+    cfg, scen = C.load(None, "paper")
+    scen = _moving_scenario(scen)
+    fused = simulate(cfg, scen, 5, ctrl, trace_every=7)
+    ref = simulate(cfg, scen, 5, ctrl, trace_every=7, kernel="reference")
+    plain = simulate(cfg, scen, 5, ctrl)
+    for r in (fused, ref, plain):
+        r.pop("wall_seconds")
+    assert len(fused["trace"].t) == math.ceil(3600 / 7)
+    assert fused["trace"] == ref["trace"]
+    fused.pop("trace"), ref.pop("trace")
+    assert fused == ref == plain
+
+
+@pytest.mark.parametrize("ctrl", ["ffc", "lqr", "lqr-paper"])
+def test_fused_kernel_equals_the_loop_with_the_realistic_actuation_set(ctrl):
+    """Noise, quantization, ESC hold, delay and rotor lag: the kernel lets the bench sense and actuate
+    and inlines the rest; every figure, the trace included, equals the daemon's loop as floats."""
+    from tdfh_rt.sim import kernel as simkernel
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.sim.plant import bench_from_config
+    cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
+    scen = _moving_scenario(scen)
+    th, ps = references(scen)
+    assert simkernel.supported(make_controller(ctrl, cfg), bench_from_config(cfg, scen), th, ps)
+    for seed in (0, 3):
+        fused = simulate(cfg, scen, 5, ctrl, seed=seed, trace_every=5)
+        ref = simulate(cfg, scen, 5, ctrl, seed=seed, trace_every=5, kernel="reference")
+        fused.pop("wall_seconds"), ref.pop("wall_seconds")
+        assert fused["ise_theta"] != fused["ise_theta_true"]     # the sensing really is not ideal
+        assert fused["trace"] == ref["trace"], (ctrl, seed)
+        fused.pop("trace"), ref.pop("trace")
+        assert fused == ref, (ctrl, seed)
+
+
 def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
-    """Noise, quantization, ESC hold, delay and the output average run the object loop."""
+    """The output average runs the loop-based reference."""
     from tdfh_rt.sim import kernel as simkernel
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.sim.scalar import references
     from tdfh_rt.sim.plant import bench_from_config
     cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
     th, ps = references(scen)
-    assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
     cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
     assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
     a = simulate(cfg, scen, 3, "ffc", duration=0.5)

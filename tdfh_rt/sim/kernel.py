@@ -1,8 +1,9 @@
 """The fused scalar kernel of the offline simulation: the daemon's loop arithmetic inlined on locals.
 
-Equal bit for bit to the loop-based reference of ``tdfh_rt.sim.scalar.simulate`` on the ideal bench
-with FFC or LQR (``supported`` says when), and several times faster; the arithmetic, the two products
-formed once, and the tests that hold it equal: docs/simulation.md. Offline only.
+Equal bit for bit to the loop-based reference of ``tdfh_rt.sim.scalar.simulate`` with FFC or LQR
+(``supported`` says when), and several times faster: on the ideal bench everything is inlined; with
+the realistic actuation set the bench's own ``sense`` and ``actuate`` run, the rest inlined. The
+arithmetic and the tests that hold it equal: docs/simulation.md. Offline only.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def supported(ctrl, bench, ref_th, ref_ps) -> bool:
         return False
     if type(ref_th) is not Reference or type(ref_ps) is not Reference:
         return False
-    return not (bench.quantize or bench.noise > 0.0 or bench.delay or bench.esc_hold)
+    return True
 
 
 def _ref_table(ref: Reference):
@@ -34,10 +35,12 @@ def _ref_table(ref: Reference):
     return segs, holds
 
 
-def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi: float) -> tuple:
+def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi: float,
+        trace=None) -> tuple:
     """Run ``n_ticks`` ticks; returns (sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k,
     diverged) as ``simulate``'s loop computes them, and leaves the objects' states where the reference
-    path would."""
+    path would. ``trace`` (a ``sim.scalar.Trace``) gets every ``trace.every``-th tick, the values the
+    reference path's ``TraceSink`` takes from the loop's record."""
     sin = math.sin
     cos = math.cos
     T = bench.T
@@ -148,10 +151,24 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
     phi = bench.phi
     th_m = bench.th_m
     ps_m = bench.ps_m
+    tr_every = trace.every if trace is not None else 0
+    tr_n = 0
+    # the ideal bench is inlined; otherwise the bench senses (quantization, noise) and actuates
+    # (delay, ESC hold, lag) itself, on the plant state this loop integrates
+    ideal = not (bench.quantize or bench.noise > 0.0 or bench.delay or bench.esc_hold)
+    sense = bench.sense
+    actuate = bench.actuate
     for k in range(n_ticks):
         t = k * T
-        th_m = th
-        ps_m = ps
+        if ideal:
+            th_m = th
+            ps_m = ps
+        else:
+            plant.th = th
+            plant.ps = ps
+            sense()
+            th_m = bench.th_m
+            ps_m = bench.ps_m
         # ---------------------------------------------------------------- references (Reference.at)
         while i1 < n1 and t >= tf1[i1]:
             i1 += 1
@@ -203,8 +220,8 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
         phi = s_phi + d
         s_phi = phi
         # ---------------------------------------------------------------- controller
-        e1 = th - r1
-        e2 = ps - r2
+        e1 = th_m - r1
+        e2 = ps_m - r2
         if is_ffc:
             if simple:
                 ev = -ct1 * e1 + ht1 * p1
@@ -232,7 +249,7 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
                     eta2[j] += Ta2 * eta2[j + 1]
                 eta2[m2] = top + Ta2 * (e2 - al2 * top)
                 v2 = r2dd + ev
-            c = cos(th)
+            c = cos(th_m)
             w1 = f_d11 * v1 + f_mgL * c
             w2 = (f_Jp + f_mL2 * c * c) * v2
             if phi_known:
@@ -248,18 +265,18 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
                 u2 = i21 * w1 + i22 * w2
         else:
             if fresh:
-                prev_th = th
-                prev_ps = ps
+                prev_th = th_m
+                prev_ps = ps_m
                 fresh = False
-            qd1 = la * qd_th + lb * (th - prev_th)
-            qd2 = la * qd_ps + lb * (ps - prev_ps)
+            qd1 = la * qd_th + lb * (th_m - prev_th)
+            qd2 = la * qd_ps + lb * (ps_m - prev_ps)
             qd_th = qd1
             qd_ps = qd2
-            prev_th = th
-            prev_ps = ps
+            prev_th = th_m
+            prev_ps = ps_m
             ed1 = qd1 - r1d
             ed2 = qd2 - r2d
-            c = cos(th) if ff_measured else 1.0
+            c = cos(th_m) if ff_measured else 1.0
             u1 = g1 * c - (k10 * e1 + k11 * e2 + k12 * ed1 + k13 * ed2 + k14 * z_th + k15 * z_ps)
             u2 = g2 * c - (k20 * e1 + k21 * e2 + k22 * ed1 + k23 * ed2 + k24 * z_th + k25 * z_ps)
             z_th = z_th + lT * e1
@@ -276,15 +293,41 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
         # ---------------------------------------------------------------- bookkeeping (simulate)
         if not (lo < u1 < hi and lo < u2 < hi):
             saturated += 1
-        q1 = e1 * e1        # ideal sensing: the measured error is the true error
+        q1 = e1 * e1
         q2 = e2 * e2
         sq_th += q1
         sq_ps += q2
+        if not ideal:       # ideal sensing: the measured error is the true error
+            q1 = th - r1
+            q2 = ps - r2
+            q1 *= q1
+            q2 *= q2
         sq_th_true += q1
         sq_ps_true += q2
+        if tr_every:
+            if tr_n == 0:
+                trace.t.append(t)
+                trace.theta.append(th)
+                trace.psi.append(ps)
+                trace.theta_ref.append(r1)
+                trace.psi_ref.append(r2)
+                trace.u_theta.append(u_th)
+                trace.u_psi.append(u_ps)
+                trace.phi.append(phi)
+                trace.ise_theta.append(T * sq_th)
+                trace.ise_psi.append(T * sq_ps)
+            tr_n += 1
+            if tr_n == tr_every:
+                tr_n = 0
         # ---------------------------------------------------------------- actuation and plant
-        thrust1 += beta * (u_th - thrust1)
-        thrust2 += beta * (u_ps - thrust2)
+        if ideal:
+            thrust1 += beta * (u_th - thrust1)
+            thrust2 += beta * (u_ps - thrust2)
+        else:
+            actuate(u_th, u_ps, phi)
+            thrust1 = bench.thrust1
+            thrust2 = bench.thrust2
+            bench.k += 1
         sp = sin(phi)
         cp = cos(phi)
         t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2
@@ -336,15 +379,17 @@ def run(ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float, hi:
     plant.ps = ps
     plant.thd = thd
     plant.psd = psd
-    bench.k += ticks
-    bench.thrust1 = thrust1
-    bench.thrust2 = thrust2
+    if ideal:       # otherwise the bench kept its own sensing, actuation and tick count
+        bench.k += ticks
+        bench.thrust1 = thrust1
+        bench.thrust2 = thrust2
+        if ticks:
+            bench.th_m = th_m           # the last sense(): the state before the last advance
+            bench.ps_m = ps_m
+            bench.cmd1 = bench.esc1 = u_th
+            bench.cmd2 = bench.esc2 = u_ps
+            bench.phi = phi
     if ticks:
-        bench.th_m = th_m           # the last sense(): the state before the last advance
-        bench.ps_m = ps_m
-        bench.cmd1 = bench.esc1 = u_th
-        bench.cmd2 = bench.esc2 = u_ps
-        bench.phi = phi
         servo.phi = s_phi
         servo.pulse = int(round(servo.center_us + s_phi * servo.us_per_rad))
     if is_ffc:

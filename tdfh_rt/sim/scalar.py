@@ -144,7 +144,7 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
     """Run one closed-loop simulation and return its summary (and a ``trace`` when asked).
 
     ``kernel="fused"`` runs ``tdfh_rt.sim.kernel`` when it covers the run (the ideal bench, FFC or
-    LQR, no trace): equal bit for bit, several times faster. ``kernel="reference"`` always runs the
+    LQR; a trace too): equal bit for bit, several times faster. ``kernel="reference"`` always runs the
     daemon's loop. Lifecycle side (it builds the objects, then runs offline)."""
     if kernel not in ("fused", "reference"):
         raise ValueError(f"kernel must be 'fused' or 'reference', got {kernel!r}")
@@ -163,11 +163,12 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
         sq_th = sq_ps = sq_th_true = sq_ps_true = 0.0
         saturated = ticks = 0
         diverged = False
-    elif kernel == "fused" and sink is None and fused_kernel.supported(ctrl, bench, ref_th, ref_ps):
+    elif kernel == "fused" and fused_kernel.supported(ctrl, bench, ref_th, ref_ps):
         lo = cfg.saturation.u_min
         hi = cfg.saturation.u_max
         sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = fused_kernel.run(
-            ctrl, bench, servo_from_config(cfg), ref_th, ref_ps, phi_case(case), n_ticks, lo, hi)
+            ctrl, bench, servo_from_config(cfg), ref_th, ref_ps, phi_case(case), n_ticks, lo, hi,
+            trace=sink.trace if sink is not None else None)
         ticks = k + 1
     else:
         backend.url = f"sim://?seed={seed}"
