@@ -30,7 +30,7 @@ import sys
 import time
 import tty
 
-from firmware_bridge import codec as C
+from firmware_bridge import codec
 from hil.faults import RESETS, Fault
 from hil.mcu import Mcu
 from hil.plant import HilPlant
@@ -62,7 +62,7 @@ class Emulator:
 
     def __init__(self, cfg, scenario, *, seed: int = 0, wd_ms: int = 50, enc_stuck_ms: int = 500,
                  pitch_cpr: int | None = None, yaw_cpr: int | None = None,
-                 proto: int = C.PROTOCOL_VERSION, rotor_lag: float = 0.05, esc_hz: float = 50.0,
+                 proto: int = codec.PROTOCOL_VERSION, rotor_lag: float = 0.05, esc_hz: float = 50.0,
                  servo_slew: float = 5.0, noise_counts: float = 1.0, transport_delay_ms: int = 0,
                  t0_us: int = 0, seq0: int = 0, drift_ppm: float = 0.0, drop: float = 0.0,
                  bitflip: float = 0.0, garbage_rate: float = 0.0, faults: list[Fault] | None = None,
@@ -129,7 +129,7 @@ class Emulator:
         # every change of the outputs or of the calibration state: [t_s, mr_us, tr_us, servo_us, cal_state]
         self.output_changes: list[list] = []
         self._out_room = True
-        self._out_last = (C.ESC_ZERO_US, C.ESC_ZERO_US, -1, C.CAL_OFF)
+        self._out_last = (codec.ESC_ZERO_US, codec.ESC_ZERO_US, -1, codec.CAL_OFF)
 
     # ------------------------------------------------------------------ transport hooks
     def receive(self) -> list[bytes]:
@@ -162,10 +162,10 @@ class Emulator:
 
     def _on_payload(self, p, now: int) -> None:
         t = p[0]
-        if t == C.COMMAND:
-            _, _seq, mr, tr, word = C.COMMAND_S.unpack(p)
-            armed = bool(word & C.CMD_ARMED)
-            ok = self.mcu.on_command(mr, tr, word & C.CMD_SERVO_MASK, armed, (word & C.CMD_RESERVED) >> 13)
+        if t == codec.COMMAND:
+            _, _seq, mr, tr, word = codec.COMMAND_S.unpack(p)
+            armed = bool(word & codec.CMD_ARMED)
+            ok = self.mcu.on_command(mr, tr, word & codec.CMD_SERVO_MASK, armed, (word & codec.CMD_RESERVED) >> 13)
             if ok:
                 self._count_command(mr, tr, armed, now)
             return
@@ -186,15 +186,15 @@ class Emulator:
                 if self.fault_clock == "arm":
                     self.origin_ns = now
                     self.log(f"first armed command at {self.now_s(now):.3f} s: the fault clock starts")
-        elif mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+        elif mr == codec.ESC_ZERO_US and tr == codec.ESC_ZERO_US:
             for f in self.faults:
                 if f.injected_ns and f.zero_command_ms is None:
                     f.zero_command_ms = (now - f.injected_ns) / 1e6
 
     def _count_request(self, t: int) -> None:
-        if t == C.HELLO_REQ:
+        if t == codec.HELLO_REQ:
             self.hello_requests += 1
-        elif t == C.CALIB:
+        elif t == codec.CALIB:
             self.calib_frames += 1
 
     # ------------------------------------------------------------------ faults
@@ -244,7 +244,7 @@ class Emulator:
             self._replies.append(self.mcu.hello())
         self._wd_seen = 0
         f.notes.update({"counts": "restart" if f.kind == "reset-zero" else "continue",
-                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": C.ESC_ZERO_US,
+                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": codec.ESC_ZERO_US,
                         "armed_after": False})
         self.resets.append(f)
 
@@ -293,7 +293,7 @@ class Emulator:
                 self._out_last = out
                 self.output_changes.append([round(self.now_s(now), 4), *out])
                 self._out_room = len(self.output_changes) < OUTPUT_CHANGES_MAX
-        if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+        if mr == codec.ESC_ZERO_US and tr == codec.ESC_ZERO_US:
             self.outputs_zero_ticks += 1
             for f in self.faults:
                 if f.injected_ns and f.outputs_zero_ms is None and now >= f.injected_ns:
@@ -476,7 +476,7 @@ class SerialEmulator(Emulator):
         self.master = self.slave = -1
         self.pty_name = ""
         self.ptys: list[str] = []
-        self.dec = C.Decoder({t: self._rx_frame for t in (C.COMMAND, C.HELLO_REQ, C.CALIB)})
+        self.dec = codec.Decoder({t: self._rx_frame for t in (codec.COMMAND, codec.HELLO_REQ, codec.CALIB)})
         self._rx: list[bytes] = []
         self._open()
 
@@ -501,7 +501,7 @@ class SerialEmulator(Emulator):
 
     def _flip_rx(self, data: bytes) -> bytes:
         """``--bitflip`` on the host's bytes: each byte flips one bit with the frame's share of P."""
-        p = self.bitflip / C.FRAME_LEN[C.COMMAND]
+        p = self.bitflip / codec.FRAME_LEN[codec.COMMAND]
         b = None
         for i in range(len(data)):
             if self.rng.random() < p:
@@ -544,7 +544,7 @@ class SerialEmulator(Emulator):
         return f
 
     def send(self, sensor: tuple, extra: list[bytes], garbage: bytes) -> None:
-        frames = [bytes(C.encode_sensor(*sensor))] + [bytes(C.frame(p)) for p in extra]
+        frames = [bytes(codec.encode_sensor(*sensor))] + [bytes(codec.frame(p)) for p in extra]
         buf = bytearray()
         for i, f in enumerate(frames):
             f = self._tx_faults(f)
@@ -606,7 +606,7 @@ class CanEmulator(Emulator):
         self.channel = channel
         extra = {"bitrate": bitrate} if bitrate and interface not in ("virtual", "socketcan") else {}
         self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False, **extra)
-        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in C.CAN_TO_MCU])
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in codec.CAN_TO_MCU])
         self.rx_bad = 0
         self.can_frames_sent = 0
         self.log(f"CAN {interface}/{channel}")
@@ -621,7 +621,7 @@ class CanEmulator(Emulator):
             if self.bitflip and self.rng.random() < self.bitflip:
                 self.bitflips_rx += 1     # the CAN controller's CRC drops a corrupted frame
                 continue
-            p = C.payload_of_can(msg.arbitration_id, msg.data)
+            p = codec.payload_of_can(msg.arbitration_id, msg.data)
             if p is None:
                 self.rx_bad += 1
                 self.mcu.on_bad_frame()
@@ -643,15 +643,15 @@ class CanEmulator(Emulator):
             self.tx_overflow += 1
 
     def send(self, sensor: tuple, extra: list[bytes], garbage: bytes) -> None:
-        counts, meta = C.can_sensor(*sensor)
-        self._send(C.CAN_COUNTS, counts)
-        self._send(C.CAN_META, meta)
+        counts, meta = codec.can_sensor(*sensor)
+        self._send(codec.CAN_COUNTS, counts)
+        self._send(codec.CAN_META, meta)
         self.frames_sent += 1
         for p in extra:
-            cid, data = C.can_of_payload(p)
+            cid, data = codec.can_of_payload(p)
             self._send(cid, data)
         for i in range(0, len(garbage), 8):   # foreign traffic: META frames that pair with nothing
-            self._send(C.CAN_META, garbage[i:i + 8].ljust(8, b"\0"))
+            self._send(codec.CAN_META, garbage[i:i + 8].ljust(8, b"\0"))
 
     def close(self) -> None:
         try:

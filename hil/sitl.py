@@ -18,7 +18,7 @@ firmware's pace and never drifts from it; and the firmware never runs ahead of i
 tick it waits up to 100 ms for the world's answer to the last one), so a pause of this process
 pauses the MCU too, as it does the Python MCU, instead of running its watchdog out. Ticks the
 firmware skips after a pause of more than 100 ms come back in ``skipped_ticks``. The emulator learns the MCU's state only from what the
-firmware sends (SENSOR flags, STATUS) and drives (the widths): the rules exist once, in C.
+firmware sends (SENSOR flags, STATUS) and drives (the widths): the rules exist once, in codec.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import time
 import tty
 from pathlib import Path
 
-from firmware_bridge import codec as C
+from firmware_bridge import codec
 from hil.emulator import PERIOD_NS, SerialEmulator
 from hil.faults import Fault
 
@@ -51,7 +51,7 @@ ANSWER, INPUTS = 0, 1                  # kinds of world datagram: the answer to 
 #: faults that change a board input: the change goes to the firmware at once (a kind-1 datagram), so
 #: that its next tick sees it, as a pin read by the real board would be
 BOARD_INPUTS = frozenset({"estop", "enc-fault", "freeze", "envelope"})
-HOST_BUF_MAX = 4 * C.MAX_WIRE          # bytes from the host with no delimiter: forwarded as they are
+HOST_BUF_MAX = 4 * codec.MAX_WIRE          # bytes from the host with no delimiter: forwarded as they are
 
 
 def _read(fd: int) -> bytes:
@@ -124,7 +124,7 @@ class FirmwareView:
         self.armed = False
         self.rx_ok = self.rx_bad = 0
         self.wd_trips = 0          # watchdog trips seen (rising edges of the SENSOR flag)
-        self.out_mr = self.out_tr = C.ESC_ZERO_US
+        self.out_mr = self.out_tr = codec.ESC_ZERO_US
         self.out_servo = servo_center_us
         self.tick = -1             # the firmware's tick number of the last world datagram
 
@@ -146,7 +146,7 @@ class SitlEmulator(SerialEmulator):
                      "TDFH_SITL_CPR": str(mk["pitch_cpr"]), "TDFH_SITL_T0_US": str(self.t0_us & 0xFFFFFFFF),
                      "TDFH_SITL_SEQ0": str(kw.get("seq0", 0) & 0xFFFF)}
         # --protocol-version N: the firmware's HELLO reaches the host as an MCU of version N answers
-        self.proto = None if mk["proto"] == C.PROTOCOL_VERSION else mk["proto"]
+        self.proto = None if mk["proto"] == codec.PROTOCOL_VERSION else mk["proto"]
         self._stall_left = 0       # SENSOR frames a stall still withholds (one per firmware tick)
         self._fw_tx = 0            # bytes relayed to the firmware since it booted (u32)
         self._cmd_end: int | None = None   # where the last command relayed ends in that stream
@@ -159,7 +159,7 @@ class SitlEmulator(SerialEmulator):
         os.set_blocking(m, False)
         self.fw_master, self.fw_slave = m, s     # the firmware's UART; the slave stays open here
         self.fw_pty = os.ttyname(s)
-        self._cls = C.Decoder({t: self._from_fw for t in (C.SENSOR, C.STATUS, C.HELLO, C.CALIB_ACK)})
+        self._cls = codec.Decoder({t: self._from_fw for t in (codec.SENSOR, codec.STATUS, codec.HELLO, codec.CALIB_ACK)})
         self._ftype = 0
         self._fw_buf = bytearray()
         self._host_buf = bytearray()
@@ -274,7 +274,7 @@ class SitlEmulator(SerialEmulator):
         self._env.update(TDFH_SITL_T0_US="0", TDFH_SITL_SEQ0="0")
         self._wd_seen = 0
         f.notes.update({"counts": "restart" if f.kind == "reset-zero" else "continue",
-                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": C.ESC_ZERO_US,
+                        "boot_hello": f.kind != "reset-silent", "max_esc_us_after": codec.ESC_ZERO_US,
                         "armed_after": False})
         self.resets.append(f)
         self.restarts += 1
@@ -285,14 +285,14 @@ class SitlEmulator(SerialEmulator):
         self._payload = p
         t = self._ftype = p[0]
         m = self.mcu
-        if t == C.SENSOR:
+        if t == codec.SENSOR:
             flags = p[1]
-            if flags & C.F_WATCHDOG and not m.flags & C.F_WATCHDOG:
+            if flags & codec.F_WATCHDOG and not m.flags & codec.F_WATCHDOG:
                 m.wd_trips += 1
                 now = time.perf_counter_ns()
                 # in the firmware's ticks: the one that sent this frame (from its timestamp) and the
                 # one whose receive took the last command (from the firmware's byte count)
-                t_us = C.SENSOR_S.unpack(p)[3]
+                t_us = codec.SENSOR_S.unpack(p)[3]
                 k_trip = ((t_us - int(self._env["TDFH_SITL_T0_US"])) & 0xFFFFFFFF) // 1000
                 self.watchdog.append({"t_s": round(self.now_s(now), 4),
                                       "since_last_command_ms": round((now - self.last_cmd_ns) / 1e6, 3)
@@ -301,11 +301,11 @@ class SitlEmulator(SerialEmulator):
                                       else k_trip + 1 - self._cmd_tick})
                 self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
             m.flags = flags
-            m.armed = bool(flags & C.F_ARMED)
+            m.armed = bool(flags & codec.F_ARMED)
             if m.armed and self.resets:
                 self.resets[-1].notes["armed_after"] = True
-        elif t == C.STATUS:
-            _, _maj, _min, _state, _wd, m.rx_bad, m.rx_ok = C.STATUS_S.unpack(p)
+        elif t == codec.STATUS:
+            _, _maj, _min, _state, _wd, m.rx_bad, m.rx_ok = codec.STATUS_S.unpack(p)
 
     def _relay_from_fw(self, now: int) -> None:
         buf = self._fw_buf
@@ -316,14 +316,14 @@ class SitlEmulator(SerialEmulator):
             self._ftype = 0
             self._cls.feed(frame)
             t = self._ftype
-            if t == C.HELLO and self._drop_hello:
+            if t == codec.HELLO and self._drop_hello:
                 self._drop_hello = False          # reset-silent: the boot HELLO is lost
                 continue
-            if t == C.HELLO and self.proto is not None:
-                h = C.fields(self._payload)
-                frame = bytes(C.frame(C.hello_payload(self.proto, h["wd_ms"], h["pitch_cpr"], h["yaw_cpr"])))
+            if t == codec.HELLO and self.proto is not None:
+                h = codec.fields(self._payload)
+                frame = bytes(codec.frame(codec.hello_payload(self.proto, h["wd_ms"], h["pitch_cpr"], h["yaw_cpr"])))
             garbage = b""
-            if t == C.SENSOR:
+            if t == codec.SENSOR:
                 if self.garbage_rate and self.rng.random() < self.garbage_rate * 1e-3:
                     garbage = bytes(self.rng.randrange(256) for _ in range(self.rng.randrange(1, 17)))
                 for f in self.faults:
@@ -331,10 +331,10 @@ class SitlEmulator(SerialEmulator):
                         garbage += bytes(self.rng.randrange(256) for _ in range(int(f.arg)))
                         f.notes["bytes"] = int(f.arg)
             if not online:
-                self.frames_offline += t == C.SENSOR
+                self.frames_offline += t == codec.SENSOR
                 continue
             if self._stall_left:
-                if t == C.SENSOR:
+                if t == codec.SENSOR:
                     self.frames_stalled += 1
                     self._stall_left -= 1
                 continue
@@ -371,10 +371,10 @@ class SitlEmulator(SerialEmulator):
             out += frame
             n = len(self._rx)
             self.dec.feed(frame)
-            if len(self._rx) > n and self._rx[-1][0] == C.COMMAND:
+            if len(self._rx) > n and self._rx[-1][0] == codec.COMMAND:
                 self._cmd_end = (self._fw_tx + len(out)) & 0xFFFFFFFF
-                _, _seq, mr, tr, word = C.COMMAND_S.unpack(self._rx[-1])
-                if (self._zero_end is None and not word & C.CMD_ARMED and mr == tr == C.ESC_ZERO_US
+                _, _seq, mr, tr, word = codec.COMMAND_S.unpack(self._rx[-1])
+                if (self._zero_end is None and not word & codec.CMD_ARMED and mr == tr == codec.ESC_ZERO_US
                         and any(f.injected_ns and f.zero_command_ticks is None for f in self.faults)):
                     self._zero_end = self._cmd_end
         if len(buf) > HOST_BUF_MAX:     # no delimiter in sight: the firmware's decoder sorts it out
@@ -391,9 +391,9 @@ class SitlEmulator(SerialEmulator):
                 self.fw_rx_overflow += 1
         for p in self._rx:
             t = p[0]
-            if t == C.COMMAND:
-                _, _seq, mr, tr, word = C.COMMAND_S.unpack(p)
-                self._count_command(mr, tr, bool(word & C.CMD_ARMED), now)
+            if t == codec.COMMAND:
+                _, _seq, mr, tr, word = codec.COMMAND_S.unpack(p)
+                self._count_command(mr, tr, bool(word & codec.CMD_ARMED), now)
             else:
                 self._count_request(t)
         self._rx.clear()
@@ -433,9 +433,9 @@ class SitlEmulator(SerialEmulator):
                 self.max_late_ns = late
             # on the firmware's clock: when it set these widths (outputs_zero_ms is the time from
             # the fault to the tick that drove the zero widths, not to this process seeing them)
-            self._track_outputs(mr, tr, servo, C.CAL_ACTIVE if m.flags & C.F_CALIB else C.CAL_OFF,
+            self._track_outputs(mr, tr, servo, codec.CAL_ACTIVE if m.flags & codec.F_CALIB else codec.CAL_OFF,
                                 m.armed, fw_ns)
-            if mr == C.ESC_ZERO_US and tr == C.ESC_ZERO_US:
+            if mr == codec.ESC_ZERO_US and tr == codec.ESC_ZERO_US:
                 for f in self.faults:
                     if f.injected_ns and fw_ns >= f.injected_ns and getattr(f, "zero_ticks", None) is None:
                         f.zero_ticks = self.k - f.tick

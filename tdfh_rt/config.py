@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from tdfh_rt.control import model as _model
 from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
-from tdfh_rt.control.ffc import OUTPUT_AVERAGE_MAX
+from tdfh_rt.control.base import OUTPUT_AVERAGE_MAX
 
 _STRICT = ConfigDict(strict=True, frozen=True, extra="forbid")
 
@@ -122,7 +122,7 @@ class AxisDesignConfig(_Model):
 
 #: ``output_average``: ticks of the controller's output moving average (the host-side anti-alias
 #: filter for the ESC's sample-and-hold, docs/control.md); 1 = off, the paper's controllers.
-#: The largest length is the controllers' own limit (``ffc.OUTPUT_AVERAGE_MAX``).
+#: The largest length is the controllers' own limit (``control.base.OUTPUT_AVERAGE_MAX``).
 _OUTPUT_AVERAGE_DOC = ("ticks: send the ESC the mean of the last N clamped commands (anti-alias "
                        "filter for its 50 Hz latch; N = esc_period_ticks puts the zeros at every "
                        "multiple of the ESC rate); 1 = off")

@@ -24,7 +24,7 @@ from tdfh_rt import ipc
 from tdfh_rt.rt import rtsetup, sdnotify
 from tdfh_rt.rt.loop import Loop, StopFlag
 from tdfh_rt.rt.supervisor import SidecarWatch, supervisor_from_config
-from tdfh_rt.states import FAILSAFE_REASONS as REASONS
+from tdfh_rt.states import FAILSAFE_REASONS
 from tdfh_rt.rt.timing import RealClock, SimClock
 from tdfh_rt.sidecar import foxglove, telemetry
 from tdfh_rt.sidecar.mcaplog import logger_spec, rotate
@@ -149,13 +149,13 @@ def _consumers(plan: RunPlan, controller) -> list:
         consumers.append(("tdfh_rt.sidecar.consumers:StatusLine", {"period": cfg.daemon.status_period}))
     if plan.telemetry is not None:
         consumers.append(telemetry.consumer_spec(cfg, plan.telemetry, controller=controller,
-                                                 choices=plan.choices, case=plan.case, reasons=REASONS))
+                                                 choices=plan.choices, case=plan.case, reasons=FAILSAFE_REASONS))
     if plan.foxglove is not None:
-        consumers.append(foxglove.consumer_spec(*plan.foxglove, period=cfg.loop.period, reasons=REASONS))
+        consumers.append(foxglove.consumer_spec(*plan.foxglove, period=cfg.loop.period, reasons=FAILSAFE_REASONS))
     if plan.log_path is not None:
         consumers.append(logger_spec(plan.log_path, cfg, plan.scen, controller=plan.controller,
                                      case=plan.case, backend=plan.backend.url, seed=plan.seed,
-                                     lockstep=plan.lockstep, reasons=REASONS,
+                                     lockstep=plan.lockstep, reasons=FAILSAFE_REASONS,
                                      excitation=plan.excitation, replace=plan.log_replace,
                                      unique=not plan.log_named))
     return consumers

@@ -286,7 +286,7 @@ def test_mailbox_command_and_ack_between_processes(mailbox):
         assert mailbox.send(R.ARM, timeout=20) == (True, "")
         assert parent.recv() == (R.ARM, 0, 0.0, 0.0)
         ok, reason = mailbox.send(R.DISARM, timeout=5)
-        assert not ok and reason == R.REASONS[R.REFUSED_FAILSAFE_LATCHED]
+        assert not ok and reason == R.REFUSAL_REASONS[R.REFUSED_FAILSAFE_LATCHED]
         assert parent.recv()[0] == R.DISARM
         assert mailbox.send(R.MODE, R.MODE_SETPOINT, 0.25, -0.5, timeout=5) == (True, "")
         assert parent.recv() == (R.MODE, R.MODE_SETPOINT, 0.25, -0.5)
@@ -325,6 +325,6 @@ def test_mailbox_timeout_and_a_late_ack_is_not_taken_for_the_next_command(mailbo
         loop_side.ack(R.ACK_OK)
         th.join(5)
         assert answers == [(True, "")]
-        assert R.reason_text(999) == "refused (reason code 999)"
+        assert R.refusal_text(999) == "refused (reason code 999)"
     finally:
         loop_side.close()

@@ -386,7 +386,7 @@ def test_socket_is_0660_and_every_command_round_trips(daemon):
     assert request(path, {"cmd": "arm"}) == {"ok": True, "cmd": "arm"}
     assert wait_for(lambda: status(path)["state"] == "ACTIVE")
     again = request(path, {"cmd": "arm"})
-    assert again["ok"] is False and again["error"] == R.REASONS[R.REFUSED_NOT_DISARMED]
+    assert again["ok"] is False and again["error"] == R.REFUSAL_REASONS[R.REFUSED_NOT_DISARMED]
 
     assert request(path, {"cmd": "mode", "mode": "hold"})["ok"]
     assert wait_for(lambda: status(path)["mode"] == "hold")
@@ -506,7 +506,7 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     r = ctl("arm", "--socket", path)
     assert r.returncode == 0 and r.stdout.strip() == "arm: ok", r.stderr
     r = ctl("arm", "--socket", path)
-    assert r.returncode == EXIT_REFUSED and R.REASONS[R.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
+    assert r.returncode == EXIT_REFUSED and R.REFUSAL_REASONS[R.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
 
     env = dict(os.environ, TDFH_CTL_SOCKET=path)
     r = ctl("mode", "setpoint", "-0.25", "0.5", env=env)

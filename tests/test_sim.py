@@ -131,7 +131,7 @@ def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
             assert fused == ref, (ctrl, case)
     # the kernel really ran (not a fallback to the object loop) for the plain controllers
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.control.reference import scenario_references as references
     from tdfh_rt.sim.plant import bench_from_config
     th, ps = references(scen)
     assert simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
@@ -161,7 +161,7 @@ def test_fused_kernel_equals_the_loop_with_the_realistic_actuation_set(ctrl):
     and inlines the rest; every figure, the trace included, equals the daemon's loop as floats."""
     from tdfh_rt.sim import kernel as simkernel
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.control.reference import scenario_references as references
     from tdfh_rt.sim.plant import bench_from_config
     cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
     scen = _moving_scenario(scen)
@@ -181,7 +181,7 @@ def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
     """The output average runs the loop-based reference."""
     from tdfh_rt.sim import kernel as simkernel
     from tdfh_rt.controllers import make_controller
-    from tdfh_rt.sim.scalar import references
+    from tdfh_rt.control.reference import scenario_references as references
     from tdfh_rt.sim.plant import bench_from_config
     cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
     th, ps = references(scen)

@@ -152,7 +152,8 @@ def test_link_loss_trips_only_while_armed():
 
 def test_mcu_reset_and_link_degraded_have_their_own_reason_codes():
     from tdfh_rt.backends.base import BackendError, McuResetError
-    from tdfh_rt.rt.supervisor import LINK_DEGRADED, MCU_RESET, REASONS
+    from tdfh_rt.rt.supervisor import LINK_DEGRADED, MCU_RESET
+    from tdfh_rt.states import FAILSAFE_REASONS as REASONS
     assert (MCU_RESET, LINK_DEGRADED) == ("MCU reset", "link degraded")
     assert len(set(REASONS)) == len(REASONS) and {MCU_RESET, LINK_DEGRADED} <= set(REASONS)
     assert len(REASONS) <= 64                      # bits 10-15 of the record's flags
@@ -183,7 +184,8 @@ def test_an_mcu_reset_locks_arming_for_good_and_disarm_does_not_clear_it(before)
 
 
 def test_no_other_failsafe_reason_locks_arming():
-    from tdfh_rt.rt.supervisor import MCU_RESET, REASONS
+    from tdfh_rt.rt.supervisor import MCU_RESET
+    from tdfh_rt.states import FAILSAFE_REASONS as REASONS
     for reason in REASONS[1:]:
         if reason == MCU_RESET:
             continue
@@ -200,8 +202,8 @@ def test_each_state_and_reason_is_written_once_in_states():
     from tdfh_rt.ipc import layout
     from tdfh_rt.rt import supervisor
     assert supervisor.STATE_NAMES is states.STATE_NAMES is layout.STATE_NAMES is ipc.STATE_NAMES
-    assert supervisor.REASONS is states.FAILSAFE_REASONS
-    assert ipc.REASONS is states.REFUSAL_REASONS
+    # and the two meanings of "reason" no longer share one name anywhere
+    assert not hasattr(supervisor, "REASONS") and not hasattr(ipc, "REASONS")
     for code, reason in enumerate(states.FAILSAFE_REASONS[1:], start=1):
         s = armed()
         s.trip(5, reason)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tdfh_rt.control.base import OUTPUT_AVERAGE_MAX, Controller  # noqa: F401 (importable from here)
+from tdfh_rt.control.base import Controller
 from tdfh_rt.control.model import K_matrix, PlantParams
 
 

@@ -44,7 +44,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tdfh_rt.control.ffc import FFC, Controller
+from tdfh_rt.control.base import Controller
+from tdfh_rt.control.ffc import FFC
 from tdfh_rt.control.lqr import LQR
 from tdfh_rt.control.model import PlantParams
 

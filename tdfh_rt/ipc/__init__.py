@@ -20,7 +20,3 @@ from tdfh_rt.states import (MODE_HOLD, MODE_NAMES, MODE_SCENARIO, MODE_SETPOINT,
                             REFUSED_EXPIRED, REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET,
                             REFUSED_NOT_ACTIVE, REFUSED_NOT_DISARMED, REFUSED_SHUTTING_DOWN,
                             REFUSED_SYSTEMD_ARM, REFUSED_UNKNOWN_COMMAND, STATE_NAMES, refusal_text)
-
-#: the mailbox's refusal code -> text (``tdfh_rt.states.REFUSAL_REASONS``; the older names)
-REASONS = REFUSAL_REASONS
-reason_text = refusal_text

@@ -18,11 +18,8 @@ from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, ESTOP, FAILSAFE, 
                             OUTPUT, OVERRUNS, PSI_RATE, SIDECAR, STALE, STATE_NAMES, THETA_RANGE,
                             THETA_RATE, WATCHDOG)
 
-#: failsafe reason code -> text (``tdfh_rt.states.FAILSAFE_REASONS``)
-REASONS = FAILSAFE_REASONS
-
 __all__ = ["ACTIVE", "ARMING", "BACKEND", "DISARMED", "ESTOP", "FAILSAFE", "INVALID", "LINK_DEGRADED",
-           "MCU_RESET", "NONFINITE", "OPERATOR", "OUTPUT", "OVERRUNS", "PSI_RATE", "REASONS", "SIDECAR",
+           "MCU_RESET", "NONFINITE", "OPERATOR", "OUTPUT", "OVERRUNS", "PSI_RATE", "SIDECAR",
            "STALE", "STATE_NAMES", "THETA_RANGE", "THETA_RATE", "WATCHDOG", "Supervisor", "SidecarWatch",
            "supervisor_from_config"]
 

@@ -707,7 +707,7 @@ class _SidecarCore:
         if self.mailbox is None:
             return {"ok": False, "error": f"{cmd}: this daemon takes no commands"}
         if self.closing:
-            return {"ok": False, "error": ipc.REASONS[ipc.REFUSED_SHUTTING_DOWN]}
+            return {"ok": False, "error": ipc.REFUSAL_REASONS[ipc.REFUSED_SHUTTING_DOWN]}
         # the socket is up before the loop's first tick (real-time setup, mlockall): a command that
         # comes that early waits for the loop to run instead of timing out in the mailbox
         give_up = time.monotonic() + LOOP_START_WAIT_S

@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.config import parse_endpoint
 from tdfh_rt.control.gains import gain_table
 from tdfh_rt.fileio import write_atomic
@@ -193,7 +193,7 @@ class MavlinkTelemetry:
         self._prev_att = None
         self._worst_compute_ns = 0
         self._text_id = 0
-        I = R.FIELD_INDEX
+        I = ipc.FIELD_INDEX
         self._i = {k: I[k] for k in ("t_loop", "state", "mode", "flags", "theta", "psi", "u_theta",
                                      "u_psi", "phi", "e_theta", "e_psi", "compute_ns", "seq")}
         self.counts = {"sent": 0, "heartbeats": 0, "attitudes": 0, "named_values": 0, "sys_status": 0,
@@ -296,17 +296,17 @@ class MavlinkTelemetry:
             status = m.MAV_STATE_BOOT
         elif time.monotonic() - self._latest_at > 1.0:
             status = m.MAV_STATE_CRITICAL   # the loop has stopped handing over records
-        elif st == R.STATE_FAILSAFE:
+        elif st == ipc.STATE_FAILSAFE:
             status = m.MAV_STATE_CRITICAL
-        elif st in (R.STATE_ARMING, R.STATE_ACTIVE):
+        elif st in (ipc.STATE_ARMING, ipc.STATE_ACTIVE):
             status = m.MAV_STATE_ACTIVE
         else:
             status = m.MAV_STATE_STANDBY
-        if st in (R.STATE_ARMING, R.STATE_ACTIVE):
+        if st in (ipc.STATE_ARMING, ipc.STATE_ACTIVE):
             base |= m.MAV_MODE_FLAG_SAFETY_ARMED
-        if st == R.STATE_ACTIVE:
-            base |= (m.MAV_MODE_FLAG_AUTO_ENABLED if mode == R.MODE_SCENARIO else
-                     m.MAV_MODE_FLAG_GUIDED_ENABLED if mode == R.MODE_SETPOINT else
+        if st == ipc.STATE_ACTIVE:
+            base |= (m.MAV_MODE_FLAG_AUTO_ENABLED if mode == ipc.MODE_SCENARIO else
+                     m.MAV_MODE_FLAG_GUIDED_ENABLED if mode == ipc.MODE_SETPOINT else
                      m.MAV_MODE_FLAG_STABILIZE_ENABLED)
         custom = ((st or 0) & 0xF) | ((mode & 0xF) << 4) | (((self.scenario_index + 1) & 0xFF) << 8) \
             | ((self.case & 0xFF) << 16)
@@ -318,8 +318,8 @@ class MavlinkTelemetry:
         sensors = (m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
                    | m.MAV_SYS_STATUS_SENSOR_YAW_POSITION | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
         st = self._state
-        enabled = sensors if st == R.STATE_ACTIVE else 0
-        health = 0 if st == R.STATE_FAILSAFE else sensors
+        enabled = sensors if st == ipc.STATE_ACTIVE else 0
+        health = 0 if st == ipc.STATE_FAILSAFE else sensors
         load = min(1000, int(self._worst_compute_ns / (self.period * 1e9) * 1000))
         self._worst_compute_ns = 0
         dropped = 0
@@ -350,12 +350,12 @@ class MavlinkTelemetry:
     def _state_changed(self, st: int, flags: int) -> None:
         m = self.m
         self._state = st
-        name = R.STATE_NAMES[st] if st < len(R.STATE_NAMES) else f"state {st}"
-        if st == R.STATE_FAILSAFE:
+        name = ipc.STATE_NAMES[st] if st < len(ipc.STATE_NAMES) else f"state {st}"
+        if st == ipc.STATE_FAILSAFE:
             code = flags >> 10
             why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown reason"
             self.statustext(m.MAV_SEVERITY_CRITICAL, f"tdfh-rt: FAILSAFE: {why}")
-        elif st == R.STATE_ARMING:
+        elif st == ipc.STATE_ARMING:
             self.statustext(m.MAV_SEVERITY_NOTICE, f"tdfh-rt: ARMING ({self._scenario_name()} case {self.case})")
         else:
             self.statustext(m.MAV_SEVERITY_INFO, f"tdfh-rt: {name}")
@@ -502,7 +502,7 @@ class MavlinkTelemetry:
             return
         if self.link is None:
             return
-        r = self.link.forward("set_gain", R.SET_GAIN, k, value, 0.0, detail=f"{name} = {value:.9g}",
+        r = self.link.forward("set_gain", ipc.SET_GAIN, k, value, 0.0, detail=f"{name} = {value:.9g}",
                               source=f"mavlink {msg.get_srcSystem()}/{msg.get_srcComponent()}")
         if r.get("ok"):
             self.gains[k][1] = value
@@ -532,9 +532,9 @@ class MavlinkTelemetry:
         if cmd == CMD_ARM_DISARM:
             p1 = msg.param1
             if p1 == 1.0:
-                what, code = "arm", R.ARM
+                what, code = "arm", ipc.ARM
             elif p1 == 0.0:
-                what, code = "disarm", R.DISARM
+                what, code = "disarm", ipc.DISARM
             else:
                 self._refuse(msg, m.MAV_RESULT_DENIED, f"arm/disarm: param1 {p1:g} (allowed: 1 arm, 0 disarm)")
                 return
@@ -556,7 +556,7 @@ class MavlinkTelemetry:
             index = int(p1) - 1 if p1 else self.scenario_index
             case = int(p2) if p2 else self.case
             detail = f"scenario {self.scenarios[index]} case {case}"
-            if self._forwarded(msg, "select", R.SELECT, index, float(case), detail, source):
+            if self._forwarded(msg, "select", ipc.SELECT, index, float(case), detail, source):
                 self.scenario_index, self.case = index, case
                 self.link.note("select", detail)   # the MCAP log and the report read it
                 self.statustext(m.MAV_SEVERITY_INFO, f"tdfh-rt: selected {detail}")
@@ -575,7 +575,7 @@ class MavlinkTelemetry:
             return True
         err = r.get("error") or "refused"
         result = m.MAV_RESULT_FAILED if "no answer" in err else (
-            m.MAV_RESULT_DENIED if err in (R.REASONS[R.REFUSED_BAD_SELECTION], R.REASONS[R.REFUSED_MCU_RESET])
+            m.MAV_RESULT_DENIED if err in (ipc.REFUSAL_REASONS[ipc.REFUSED_BAD_SELECTION], ipc.REFUSAL_REASONS[ipc.REFUSED_MCU_RESET])
             else m.MAV_RESULT_TEMPORARILY_REJECTED)
         self._refuse(msg, result, f"{what} refused: {err}")
         return False

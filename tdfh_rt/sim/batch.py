@@ -17,12 +17,13 @@ import numpy as np
 from tdfh_rt.control.actuation import ESC_US_PER_PCT, ESC_ZERO_US
 from tdfh_rt.config import Config, ScenarioConfig
 from tdfh_rt.control.disturbance import phi_case
-from tdfh_rt.control.ffc import FFC, AxisDesign, Controller
+from tdfh_rt.control.base import Controller
+from tdfh_rt.control.ffc import FFC, AxisDesign
 from tdfh_rt.control.lqr import LQR
 from tdfh_rt.control.model import PlantParams, steady_input
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.sim.plant import NOISE_BLOCK, TWO_PI
-from tdfh_rt.sim.scalar import references
+from tdfh_rt.control.reference import scenario_references as references
 
 #: ticks recorded between reductions (and divergence checks)
 CHUNK = 500

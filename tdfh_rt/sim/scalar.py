@@ -27,8 +27,6 @@ from tdfh_rt.sim import kernel as fused_kernel
 from tdfh_rt.sim.plant import bench_from_config
 
 
-#: the (theta, psi) references of a scenario (``tdfh_rt.control.reference``)
-references = scenario_references
 
 
 @dataclass
@@ -135,7 +133,7 @@ def build_loop(cfg: Config, scenario: ScenarioConfig, case: int, controller, bac
     return Loop(settings=loop_settings(cfg), scenario=scenario, controller=controller, backend=backend,
                 supervisor=supervisor, servo=servo_from_config(cfg), phi_of=phi_case(case),
                 clock=SimClock(), ring=ring, record=record, duration=duration, auto_arm=True,
-                references=references(scenario))
+                references=scenario_references(scenario))
 
 
 def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, *,
@@ -157,7 +155,7 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
     bench = backend.bench
     plant = bench.plant
     sink = TraceSink(trace_every, T) if trace_every else None
-    ref_th, ref_ps = references(scenario)
+    ref_th, ref_ps = scenario_references(scenario)
     wall0 = time.perf_counter()
     if n_ticks == 0:
         sq_th = sq_ps = sq_th_true = sq_ps_true = 0.0
