@@ -37,8 +37,8 @@ def bench_step(name, cfg, n=200_000):
 
 def main() -> None:
     argparse.ArgumentParser(description=__doc__).parse_args()
-    from tdfh_rt import config as C
-    cfg, scen = C.load(None, "paper")
+    from tdfh_rt import config
+    cfg, scen = config.load(None, "paper")
     out = {"python": sys.version.split()[0]}
     out["step"] = {name: bench_step(name, cfg) for name in ("ffc", "lqr-paper")}
     out["targets"] = {"ffc_step_median_us": 5.0}

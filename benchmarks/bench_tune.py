@@ -31,15 +31,15 @@ def main() -> None:
     ap.add_argument("--speed-seconds", type=float, default=5.0)
     args = ap.parse_args()
 
-    from tdfh_rt import config as C
+    from tdfh_rt import config
     from tdfh_rt.sim.batch import RunSpec, simulate_batch
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.design.margins import Timing
     from tdfh_rt.sim.scalar import simulate
     from tdfh_rt.design.tune import Constraints, check_constraints
 
-    real = {"actuation": dict(C.REALISTIC), "plant": {"stops": True}}
-    cfg, scen = C.load(None, "paper", real)
+    real = {"actuation": dict(config.REALISTIC), "plant": {"stops": True}}
+    cfg, scen = config.load(None, "paper", real)
     out: dict = {"python": sys.version.split()[0], "cores": os.cpu_count()}
 
     # ---------------------------------------------------------------- speed
@@ -59,8 +59,8 @@ def main() -> None:
 
     # ---------------------------------------------------------------- agreement
     agree = {}
-    for label, act in (("quantization_off", dict(C.REALISTIC, counts_per_rev=0)), ("quantization_on", C.REALISTIC)):
-        c2, s2 = C.load(None, "paper", {"actuation": act, "plant": {"stops": True}})
+    for label, act in (("quantization_off", dict(config.REALISTIC, counts_per_rev=0)), ("quantization_on", config.REALISTIC)):
+        c2, s2 = config.load(None, "paper", {"actuation": act, "plant": {"stops": True}})
         runs = [RunSpec(ctrl, case=k, seed=k) for ctrl in ("ffc", "lqr-paper", "lqr") for k in (1, 2, 3, 4, 5)]
         res = simulate_batch(c2, s2, runs, duration=args.agree_seconds)
         worst_ise = worst_state = 0.0

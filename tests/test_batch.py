@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.sim import scalar as sim_mod
 from tdfh_rt.sim.batch import ControllerSpec, RunSpec, simulate_batch
 from tdfh_rt.sim.executors import LocalExecutor, chunks, make_executor, parse_executor, run_batches
@@ -15,7 +15,7 @@ from tdfh_rt.sim.plant import SimBench
 from tdfh_rt.sim.scalar import simulate
 
 KEYS = ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true")
-NO_QUANT = dict(C.REALISTIC, counts_per_rev=0)   # hold + rounding, lag, delay, noise; no encoder counts
+NO_QUANT = dict(config.REALISTIC, counts_per_rev=0)   # hold + rounding, lag, delay, noise; no encoder counts
 
 
 def load(actuation=None, stops=None, extra=None):
@@ -25,8 +25,8 @@ def load(actuation=None, stops=None, extra=None):
     if stops is not None:
         over["plant"] = {"stops": stops}
     if extra:
-        over = C.deep_merge(over, extra)
-    return C.load(None, "paper", over)
+        over = config.deep_merge(over, extra)
+    return config.load(None, "paper", over)
 
 
 def assert_same(scalar, batch, tol=1e-9):
@@ -58,14 +58,14 @@ def test_matches_across_a_reference_move_and_a_perturbed_config_plant():
     the tuned presets run with their output average."""
     cfg, scen = load(NO_QUANT, True, {"plant": {"J_theta": 0.09359 * 1.2, "k_pp": -0.5078 * 0.8}})
     scen = scen.model_copy(update={"theta": scen.theta.model_copy(
-        update={"moves": [C.MoveConfig(t_i=0.5, t_f=2.5, to=0.2)]})})
+        update={"moves": [config.MoveConfig(t_i=0.5, t_f=2.5, to=0.2)]})})
     runs = [RunSpec(c, case=4, seed=1) for c in ("ffc", "lqr-paper", "ffc-tuned", "lqr-tuned")]
     for r, b in zip(runs, simulate_batch(cfg, scen, runs, duration=3.0)):
         assert_same(simulate(cfg, scen, 4, r.controller, seed=1, duration=3.0), b)
 
 
 def test_matches_with_the_tilt_servo_slew_limit():
-    if not hasattr(C.Config(), "servo"):
+    if not hasattr(config.Config(), "servo"):
         pytest.skip("this config has no tilt servo section")
     cfg, scen = load(NO_QUANT, True, {"servo": {"slew": 8.0, "phi_max": 0.4}})
     runs = [RunSpec("ffc", case=3, seed=2), RunSpec("lqr-paper", case=3, seed=2)]
@@ -97,7 +97,7 @@ def test_a_run_with_its_own_plant_matches_the_scalar_loop_with_that_plant(monkey
 
 
 def test_quantization_on_agrees_up_to_rounding_boundaries():
-    cfg, scen = load(C.REALISTIC, True)
+    cfg, scen = load(config.REALISTIC, True)
     runs = [RunSpec(c, case=3, seed=5) for c in ("ffc", "lqr-paper")]
     for r, b in zip(runs, simulate_batch(cfg, scen, runs, duration=3.0)):
         s = simulate(cfg, scen, 3, r.controller, seed=5, duration=3.0)
@@ -107,7 +107,7 @@ def test_quantization_on_agrees_up_to_rounding_boundaries():
 
 def test_controller_spec_equals_the_named_preset():
     cfg, scen = load(NO_QUANT, True)
-    poles = [complex(a, b) for a, b in C.PITCH_POLES], [complex(a, b) for a, b in C.YAW_POLES]
+    poles = [complex(a, b) for a, b in config.PITCH_POLES], [complex(a, b) for a, b in config.YAW_POLES]
     specs = [ControllerSpec("ffc", pitch=tuple(poles[0]), yaw=tuple(poles[1])),
              ControllerSpec("lqr", K=PAPER_K)]
     named = simulate_batch(cfg, scen, [RunSpec("ffc-paper", case=2), RunSpec("lqr-paper", case=2)],
@@ -139,7 +139,7 @@ def test_effort_chatter_and_saturation_follow_their_definitions():
 
 
 def test_runs_are_independent_of_the_batch_they_are_in():
-    cfg, scen = load(C.REALISTIC, True)
+    cfg, scen = load(config.REALISTIC, True)
     runs = [RunSpec(c, case=k, seed=k) for c in ("ffc", "lqr-paper") for k in (1, 3, 5)]
     together = simulate_batch(cfg, scen, runs, duration=1.0)
     alone = [simulate_batch(cfg, scen, [r], duration=1.0)[0] for r in runs[::2]]
@@ -164,7 +164,7 @@ def test_chunks_and_local_executors_give_the_same_results():
     assert chunks(list(range(7)), 3) == [[0, 1, 2], [3, 4, 5], [6]]
     with pytest.raises(ValueError):
         chunks([1], 0)
-    cfg, scen = load(C.REALISTIC, True)
+    cfg, scen = load(config.REALISTIC, True)
     runs = [RunSpec(c, case=k, seed=k) for c in ("ffc", "lqr-paper") for k in (2, 4)]
     with LocalExecutor(1) as one, LocalExecutor(2) as two:
         a = run_batches(one, cfg, scen, runs, chunk=3, duration=0.5)

@@ -15,12 +15,12 @@ import time
 import numpy as np
 import pytest
 
-from firmware_bridge import codec as C
+from firmware_bridge import codec
 from support import PY, Emu, env
 from tdfh_rt import bringup
 from tdfh_rt.cli import bench as bench_cli
 from tdfh_rt.design import servofit
-from tdfh_rt import config as CF
+from tdfh_rt import config
 from tdfh_rt.errors import EXIT_FAILED, UsageError
 
 CONFIG = """\
@@ -28,7 +28,7 @@ CONFIG = """\
 [esc]
 arm_time = 0.5
 """
-OFF, ACTIVE = C.CAL_OFF, C.CAL_ACTIVE
+OFF, ACTIVE = codec.CAL_OFF, codec.CAL_ACTIVE
 #: The emulated MCU's watchdogs at 100 ms (the most a default config accepts) instead of 50. The tool
 #: is an ordinary process that feeds them every 10 ms; on a loaded machine it can be held off for 50 ms,
 #: which the MCU rightly takes for a dead host. What these tests check does not depend on the limit.
@@ -163,7 +163,7 @@ def test_write_servo_section_edits_in_place_and_keeps_the_rest(tmp_path):
     cfg = bringup.load_config(str(p))
     assert (cfg.servo.center_us, cfg.servo.us_per_rad, cfg.servo.slew) == (1471.25, -612.5, 6.0)
     assert cfg.plant.m == 1.1 and cfg.esc.arm_time == 1.0
-    assert CF.check_file(p) == []
+    assert config.check_file(p) == []
 
     q = tmp_path / "noservo.toml"
     q.write_text("[esc]\narm_time = 1.0")
@@ -312,7 +312,7 @@ def test_a_killed_calibration_ends_by_the_mcu_watchdog(tmp_path, cfgfile):
     out = outputs(s)
     assert out[-1][1:3].tolist() == [800, 800] and out[-1][4] == OFF
     at_max = [r for r in out if r[1] == 2000]
-    assert at_max and s["mcu"]["flags"] & C.F_WATCHDOG
+    assert at_max and s["mcu"]["flags"] & codec.F_WATCHDOG
 
 
 def test_check_motors_spins_each_rotor_alone_at_the_low_pulse(tmp_path, cfgfile):
@@ -408,7 +408,7 @@ def test_a_late_service_call_counts_every_sample_it_takes_not_one(tmp_path, cfgf
     samples/s on a loaded machine while the MCU sent 1000."""
     from tdfh_rt.backends import open_backend
     emu = Emu(tmp_path, "late", *SLACK, "--config", str(cfgfile))
-    cfg = CF.load_file(str(cfgfile))
+    cfg = config.load_file(str(cfgfile))
     bench = bringup.Bench(open_backend(f"serial://{emu.link}", cfg, None), cfg)
     try:
         bench.open()
@@ -429,7 +429,7 @@ def test_a_late_service_call_counts_every_sample_it_takes_not_one(tmp_path, cfgf
 def test_calibrate_esc_over_can_in_one_process(monkeypatch, capsys):
     from hil.emulator import CanEmulator
     from tdfh_rt.cli.main import main
-    cfg, scen = CF.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     emu = CanEmulator(cfg, scen, "virtual", "bringup", nice=0)
     box = {}
     t = threading.Thread(target=lambda: box.setdefault("s", emu.run(30.0)), daemon=True)

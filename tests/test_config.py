@@ -6,11 +6,11 @@ import sys
 
 import pytest
 
-from tdfh_rt import config as C
+from tdfh_rt import config
 
 
 def test_defaults_are_table1_and_table2():
-    cfg = C.Config()
+    cfg = config.Config()
     p = cfg.plant
     assert (p.L, p.m, p.J_theta, p.J_psi, p.B_theta, p.B_psi) == (0.164, 1.03, 0.09359, 0.0947, 0.01, 1.0)
     assert (p.k_tt, p.k_pt, p.k_pp, p.k_tp) == (0.7901, 0.1426, -0.5078, 0.0329)
@@ -21,78 +21,78 @@ def test_defaults_are_table1_and_table2():
 
 
 def test_frozen_and_strict():
-    cfg = C.Config()
+    cfg = config.Config()
     with pytest.raises(Exception):
         cfg.plant.m = 2.0
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"plant": {"m": "1.0"}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"plant": {"m": "1.0"}})
     assert "plant.m" in e.value.errors[0]
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"plant": {"mass": 1.0}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"plant": {"mass": 1.0}})
     assert e.value.errors == ["plant.mass: unknown key; did you mean m?"]
     # strict mode still takes an int for a float
-    assert C.validate_config({"loop": {"rate_hz": 500}}).loop.rate_hz == 500.0
+    assert config.validate_config({"loop": {"rate_hz": 500}}).loop.rate_hz == 500.0
 
 
 @pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
 def test_no_inf_nan(bad):
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"plant": {"J_theta": bad}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"plant": {"J_theta": bad}})
     assert "plant.J_theta" in e.value.errors[0]
 
 
 def test_ranges_name_the_allowed_values():
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"plant": {"m": -1.0}, "saturation": {"u_max": 7.0}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"plant": {"m": -1.0}, "saturation": {"u_max": 7.0}})
     text = "\n".join(e.value.errors)
     assert "plant.m" in text and "(allowed: > 0.0" in text
     assert "saturation.u_max" in text and "<= 6.0" in text
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"saturation": {"u_min": 3.0, "u_max": 2.0}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"saturation": {"u_min": 3.0, "u_max": 2.0}})
     assert "0 <= u_min < u_max <= 6" in e.value.errors[0]
 
 
 def test_poles_must_be_hurwitz_and_paired():
-    ok = C.validate_config({"ffc": {"pitch": {"poles": [[-1, 0], [-2, 0], [-3, 1], [-3, -1], [-4, 0]]}}})
+    ok = config.validate_config({"ffc": {"pitch": {"poles": [[-1, 0], [-2, 0], [-3, 1], [-3, -1], [-4, 0]]}}})
     assert ok.ffc.pitch.m == 2
     for poles, word in (([[-1, 0], [-2, 0], [-3, 1], [-3, 2]], "conjugate"),
                         ([[-1, 0], [0.5, 0], [-3, 1], [-3, -1]], "left half-plane"),
                         ([[-1, 0], [-2, 0], [-3, 0]], "at least 4"),
                         ([[-1, 0, 3], [-2, 0], [-3, 0], [-4, 0]], "[re, im]")):
-        with pytest.raises(C.ConfigError) as e:
-            C.validate_config({"ffc": {"pitch": {"poles": poles}}})
+        with pytest.raises(config.ConfigError) as e:
+            config.validate_config({"ffc": {"pitch": {"poles": poles}}})
         assert word in e.value.errors[0] and e.value.errors[0].startswith("ffc.pitch")
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"ffc": {"yaw": {"k": [1.0, 1.0, 1.0, -1.0]}}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"ffc": {"yaw": {"k": [1.0, 1.0, 1.0, -1.0]}}})
     assert "Hurwitz" in e.value.errors[0]
-    with pytest.raises(C.ConfigError) as e:
-        C.validate_config({"ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0], "poles": [[-1, 0]] * 4}}})
+    with pytest.raises(config.ConfigError) as e:
+        config.validate_config({"ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0], "poles": [[-1, 0]] * 4}}})
     assert "exactly one" in e.value.errors[0]
-    k = C.validate_config({"ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
+    k = config.validate_config({"ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
     assert [round(abs(p), 3) for p in k.ffc.yaw.pole_list()] == [1.0] * 4
 
 
 def test_precedence(tmp_path):
     cfgfile = tmp_path / "c.toml"
     cfgfile.write_text("[plant]\nstops = true\nm = 1.2\n[loop]\nrate_hz = 500\n")
-    cfg, scen = C.load(str(cfgfile), "paper")
+    cfg, scen = config.load(str(cfgfile), "paper")
     assert cfg.plant.m == 1.2          # config file over default
     assert cfg.plant.stops is False    # scenario file over config file
     assert cfg.loop.rate_hz == 500
-    cfg, _ = C.load(str(cfgfile), "paper", {"plant": {"stops": True}})
+    cfg, _ = config.load(str(cfgfile), "paper", {"plant": {"stops": True}})
     assert cfg.plant.stops is True     # command line over scenario
     assert scen.name == "paper" and scen.duration == 150.0 and scen.theta0 == -0.9
 
 
 def test_builtin_scenarios():
-    assert set(C.scenario_names()) >= {"paper", "paper-yaw-move"}
-    _, s = C.load(None, "paper")
+    assert set(config.scenario_names()) >= {"paper", "paper-yaw-move"}
+    _, s = config.load(None, "paper")
     assert s.psi.initial == -0.3 and s.psi.moves[0].to == -0.3
     assert s.theta.initial == -0.8 and (s.theta.moves[0].t_i, s.theta.moves[0].t_f) == (46.0, 66.0)
-    _, s = C.load(None, "paper-yaw-move")
+    _, s = config.load(None, "paper-yaw-move")
     assert s.psi.moves[0].to == 0.3
-    with pytest.raises(C.ConfigError) as e:
-        C.load(None, "nope")
+    with pytest.raises(config.ConfigError) as e:
+        config.load(None, "nope")
     assert "unknown scenario 'nope'" in e.value.errors[0]
 
 
@@ -113,25 +113,25 @@ def test_unknown_keys_get_the_nearest_key_or_the_allowed_ones(tmp_path):
 def test_check_file_lists_every_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nm = -1\nJ_psi = nan\nfoo = 1\n[saturation]\nu_max = 9\n")
-    errs = C.check_file(bad)
+    errs = config.check_file(bad)
     assert len(errs) == 4
     assert any("plant.m" in e for e in errs) and any("plant.J_psi" in e for e in errs)
     assert any("plant.foo: unknown key" in e for e in errs) and any("saturation.u_max" in e for e in errs)
     syntax = tmp_path / "syntax.toml"
     syntax.write_text("[plant\n")
-    assert "TOML syntax error" in C.check_file(syntax)[0]
-    assert "no such file" in C.check_file(tmp_path / "missing.toml")[0]
+    assert "TOML syntax error" in config.check_file(syntax)[0]
+    assert "no such file" in config.check_file(tmp_path / "missing.toml")[0]
     scen = tmp_path / "s.toml"
     scen.write_text('[scenario]\nname = "x"\nduration = -1\n[scenario.theta]\ninitial = 0\n'
                     '[scenario.psi]\ninitial = 0\nmoves = [{t_i = 5, t_f = 2, to = 1}]\n')
-    errs = C.check_file(scen)
+    errs = config.check_file(scen)
     assert any("scenario.duration" in e for e in errs)
     assert any("scenario.psi.moves[0]" in e and "t_f" in e for e in errs)
 
 
 def test_config_roundtrips_through_toml(tmp_path):
-    cfg = C.validate_config({"plant": {"m": 1.1}, "ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
+    cfg = config.validate_config({"plant": {"m": 1.1}, "ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
     path = tmp_path / "out.toml"
-    path.write_text(C.config_to_toml(cfg))
-    again = C.validate_config(C.read_toml(path))
+    path.write_text(config.config_to_toml(cfg))
+    again = config.validate_config(config.read_toml(path))
     assert again == cfg

@@ -56,10 +56,10 @@ def tdfh(*args, cwd=None, timeout=300):
 def log(tmp_path_factory):
     """A 3 s lockstep run through the daemon's loop with 16 KiB chunks (a dozen chunks), and the
     layout of the intact file as the mcap library reads it: each chunk's byte range and its ticks."""
-    from tdfh_rt import config as C
+    from tdfh_rt import config
     from tdfh_rt.sim.logged import simulate_logged
     d = tmp_path_factory.mktemp("damaged")
-    cfg, scen = C.load(None, "paper", {"daemon": {"log_chunk_kib": 16}})
+    cfg, scen = config.load(None, "paper", {"daemon": {"log_chunk_kib": 16}})
     r = simulate_logged(cfg, scen, 3, "ffc", seed=0, actuation="ideal", duration=2.0, log_dir=str(d))
     path = Path(r["log"])
     data = path.read_bytes()

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware_bridge import codec as C
+from firmware_bridge import codec
 
 FW = Path(__file__).resolve().parents[1] / "firmware_bridge" / "firmware"
 
@@ -72,7 +72,7 @@ def python_decode(data: bytes) -> str:
     """The Python decoder's report in the C test program's format (payloads re-packed from their fields,
     so reserved bytes read as zero on both sides)."""
     out = []
-    d = C.Decoder({t: (lambda p: out.append(C.payload_of(C.fields(p)).hex())) for t in C.PAYLOAD_LEN})
+    d = codec.Decoder({t: (lambda p: out.append(codec.payload_of(codec.fields(p)).hex())) for t in codec.PAYLOAD_LEN})
     d.feed(data)
     return " ".join([f"{d.frames} {d.bad} {d.discarded} {d.salvaged}", *out])
 
@@ -84,9 +84,9 @@ def test_c_and_python_stream_decoders_agree(build):
     for i in range(1500):
         frames = []
         for _ in range(rng.randrange(1, 8)):
-            t = rng.choice(sorted(C.PAYLOAD_LEN))
-            body = bytes([t]) + bytes(rng.randrange(256) for _ in range(C.PAYLOAD_LEN[t] - 1))
-            frames.append(bytes(C.frame(body)))
+            t = rng.choice(sorted(codec.PAYLOAD_LEN))
+            body = bytes([t]) + bytes(rng.randrange(256) for _ in range(codec.PAYLOAD_LEN[t] - 1))
+            frames.append(bytes(codec.frame(body)))
         s = bytearray(b"".join(frames))
         for _ in range(rng.randrange(0, 5)):
             op = rng.randrange(4)

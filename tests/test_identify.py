@@ -106,7 +106,7 @@ def test_bad_arguments(tmp_path, args, needle):
 # ------------------------------------------------- realistic bench: output error, intervals, warnings
 
 from tdfh_rt.design.identify import PARAMS  # noqa: E402
-from tdfh_rt.design import identify_study as S  # noqa: E402
+from tdfh_rt.design import identify_study  # noqa: E402
 
 REAL = ("--lag", "0.05", "--esc-hold-ticks", "20", "--delay-ticks", "1")
 
@@ -235,7 +235,7 @@ def test_bad_inputs_exit_2_with_a_message(plant, tmp_path):
 def test_study_one_case_covers_and_is_accurate(tmp_path):
     """The fast path of the coverage claim: one perturbed plant, one seed, both runs recorded through
     tdfh-rt run. Every estimate within 3 %, no parameter undetermined, and 7 of 8 intervals cover."""
-    c = S.one_case("minus", 1, 40.0, str(tmp_path), one_run=False)
+    c = identify_study.one_case("minus", 1, 40.0, str(tmp_path), one_run=False)
     assert c["undetermined"] == []
     for k in PARAMS:
         assert abs(c["error_percent"][k]) < 3.0, (k, c["error_percent"])
@@ -247,13 +247,13 @@ def test_study_small_coverage_claim(tmp_path):
     """A small seeded study (3 plants x 2 seeds, 40 s runs): the intervals cover the truth in at
     least 90 % of the parameter-cases, the accuracy bounds hold, and the chirp alone is never
     confident and wrong."""
-    res = S.study(2, list(S.PLANTS), 40.0, str(tmp_path), jobs=1, one_run=2, first_seed=101)
+    res = identify_study.study(2, list(identify_study.PLANTS), 40.0, str(tmp_path), jobs=1, one_run=2, first_seed=101)
     s = res["summary"]
     covered = sum(s["coverage"][k]["all"][0] for k in PARAMS)
     total = sum(s["coverage"][k]["all"][1] for k in PARAMS)
-    assert covered >= 0.9 * total, S.format_tables(res)
-    assert s["verdict"]["accuracy"], S.format_tables(res)
-    assert s["verdict"]["one_run_never_confident_wrong"], S.format_tables(res)
+    assert covered >= 0.9 * total, identify_study.format_tables(res)
+    assert s["verdict"]["accuracy"], identify_study.format_tables(res)
+    assert s["verdict"]["one_run_never_confident_wrong"], identify_study.format_tables(res)
 
 
 def test_study_command_rejects_bad_arguments():

@@ -12,7 +12,7 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.sidecar.mcaplog import FLAG_NULLS, McapLogger, rotate
 
 
@@ -63,7 +63,7 @@ def test_one_file_per_run_with_every_channel(run20):
     schema, channel, _ = ticks[0]
     assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
     js = json.loads(schema.data)
-    assert js["type"] == "object" and set(R.FIELD_NAMES) <= set(js["properties"])
+    assert js["type"] == "object" and set(ipc.FIELD_NAMES) <= set(js["properties"])
     cfg = topics["/tdfh/config"]
     assert len(cfg) == 1
     c = json.loads(cfg[0][2].data)
@@ -267,13 +267,13 @@ def test_truncated_file_recovers(run20, tmp_path):
 def test_nonfinite_values_become_null_and_are_flagged(tmp_path):
     path = tmp_path / "nan.mcap"
     lg = McapLogger(str(path), {"config": {}}, {"a": "b"})
-    rec = R.TickRecord()
+    rec = ipc.TickRecord()
     rows = []
     for i in range(3):
         rec.seq = i
         rec.theta = float("nan") if i == 1 else 0.1
         rec.u_theta = float("inf") if i == 2 else 1.0
-        rows.append(R.RECORD_STRUCT.unpack(R.RECORD_STRUCT.pack(*[getattr(rec, n) for n in R.FIELD_NAMES])))
+        rows.append(ipc.RECORD_STRUCT.unpack(ipc.RECORD_STRUCT.pack(*[getattr(rec, n) for n in ipc.FIELD_NAMES])))
     lg.consume(rows)
     out = lg.close()
     assert out["nulls"] == 3  # theta_true/psi_true are NaN on hardware: every row has nulls
@@ -378,7 +378,7 @@ class _Losing:
 def _logged_run(path, *, late_at_s=(), lose=()):
     """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes or lost
     records injected; the tuned output average on, so the controller carries history."""
-    from tdfh_rt import config as C
+    from tdfh_rt import config
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import loop_settings, make_controller
@@ -387,7 +387,7 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     from tdfh_rt.rt.loop import Loop
     from tdfh_rt.sim.logged import DirectSink
     from tdfh_rt.rt.supervisor import supervisor_from_config
-    cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
+    cfg, scen = config.load(None, "paper", {"ffc": {"output_average": 20}})
     backend = SimBackend(cfg, scen, seed=0)
     backend.url = "sim://?seed=0"
     _, kw = logger_spec(path, cfg, scen, controller="ffc", case=3, backend=backend.url, seed=0,
@@ -397,7 +397,7 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=make_controller("ffc", cfg),
                 backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg), phi_of=phi_case(3),
-                clock=_LateClock(late_at_s), ring=_Losing(direct, lose), record=R.TickRecord(),
+                clock=_LateClock(late_at_s), ring=_Losing(direct, lose), record=ipc.TickRecord(),
                 duration=4.0, auto_arm=True)
     out = loop.run()
     direct.flush()

@@ -6,7 +6,7 @@ clock, re-arming, and the modes."""
 import pytest
 
 from support import ScriptMailbox
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.backends import BackendURLError, open_backend, parse_url
 from tdfh_rt.backends.base import Backend
@@ -45,8 +45,8 @@ def ring():
 @pytest.mark.parametrize("actuation,case,ctrl", [("ideal", 2, "ffc"), ("realistic", 3, "ffc"),
                                                  ("realistic", 5, "lqr-paper"), ("ideal", 4, "lqr")])
 def test_lockstep_is_bit_identical_to_sim(actuation, case, ctrl):
-    over = {"actuation": dict(C.REALISTIC), "plant": {"stops": True}} if actuation == "realistic" else {}
-    cfg, scen = C.load(None, "paper", over)
+    over = {"actuation": dict(config.REALISTIC), "plant": {"stops": True}} if actuation == "realistic" else {}
+    cfg, scen = config.load(None, "paper", over)
     ref = simulate(cfg, scen, case, ctrl, seed=7, duration=20.0)
     loop, _, _ = make_loop(cfg, scen, case=case, ctrl=ctrl, seed=7, duration=20.0, auto_arm=True)
     out = loop.run()
@@ -68,7 +68,7 @@ def test_lockstep_is_bit_identical_to_sim(actuation, case, ctrl):
     ("jump", "theta rate too high"), ("range", "theta out of range"),
 ])
 def test_each_trigger_latches_failsafe_and_zeroes_the_outputs(fault, reason, ring):
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     loop, backend, _ = make_loop(cfg, scen, url=f"sim://?fault={fault}@1.0", ring=ring, duration=5.0,
                                  auto_arm=True)
     out = loop.run()
@@ -94,7 +94,7 @@ def test_each_trigger_latches_failsafe_and_zeroes_the_outputs(fault, reason, rin
 def test_the_sim_error_fault_raises_once_then_the_sample_goes_stale():
     from tdfh_rt.backends.base import BackendError, Command
     from tdfh_rt.rt.supervisor import ACTIVE
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     b = open_backend("sim://?fault=error@0.003", cfg, scen)
     b.on_state(ACTIVE)
     cmd = Command()
@@ -129,7 +129,7 @@ class LateClock(SimClock):
 
 
 def test_overruns_are_counted_and_a_streak_trips():
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     loop, _, _ = make_loop(cfg, scen, clock=LateClock(3_000_000_000, 5), duration=4.0, auto_arm=True)
     out = loop.run()
     assert out["overruns"] == 5 and out["final_state"] == "DISARMED"  # 5 < 10: no trip
@@ -159,7 +159,7 @@ class NaNController(Controller):
 
 
 def test_nonfinite_controller_output_trips():
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     loop, backend, ctrl = make_loop(cfg, scen, duration=3.0, auto_arm=True)
     loop.ctrl = NaNController(ctrl, 100)
     out = loop.run()
@@ -168,7 +168,7 @@ def test_nonfinite_controller_output_trips():
 
 
 def test_stop_flag_trips_operator_stop():
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     mb = ScriptMailbox({2500: (STOP, 0, 0.0, 0.0)})
     loop, _, _ = make_loop(cfg, scen, mailbox=mb, duration=10.0, auto_arm=True)
     out = loop.run()
@@ -180,7 +180,7 @@ def test_a_signal_in_the_middle_of_an_active_tick_still_latches_operator_stop():
     """SIGTERM/SIGINT set the stop flag from a signal handler, which runs between any two bytecodes:
     a flag set after the tick's stop check (here: during the controller's step) must latch FAILSAFE
     (operator stop) on the next tick, not end the loop in ACTIVE (seen under systemctl stop)."""
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     loop, _, ctrl = make_loop(cfg, scen, duration=10.0, auto_arm=True)
     step, calls = ctrl.step, [0]
 
@@ -198,7 +198,7 @@ def test_a_signal_in_the_middle_of_an_active_tick_still_latches_operator_stop():
 
 
 def test_rearm_resets_the_controller_and_never_jumps(ring):
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     script = {2500: (DISARM, 0, 0.0, 0.0), 2501: (ARM, 0, 0.0, 0.0), 2502: (ARM, 0, 0.0, 0.0)}
     mb = ScriptMailbox(script)
     loop, backend, ctrl = make_loop(cfg, scen, mailbox=mb, ring=ring, duration=1.5, auto_arm=True)
@@ -222,7 +222,7 @@ def test_rearm_resets_the_controller_and_never_jumps(ring):
 
 
 def test_hold_and_setpoint_modes_are_bumpless(ring):
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}, "daemon": {"setpoint_speed": 1.0}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}, "daemon": {"setpoint_speed": 1.0}})
     script = {2000 + 3000: (MODE, 2, 0.1, 0.2), 2000 + 3500: (MODE, 0, 0.0, 0.0),
               2000 + 3600: (MODE, 2, 2.0, 0.0), 2000 + 3700: (MODE, 7, 0.0, 0.0)}
     mb = ScriptMailbox(script)
@@ -251,7 +251,7 @@ def test_hold_and_setpoint_modes_are_bumpless(ring):
 
 def test_backend_urls():
     assert parse_url("sim://?actuation=realistic&seed=3") == ("sim", "", {"actuation": "realistic", "seed": "3"})
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     for url, needle in (("sim", "not a URL"), ("tcp://x", "unknown scheme 'tcp://'"),
                         ("sim://?speed=3", "unknown sim:// option"), ("sim://?seed=x", "seed must be"),
                         ("sim://?actuation=wild", "ideal or realistic"),
@@ -272,7 +272,7 @@ class RaisingController(NaNController):
 
 
 def test_an_exception_in_the_loop_still_sends_the_zero_command():
-    cfg, scen = C.load(None, "paper", {"plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"plant": {"stops": True}})
     loop, backend, ctrl = make_loop(cfg, scen, duration=3.0, auto_arm=True)
     loop.ctrl = RaisingController(ctrl, 500)
     with pytest.raises(ZeroDivisionError):
@@ -344,7 +344,7 @@ def test_scenario_time_follows_the_mcu_sequence_and_a_tick_without_a_sample_hold
     scenario lasts 1000 MCU periods (833 ticks), not 1000 ticks; the controller steps once per new
     sample; the timeout ticks hold the command and are flagged."""
     from tdfh_rt.ipc.layout import FLAG_HELD, FIELD_INDEX
-    cfg, scen = C.load(None, "paper", {"esc": {"arm_time": 0.01}, "bridge": {"link_loss_max": 0.5}})
+    cfg, scen = config.load(None, "paper", {"esc": {"arm_time": 0.01}, "bridge": {"link_loss_max": 0.5}})
     clock = SimClock()
     backend = LossyMcu([1, 1, 2, 0, 2], clock)
     ctrl = CountingController(make_controller("ffc", cfg))
@@ -375,7 +375,7 @@ def test_scenario_time_follows_the_mcu_sequence_and_a_tick_without_a_sample_hold
 
 
 def test_a_lossy_link_beyond_the_limit_trips_link_degraded():
-    cfg, scen = C.load(None, "paper", {"esc": {"arm_time": 0.01}})
+    cfg, scen = config.load(None, "paper", {"esc": {"arm_time": 0.01}})
     clock = SimClock()
     backend = LossyMcu([1, 2, 2, 3], clock)          # 4 lost in 8 periods: 50 %
     ctrl = make_controller("ffc", cfg)
@@ -434,7 +434,7 @@ class StatelessController(Controller):
 def test_a_backend_and_a_controller_with_only_the_required_methods_run_through_the_default_hooks(ring):
     from tdfh_rt.ipc.layout import FIELD_INDEX
     from tdfh_rt.ipc.mailbox import SELECT
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     clock = SimClock()
     backend = BareBackend(clock)
     inner = make_controller("ffc", cfg)
@@ -456,7 +456,7 @@ def test_a_backend_and_a_controller_with_only_the_required_methods_run_through_t
 
 
 def test_loop_settings_carry_the_config_the_loop_reads():
-    cfg, _ = C.load(None, "paper", {"saturation": {"u_min": 0.5, "u_max": 4.0},
+    cfg, _ = config.load(None, "paper", {"saturation": {"u_min": 0.5, "u_max": 4.0},
                                     "safety": {"failsafe_linger": 0.25}})
     st = loop_settings(cfg)
     assert (st.period, st.u_min, st.u_max, st.failsafe_linger) == (cfg.loop.period, 0.5, 4.0, 0.25)

@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.ipc import Mailbox, RecordRing, RingError, TickRecord
 
 SPEC_FIELDS = [
@@ -59,7 +59,7 @@ def mailbox():
 def distinct_record(k: int) -> TickRecord:
     """A record whose every field differs from every other field and from record k +- 1."""
     rec = TickRecord()
-    for i, (name, code) in enumerate(R.RECORD_FIELDS):
+    for i, (name, code) in enumerate(ipc.RECORD_FIELDS):
         if code == "d":
             setattr(rec, name, (k + 1) * 1000.0 + i + 0.125 * (-1) ** i)
         else:
@@ -71,24 +71,24 @@ def distinct_record(k: int) -> TickRecord:
 # ------------------------------------------------------------------------------------ layout
 
 def test_layout_is_the_specified_one():
-    assert R.RECORD_FIELDS == SPEC_FIELDS
-    assert R.RECORD_FORMAT == "<" + "".join(c for _, c in SPEC_FIELDS)
-    assert R.FIELD_NAMES == tuple(n for n, _ in SPEC_FIELDS)
+    assert ipc.RECORD_FIELDS == SPEC_FIELDS
+    assert ipc.RECORD_FORMAT == "<" + "".join(c for _, c in SPEC_FIELDS)
+    assert ipc.FIELD_NAMES == tuple(n for n, _ in SPEC_FIELDS)
     # '<': standard sizes, no padding anywhere
-    assert R.RECORD_SIZE == struct.calcsize(R.RECORD_FORMAT) == sum(struct.calcsize("<" + c) for _, c in SPEC_FIELDS)
-    assert R.RECORD_SIZE == 254
-    assert R.STATE_NAMES == ("DISARMED", "ARMING", "ACTIVE", "FAILSAFE")
-    assert R.MODE_NAMES == ("scenario", "hold", "setpoint")
-    flags = [R.FLAG_STALE, R.FLAG_INVALID, R.FLAG_NONFINITE, R.FLAG_OVERRUN, R.FLAG_SAT_THETA,
-             R.FLAG_SAT_PSI, R.FLAG_ESTOP, R.FLAG_WATCHDOG]
+    assert ipc.RECORD_SIZE == struct.calcsize(ipc.RECORD_FORMAT) == sum(struct.calcsize("<" + c) for _, c in SPEC_FIELDS)
+    assert ipc.RECORD_SIZE == 254
+    assert ipc.STATE_NAMES == ("DISARMED", "ARMING", "ACTIVE", "FAILSAFE")
+    assert ipc.MODE_NAMES == ("scenario", "hold", "setpoint")
+    flags = [ipc.FLAG_STALE, ipc.FLAG_INVALID, ipc.FLAG_NONFINITE, ipc.FLAG_OVERRUN, ipc.FLAG_SAT_THETA,
+             ipc.FLAG_SAT_PSI, ipc.FLAG_ESTOP, ipc.FLAG_WATCHDOG]
     assert flags == [1, 2, 4, 8, 16, 32, 64, 128]
-    assert R.flag_names(R.FLAG_STALE | R.FLAG_WATCHDOG | 1024) == ["stale", "watchdog", "bit10"]
+    assert ipc.flag_names(ipc.FLAG_STALE | ipc.FLAG_WATCHDOG | 1024) == ["stale", "watchdog", "bit10"]
 
 
 def test_tick_record_defaults_and_slots():
     rec = TickRecord()
-    assert TickRecord.__slots__ == R.FIELD_NAMES
-    for name, code in R.RECORD_FIELDS:
+    assert TickRecord.__slots__ == ipc.FIELD_NAMES
+    for name, code in ipc.RECORD_FIELDS:
         v = getattr(rec, name)
         if name in ("theta_true", "psi_true"):
             assert math.isnan(v)
@@ -105,7 +105,7 @@ def test_tick_record_defaults_and_slots():
 def test_every_field_round_trips(ring_factory):
     ring = ring_factory(4)
     rec = TickRecord()
-    for i, (name, code) in enumerate(R.RECORD_FIELDS):
+    for i, (name, code) in enumerate(ipc.RECORD_FIELDS):
         setattr(rec, name, MAX[code] if code != "d" else -1.5e-300 * (i + 1))
     rec.theta_true = math.nan
     rec.psi_true = math.inf
@@ -115,18 +115,18 @@ def test_every_field_round_trips(ring_factory):
     rec2 = distinct_record(7)
     assert ring.push(rec2)
     (a, b) = ring.pop_into(10)
-    da = R.as_dict(a)
-    for name in R.FIELD_NAMES:
+    da = ipc.as_dict(a)
+    for name in ipc.FIELD_NAMES:
         if name == "theta_true":
             assert math.isnan(da[name])
         else:
             assert da[name] == expected[name], name
     assert math.copysign(1.0, da["e_psi"]) == -1.0
-    assert R.as_dict(b) == rec2.as_dict()
+    assert ipc.as_dict(b) == rec2.as_dict()
     assert ring.push(rec2)
     raw = ring.pop_bytes()
-    assert len(raw) == R.RECORD_SIZE
-    assert R.decode(raw) == rec2.as_dict()
+    assert len(raw) == ipc.RECORD_SIZE
+    assert ipc.decode(raw) == rec2.as_dict()
     assert (ring.written, ring.read, ring.dropped, ring.pending()) == (3, 3, 0, 0)
 
 
@@ -140,7 +140,7 @@ def test_wrap_around_many_times_the_capacity(ring_factory):
             sent += 1
         batch = ring.pop_into(rng.randint(1, 20))
         for t in batch:
-            assert R.as_dict(t) == distinct_record(got).as_dict()
+            assert ipc.as_dict(t) == distinct_record(got).as_dict()
             got += 1
     assert ring.written == sent and ring.read == got and ring.dropped == 0
     assert ring.pending() == sent - got
@@ -164,7 +164,7 @@ def test_out_of_range_value_is_counted_as_dropped_not_raised(ring_factory):
     assert ring.push(rec) is False
     assert ring.dropped == 1 and ring.pack_errors == 1 and ring.written == 0
     rec.pulse_mr = 1500
-    assert ring.push(rec) and ring.pop_into()[0][R.FIELD_INDEX["pulse_mr"]] == 1500
+    assert ring.push(rec) and ring.pop_into()[0][ipc.FIELD_INDEX["pulse_mr"]] == 1500
 
 
 def test_create_and_attach_refuse_bad_input(ring_factory, mailbox):
@@ -177,7 +177,7 @@ def test_create_and_attach_refuse_bad_input(ring_factory, mailbox):
     ring = ring_factory(8)
     with pytest.raises(RingError, match="not a mailbox"):
         Mailbox.attach(ring.name)
-    assert R.DEFAULT_CAPACITY >= 4000 and R.DEFAULT_CAPACITY & (R.DEFAULT_CAPACITY - 1) == 0
+    assert ipc.DEFAULT_CAPACITY >= 4000 and ipc.DEFAULT_CAPACITY & (ipc.DEFAULT_CAPACITY - 1) == 0
 
 
 def drain_in_child(name, n, conn):
@@ -188,7 +188,7 @@ def drain_in_child(name, n, conn):
     while len(seqs) < n and time.monotonic() < deadline:
         batch = ring.pop_into(64)
         for t in batch:
-            if R.as_dict(t) != distinct_record(t[0]).as_dict():
+            if ipc.as_dict(t) != distinct_record(t[0]).as_dict():
                 bad += 1
             seqs.append(t[0])
         if not batch:
@@ -264,14 +264,14 @@ def fake_loop_in_child(name, conn):
             time.sleep(0.001)
             continue
         conn.send((code, mb.mode, mb.arg1, mb.arg2))
-        if code == R.ARM:
-            mb.ack(R.ACK_OK)
-        elif code == R.DISARM:
-            mb.ack(R.ACK_REFUSED, R.REFUSED_FAILSAFE_LATCHED)
-        elif code == R.MODE:
-            mb.ack(R.ACK_OK) if mb.mode <= R.MODE_SETPOINT else mb.ack(R.ACK_REFUSED, R.REFUSED_BAD_MODE)
-        elif code == R.STOP:
-            mb.ack(R.ACK_OK)
+        if code == ipc.ARM:
+            mb.ack(ipc.ACK_OK)
+        elif code == ipc.DISARM:
+            mb.ack(ipc.ACK_REFUSED, ipc.REFUSED_FAILSAFE_LATCHED)
+        elif code == ipc.MODE:
+            mb.ack(ipc.ACK_OK) if mb.mode <= ipc.MODE_SETPOINT else mb.ack(ipc.ACK_REFUSED, ipc.REFUSED_BAD_MODE)
+        elif code == ipc.STOP:
+            mb.ack(ipc.ACK_OK)
             break
     conn.send(("nothing", polls_with_nothing))
     mb.close()
@@ -283,18 +283,18 @@ def test_mailbox_command_and_ack_between_processes(mailbox):
     p = ctx.Process(target=fake_loop_in_child, args=(mailbox.name, child))
     p.start()
     try:
-        assert mailbox.send(R.ARM, timeout=20) == (True, "")
-        assert parent.recv() == (R.ARM, 0, 0.0, 0.0)
-        ok, reason = mailbox.send(R.DISARM, timeout=5)
-        assert not ok and reason == R.REFUSAL_REASONS[R.REFUSED_FAILSAFE_LATCHED]
-        assert parent.recv()[0] == R.DISARM
-        assert mailbox.send(R.MODE, R.MODE_SETPOINT, 0.25, -0.5, timeout=5) == (True, "")
-        assert parent.recv() == (R.MODE, R.MODE_SETPOINT, 0.25, -0.5)
-        ok, reason = mailbox.send(R.MODE, 9, timeout=5)
+        assert mailbox.send(ipc.ARM, timeout=20) == (True, "")
+        assert parent.recv() == (ipc.ARM, 0, 0.0, 0.0)
+        ok, reason = mailbox.send(ipc.DISARM, timeout=5)
+        assert not ok and reason == ipc.REFUSAL_REASONS[ipc.REFUSED_FAILSAFE_LATCHED]
+        assert parent.recv()[0] == ipc.DISARM
+        assert mailbox.send(ipc.MODE, ipc.MODE_SETPOINT, 0.25, -0.5, timeout=5) == (True, "")
+        assert parent.recv() == (ipc.MODE, ipc.MODE_SETPOINT, 0.25, -0.5)
+        ok, reason = mailbox.send(ipc.MODE, 9, timeout=5)
         assert not ok and reason == "unknown mode"
-        assert parent.recv()[:2] == (R.MODE, 9)
-        assert mailbox.send(R.STOP, timeout=5) == (True, "")
-        assert parent.recv()[0] == R.STOP
+        assert parent.recv()[:2] == (ipc.MODE, 9)
+        assert mailbox.send(ipc.STOP, timeout=5) == (True, "")
+        assert parent.recv()[0] == ipc.STOP
         tag, idle_polls = parent.recv()
         assert tag == "nothing" and idle_polls > 0  # each command was taken exactly once
     finally:
@@ -307,24 +307,24 @@ def test_mailbox_timeout_and_a_late_ack_is_not_taken_for_the_next_command(mailbo
     try:
         assert loop_side.poll() == 0
         t0 = time.monotonic()
-        assert mailbox.send(R.ARM, timeout=0.05) == (False, "no answer from the loop")
+        assert mailbox.send(ipc.ARM, timeout=0.05) == (False, "no answer from the loop")
         assert time.monotonic() - t0 >= 0.05
         # the loop wakes up late: the command has expired, so it never reaches the loop
         assert loop_side.poll() == 0
         assert loop_side.poll() == 0
         # the next command must wait for its own ack, not take the stale one
         answers = []
-        th = threading.Thread(target=lambda: answers.append(mailbox.send(R.DISARM, timeout=5)))
+        th = threading.Thread(target=lambda: answers.append(mailbox.send(ipc.DISARM, timeout=5)))
         th.start()
         deadline = time.monotonic() + 5
         code = 0
         while not code and time.monotonic() < deadline:
             code = loop_side.poll()
             time.sleep(0.001)
-        assert code == R.DISARM
-        loop_side.ack(R.ACK_OK)
+        assert code == ipc.DISARM
+        loop_side.ack(ipc.ACK_OK)
         th.join(5)
         assert answers == [(True, "")]
-        assert R.refusal_text(999) == "refused (reason code 999)"
+        assert ipc.refusal_text(999) == "refused (reason code 999)"
     finally:
         loop_side.close()

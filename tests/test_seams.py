@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 from support import PY, Emu
 from test_daemon import wait_for
 from tdfh_rt import config as C
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.sidecar.process import MAX_CLIENTS, SERVICE_DIR, Sidecar
 from tdfh_rt.rt.supervisor import SidecarWatch
@@ -182,12 +182,12 @@ def test_sigterm_stops_the_daemon_and_prints_the_summary(tmp_path):
 
 def test_sidecar_watch_tells_dead_stopped_and_stalled_apart(tmp_path):
     """The watch on a real sidecar process and ring: stalled (a consumer blocked), then dead."""
-    ring = R.RecordRing.create(capacity=64)
+    ring = ipc.RecordRing.create(capacity=64)
     try:
         release = tmp_path / "release"
         side = Sidecar(ring, consumers=[(StallConsumer, {"release_path": str(release)})]).start()
         watch = SidecarWatch(side.pid, ring, stall_ms=100.0)
-        rec = R.TickRecord()
+        rec = ipc.TickRecord()
         now = 0
         assert watch.check(now) == ""
         ring.push(rec)
@@ -565,9 +565,9 @@ def test_fuzzed_nested_toml_is_a_config_error_never_a_crash(doc):
 
 LEAK = """
 import time
-from tdfh_rt import ipc as R
-ring = R.RecordRing.create(capacity=64)
-mb = R.Mailbox.create()
+from tdfh_rt import ipc
+ring = ipc.RecordRing.create(capacity=64)
+mb = ipc.Mailbox.create()
 print(ring.name, mb.name, flush=True)
 time.sleep(120)
 """
@@ -581,13 +581,13 @@ def test_blocks_left_by_a_sigkill_of_the_whole_group_are_cleaned_at_the_next_sta
     names = leaker.stdout.readline().split()
     assert len(names) == 2 and all((shm / n).exists() for n in names)
     # a live daemon's blocks are never touched
-    assert not set(names) & set(R.clean_stale_blocks())
+    assert not set(names) & set(ipc.clean_stale_blocks())
     os.killpg(leaker.pid, signal.SIGKILL)      # the daemon and its resource tracker together
     leaker.wait(10)
     time.sleep(0.3)
     assert all((shm / n).exists() for n in names), "the resource tracker cleaned them after all"
     # a block of another name pattern, or of a live pid, stays
-    mine = R.RecordRing.create(capacity=64)
+    mine = ipc.RecordRing.create(capacity=64)
     try:
         r = tdfh("run", "--lockstep", "--duration", "1", "--no-log", "--ctl-socket", str(tmp_path / "s"))
         assert r.returncode == 0, r.stderr

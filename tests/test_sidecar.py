@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.cli.ctl import request
 from tdfh_rt.ipc import Mailbox, RecordRing, TickRecord
 from tdfh_rt.sidecar.consumers import CountingConsumer
@@ -109,24 +109,24 @@ class FakeLoop(threading.Thread):
 
     def handle(self, code):
         rec, mb = self.rec, self.mb
-        if code == R.ARM:
-            if rec.state == R.STATE_FAILSAFE:
-                return mb.ack(R.ACK_REFUSED, R.REFUSED_FAILSAFE_LATCHED)
-            if rec.state != R.STATE_DISARMED:
-                return mb.ack(R.ACK_REFUSED, R.REFUSED_NOT_DISARMED)
-            rec.state = R.STATE_ACTIVE
-        elif code == R.DISARM:
-            rec.state = R.STATE_DISARMED
-        elif code == R.STOP:
+        if code == ipc.ARM:
+            if rec.state == ipc.STATE_FAILSAFE:
+                return mb.ack(ipc.ACK_REFUSED, ipc.REFUSED_FAILSAFE_LATCHED)
+            if rec.state != ipc.STATE_DISARMED:
+                return mb.ack(ipc.ACK_REFUSED, ipc.REFUSED_NOT_DISARMED)
+            rec.state = ipc.STATE_ACTIVE
+        elif code == ipc.DISARM:
+            rec.state = ipc.STATE_DISARMED
+        elif code == ipc.STOP:
             self.stopped = True
-            rec.state = R.STATE_FAILSAFE
-        elif code == R.MODE:
-            if mb.mode > R.MODE_SETPOINT:
-                return mb.ack(R.ACK_REFUSED, R.REFUSED_BAD_MODE)
+            rec.state = ipc.STATE_FAILSAFE
+        elif code == ipc.MODE:
+            if mb.mode > ipc.MODE_SETPOINT:
+                return mb.ack(ipc.ACK_REFUSED, ipc.REFUSED_BAD_MODE)
             rec.mode = mb.mode
-            if mb.mode == R.MODE_SETPOINT:
+            if mb.mode == ipc.MODE_SETPOINT:
                 rec.theta_ref, rec.psi_ref = mb.arg1, mb.arg2
-        mb.ack(R.ACK_OK)
+        mb.ack(ipc.ACK_OK)
 
     def close(self):
         self.halt.set()
@@ -184,8 +184,8 @@ def records(*seqs, overrun=()):
     for s in seqs:
         rec = TickRecord()
         rec.seq = s
-        rec.flags = R.FLAG_OVERRUN if s in overrun else 0
-        out.append(tuple(getattr(rec, n) for n in R.FIELD_NAMES))
+        rec.flags = ipc.FLAG_OVERRUN if s in overrun else 0
+        out.append(tuple(getattr(rec, n) for n in ipc.FIELD_NAMES))
     return out
 
 
@@ -386,7 +386,7 @@ def test_socket_is_0660_and_every_command_round_trips(daemon):
     assert request(path, {"cmd": "arm"}) == {"ok": True, "cmd": "arm"}
     assert wait_for(lambda: status(path)["state"] == "ACTIVE")
     again = request(path, {"cmd": "arm"})
-    assert again["ok"] is False and again["error"] == R.REFUSAL_REASONS[R.REFUSED_NOT_DISARMED]
+    assert again["ok"] is False and again["error"] == ipc.REFUSAL_REASONS[ipc.REFUSED_NOT_DISARMED]
 
     assert request(path, {"cmd": "mode", "mode": "hold"})["ok"]
     assert wait_for(lambda: status(path)["mode"] == "hold")
@@ -401,8 +401,8 @@ def test_socket_is_0660_and_every_command_round_trips(daemon):
     assert loop.stopped
 
     codes = [c[0] for c in loop.commands]
-    assert codes == [R.ARM, R.ARM, R.MODE, R.MODE, R.MODE, R.DISARM, R.STOP]
-    assert loop.commands[3] == (R.MODE, R.MODE_SETPOINT, 0.1, -0.2)
+    assert codes == [ipc.ARM, ipc.ARM, ipc.MODE, ipc.MODE, ipc.MODE, ipc.DISARM, ipc.STOP]
+    assert loop.commands[3] == (ipc.MODE, ipc.MODE_SETPOINT, 0.1, -0.2)
 
     s = status(path)
     for key in ("state", "mode", "t", "theta", "psi", "e_theta", "e_psi", "u_theta", "u_psi",
@@ -496,7 +496,7 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     r = ctl("status", "--socket", path, "--json")
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
-    assert doc["state"] in R.STATE_NAMES and isinstance(doc["ticks"], int)
+    assert doc["state"] in ipc.STATE_NAMES and isinstance(doc["ticks"], int)
     r = ctl("status", "--socket", path)          # for a person: a block, not a JSON line
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
@@ -506,14 +506,14 @@ def test_ctl_commands_through_a_real_subprocess(daemon):
     r = ctl("arm", "--socket", path)
     assert r.returncode == 0 and r.stdout.strip() == "arm: ok", r.stderr
     r = ctl("arm", "--socket", path)
-    assert r.returncode == EXIT_REFUSED and R.REFUSAL_REASONS[R.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
+    assert r.returncode == EXIT_REFUSED and ipc.REFUSAL_REASONS[ipc.REFUSED_NOT_DISARMED] in r.stderr and r.stdout == ""
 
     env = dict(os.environ, TDFH_CTL_SOCKET=path)
     r = ctl("mode", "setpoint", "-0.25", "0.5", env=env)
     assert r.returncode == 0, r.stderr
-    assert loop.commands[-1] == (R.MODE, R.MODE_SETPOINT, -0.25, 0.5)
+    assert loop.commands[-1] == (ipc.MODE, ipc.MODE_SETPOINT, -0.25, 0.5)
     r = ctl("status", "--json", env=env)
-    assert r.returncode == 0 and json.loads(r.stdout)["mode"] in R.MODE_NAMES
+    assert r.returncode == 0 and json.loads(r.stdout)["mode"] in ipc.MODE_NAMES
 
 
 @pytest.mark.parametrize("args,needle", [

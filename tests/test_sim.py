@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.control.model import PlantParams, steady_input
 from tdfh_rt.sim.scalar import simulate
 from tdfh_rt.sim.plant import SimBench, pulse_us
@@ -12,7 +12,7 @@ from tdfh_rt.sim.plant import SimBench, pulse_us
 
 @pytest.fixture(scope="module")
 def paper():
-    return C.load(None, "paper")
+    return config.load(None, "paper")
 
 
 @pytest.mark.parametrize("ctrl", ["ffc", "lqr-paper", "lqr"])
@@ -49,14 +49,14 @@ def test_paper_run_dips_below_the_stop_without_end_stops(paper):
     # case 3 pushes the nose down to about -1.03 at t = 1.9 s; the stops are off in 'paper'
     r = simulate(cfg, scen, 3, "ffc", duration=4.0, trace_every=1)
     assert -1.04 < min(r["trace"].theta) < -1.01
-    cfg2 = C.validate_config({"plant": {"stops": True}})
+    cfg2 = config.validate_config({"plant": {"stops": True}})
     r2 = simulate(cfg2, scen, 3, "ffc", duration=4.0, trace_every=1)
     assert min(r2["trace"].theta) >= -0.9
 
 
 def test_deterministic_and_seeded(paper):
     _, scen = paper
-    cfg = C.validate_config({"actuation": C.REALISTIC, "plant": {"stops": True}})
+    cfg = config.validate_config({"actuation": config.REALISTIC, "plant": {"stops": True}})
     a = simulate(cfg, scen, 3, "ffc", seed=1, duration=10.0)
     b = simulate(cfg, scen, 3, "ffc", seed=1, duration=10.0)
     c = simulate(cfg, scen, 3, "ffc", seed=2, duration=10.0)
@@ -103,7 +103,7 @@ def test_quantization_and_zero_at_stop():
 def _moving_scenario(scen):
     """The paper scenario with its moves (and a step) inside 3.6 s, so a short run
     crosses every branch of the reference: hold, move, step, hold after."""
-    return C.ScenarioConfig.model_validate({
+    return config.ScenarioConfig.model_validate({
         "name": "short-moves", "duration": 3.6, "theta0": scen.theta0, "psi0": scen.psi0,
         "theta": {"initial": -0.8, "moves": [{"t_i": 0.5, "t_f": 2.0, "to": 0.1},
                                               {"t_i": 3.0, "t_f": 3.0, "to": 0.15}]},
@@ -119,7 +119,7 @@ def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
     """tdfh_rt.sim.kernel is the same arithmetic as the daemon's objects: every figure of the run
     (ISE measured and true, saturation, final state) is equal as floats to the reference loop."""
     from tdfh_rt.sim import kernel as simkernel
-    cfg, scen = C.load(None, "paper", overrides)
+    cfg, scen = config.load(None, "paper", overrides)
     scen = _moving_scenario(scen)
     many = not overrides     # every controller on the paper config (and two cases), three on the rest
     for ctrl in ("ffc", "lqr-paper", "lqr") + (("ffc-tuned", "lqr-tuned") if many else ()):
@@ -142,7 +142,7 @@ def test_fused_kernel_traces_what_the_daemons_loop_records(ctrl):
     """``sim --plot`` runs the fused kernel too: its trace (every 7th tick: time, true angles,
     references, commands, phi, cumulative ISE) is equal as floats to the one the reference path takes
     from the loop's records, and the run's figures are unchanged by tracing."""
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     scen = _moving_scenario(scen)
     fused = simulate(cfg, scen, 5, ctrl, trace_every=7)
     ref = simulate(cfg, scen, 5, ctrl, trace_every=7, kernel="reference")
@@ -163,7 +163,7 @@ def test_fused_kernel_equals_the_loop_with_the_realistic_actuation_set(ctrl):
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.control.reference import scenario_references as references
     from tdfh_rt.sim.plant import bench_from_config
-    cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"actuation": dict(config.REALISTIC), "plant": {"stops": True}})
     scen = _moving_scenario(scen)
     th, ps = references(scen)
     assert simkernel.supported(make_controller(ctrl, cfg), bench_from_config(cfg, scen), th, ps)
@@ -183,9 +183,9 @@ def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.control.reference import scenario_references as references
     from tdfh_rt.sim.plant import bench_from_config
-    cfg, scen = C.load(None, "paper", {"actuation": dict(C.REALISTIC), "plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"actuation": dict(config.REALISTIC), "plant": {"stops": True}})
     th, ps = references(scen)
-    cfg, scen = C.load(None, "paper", {"ffc": {"output_average": 20}})
+    cfg, scen = config.load(None, "paper", {"ffc": {"output_average": 20}})
     assert not simkernel.supported(make_controller("ffc", cfg), bench_from_config(cfg, scen), th, ps)
     a = simulate(cfg, scen, 3, "ffc", duration=0.5)
     b = simulate(cfg, scen, 3, "ffc", duration=0.5, kernel="reference")

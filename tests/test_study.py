@@ -8,12 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.sim.executors import DaskExecutor, LocalExecutor
 from tdfh_rt.design.margins import ROBUST_PARAMS
 from tdfh_rt.design.study import draw_samples, format_table, robustness, run_held, run_stable, write_outputs
 
-CFG, SCEN = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
+CFG, SCEN = config.load(None, "paper", {"actuation": config.REALISTIC, "plant": {"stops": True}})
 
 
 def strip(res):

@@ -17,7 +17,7 @@ import time
 import pytest
 
 from support import ScriptMailbox
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.backends import open_backend
 from tdfh_rt.controllers import loop_settings, make_controller
@@ -57,8 +57,8 @@ def _loop(cfg, scen, mailbox, choices, ctrl="ffc"):
 
 
 def test_select_while_disarmed_is_the_same_as_starting_with_that_selection():
-    cfg, paper = C.load(None, "paper")
-    _, yaw_move = C.load(None, "paper-yaw-move")
+    cfg, paper = config.load(None, "paper")
+    _, yaw_move = config.load(None, "paper-yaw-move")
     arm_at = 50
     mb = ScriptMailbox({5: (SELECT, 1, 3.0, 0.0), 8: (SELECT, 2, 1.0, 0.0), 9: (SELECT, 0, 7.0, 0.0),
                         arm_at: (ARM, 0, 0.0, 0.0), arm_at + 100: (SELECT, 0, 1.0, 0.0)})
@@ -74,7 +74,7 @@ def test_select_while_disarmed_is_the_same_as_starting_with_that_selection():
 
 
 def test_set_gain_while_disarmed_runs_the_new_design():
-    cfg, scen = C.load(None, "paper")
+    cfg, scen = config.load(None, "paper")
     from tdfh_rt.control.gains import gain_table
     table = gain_table(make_controller("ffc", cfg))
     k_pitch = [v for n, v in table if n.startswith("FFC_P_")]
@@ -88,7 +88,7 @@ def test_set_gain_while_disarmed_runs_the_new_design():
     assert acks[3] == (0, 0)
     assert all(acks[k] == (1, REFUSED_BAD_GAIN) for k in (4, 5, 6))   # non-Hurwitz, unknown, NaN
     assert acks[200] == (1, REFUSED_ARMED)
-    cfg2 = C.validate_config(C.deep_merge(cfg.model_dump(mode="json"), {"ffc": {"pitch": {"poles": None,
+    cfg2 = config.validate_config(config.deep_merge(cfg.model_dump(mode="json"), {"ffc": {"pitch": {"poles": None,
                                                                          "k": k_pitch}}}))
     ref = simulate(cfg2, scen, 1, "ffc", duration=2.0)
     assert out["ise_theta"] == ref["ise_theta"] and out["ise_psi"] == ref["ise_psi"]
@@ -241,7 +241,7 @@ def test_live_telemetry_and_the_signed_command_channel(bench):
         got = gcs.drain(1.0)
         params = {m.param_id: m.param_value for m in got if m.get_type() == "PARAM_VALUE"}
         from tdfh_rt.control.gains import gain_table
-        expect = gain_table(make_controller("ffc", C.load(str(cfg), "paper")[0]))
+        expect = gain_table(make_controller("ffc", config.load(str(cfg), "paper")[0]))
         assert set(params) == {n for n, _ in expect}
         assert all(params[n] == pytest.approx(v, rel=1e-6) for n, v in expect)
 

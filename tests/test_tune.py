@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from support import nonlinear_vs_linear
-from tdfh_rt import config as C
+from tdfh_rt import config
 from tdfh_rt.sim import plant as simplant
 from tdfh_rt.sim.executors import LocalExecutor
 from tdfh_rt.controllers import make_controller
@@ -21,7 +21,7 @@ from tdfh_rt.design.tune import (Constraints, DifferentialEvolution, FFCSpace, O
                           evaluate_candidates, result_toml, tune)
 
 T = 1e-3
-REAL = C.validate_config({"actuation": C.REALISTIC, "plant": {"stops": True}})
+REAL = config.validate_config({"actuation": config.REALISTIC, "plant": {"stops": True}})
 TIMING = Timing.from_config(REAL)
 P = PlantParams()
 
@@ -50,7 +50,7 @@ def test_margins_of_a_sampled_integrator_loop_are_the_textbook_values(kT):
 def test_conditionally_stable_loop_gets_both_margins_as_the_root_locus_says():
     """The ZOH chain e'' = e_v with the Table 2 pitch compensator: characteristic polynomial
     delta^3 (delta + alpha) + kappa (1 + T delta / 2) N(delta); stable iff |1 + T delta| < 1."""
-    poles = [complex(a, b) for a, b in C.PITCH_POLES]
+    poles = [complex(a, b) for a, b in config.PITCH_POLES]
     c, alpha = discrete_coefficients(poles, T)
     Acl, Bcl, _ = nominal_closed_loop(c, alpha, T)
     # the loop broken at e_v: the plant input is kappa * (controller output)
@@ -179,7 +179,7 @@ def test_objective_is_ise_plus_the_stated_penalties():
 
 
 def test_infeasible_designs_rank_behind_feasible_ones_and_are_not_simulated():
-    cfg, scen = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"actuation": config.REALISTIC, "plant": {"stops": True}})
     space = FFCSpace()
     fast = [math.log10(200), math.log10(100), math.log10(60), 0.5] * 2    # far too fast for 50 Hz
     slow = [math.log10(20), math.log10(0.8), math.log10(2.0), 0.7] * 2
@@ -195,7 +195,7 @@ def test_infeasible_designs_rank_behind_feasible_ones_and_are_not_simulated():
 
 
 def test_tune_is_deterministic_across_executors_and_writes_a_valid_config(tmp_path):
-    cfg, scen = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"actuation": config.REALISTIC, "plant": {"stops": True}})
     kw = dict(kinds=("ffc", "lqr"), budget=8, popsize=4, seed=3, duration=0.3, progress=False)
     with LocalExecutor(1) as one, LocalExecutor(2) as two:
         a = tune(cfg, scen, executor=one, **kw)
@@ -208,7 +208,7 @@ def test_tune_is_deterministic_across_executors_and_writes_a_valid_config(tmp_pa
     assert a.meta["output_average"] == {"ffc": 20, "lqr": 20}
     path = tmp_path / "t.toml"
     path.write_text(text)
-    assert C.check_file(path) == []
+    assert config.check_file(path) == []
 
 
 # ------------------------------------------------------------------------------- presets
@@ -259,7 +259,7 @@ def test_tune_command_writes_a_config_and_reports(tmp_path):
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["meta"]["evaluations"] == {"ffc": 8, "lqr": 8}
-    assert C.check_file(out) == []
+    assert config.check_file(out) == []
     r2 = tdfh("check-config", str(out))
     assert r2.returncode == 0 and r2.stdout.strip() == "OK"
 
@@ -306,7 +306,7 @@ def test_tune_progress_moves_per_few_designs_not_per_generation(capsys):
             Counting.tasks.append(len(arg[3]))
             return super().submit(fn, arg)
 
-    cfg, scen = C.load(None, "paper", {"actuation": C.REALISTIC, "plant": {"stops": True}})
+    cfg, scen = config.load(None, "paper", {"actuation": config.REALISTIC, "plant": {"stops": True}})
     with Counting(1) as ex:
         r = T.tune(cfg, scen, executor=ex, kinds=("ffc", "lqr"), budget=16, popsize=8, seed=3,
                    duration=0.3, progress=True)

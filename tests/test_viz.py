@@ -7,16 +7,16 @@ import math
 
 import pytest
 
-from tdfh_rt import ipc as R
+from tdfh_rt import ipc
 from tdfh_rt.sidecar import foxglove as viz
 
 
-def rec(seq, state=R.STATE_ACTIVE, flags=0, wake_ns=1000, completion_ns=20000, **kw):
-    d = {n: 0 for n in R.FIELD_NAMES}
+def rec(seq, state=ipc.STATE_ACTIVE, flags=0, wake_ns=1000, completion_ns=20000, **kw):
+    d = {n: 0 for n in ipc.FIELD_NAMES}
     d.update(seq=seq, t_loop=seq * 0.001, state=state, flags=flags, wake_ns=wake_ns,
              completion_ns=completion_ns, theta=0.1, psi=-0.2, phi=0.3, theta_true=math.nan)
     d.update(kw)
-    return tuple(d[n] for n in R.FIELD_NAMES)
+    return tuple(d[n] for n in ipc.FIELD_NAMES)
 
 
 def built(records, reasons=("", "operator stop", "stale sample")):
@@ -47,9 +47,9 @@ def test_one_signal_message_per_ten_ticks_with_the_worst_timing_of_the_ten():
 
 
 def test_states_failsafe_reason_and_lost_records_as_log_lines():
-    recs = [rec(0, state=R.STATE_ARMING), rec(1, state=R.STATE_ACTIVE), rec(2),
-            rec(6), rec(7, flags=R.FLAG_OVERRUN), rec(12, flags=R.FLAG_OVERRUN),
-            rec(13, state=R.STATE_FAILSAFE, flags=2 << viz.REASON_SHIFT)]
+    recs = [rec(0, state=ipc.STATE_ARMING), rec(1, state=ipc.STATE_ACTIVE), rec(2),
+            rec(6), rec(7, flags=ipc.FLAG_OVERRUN), rec(12, flags=ipc.FLAG_OVERRUN),
+            rec(13, state=ipc.STATE_FAILSAFE, flags=2 << viz.REASON_SHIFT)]
     _, out = built(recs)
     lines = [(m["level"], m["message"]) for m in of(out, viz.LOG_TOPIC)]
     assert (viz.INFO, "ARMING") in lines and (viz.INFO, "ACTIVE") in lines
@@ -97,7 +97,7 @@ def test_bad_endpoint_says_what_is_wrong(value):
 def test_the_template_encoders_give_what_json_gives_on_the_dicts():
     v = viz.VizTopics(lambda *a: None, period=0.001, t0_ns=0)
     for r in (rec(7, theta=0.123456789012, psi=-1e-7, phi=2.5e-12, t_loop=1234.5678901),
-              rec(8, state=R.STATE_FAILSAFE, flags=0xFFFF, theta=-0.0, u_theta=1e300)):
+              rec(8, state=ipc.STATE_FAILSAFE, flags=0xFFFF, theta=-0.0, u_theta=1e300)):
         assert json.loads(v.signals_json(r, 5000, 7)) == v.signals_dict(r, 5000, 7)
     nan = rec(9, psi=math.nan, u_psi=math.inf)
     assert json.loads(v.signals_json(nan)) == v.signals_dict(nan)
