@@ -1,39 +1,9 @@
 """Loop analysis of the sampled closed loop with the 50 Hz ESC hold, the rotor lag and the input delay.
 
-Design side (numpy). The model is the linearization of the loop that ``sim.py`` runs, tick by tick at
-the loop period T:
-
-    tick k:  y = [theta, psi]            (ideal sensing: quantization and noise are left out)
-             u = Cc c + Dc y              (controller linearized at the operating point, c its states)
-             uf = (u[k] + ... + u[k-N+1]) / N     (the controller's output average, N = output_average)
-             cmd = uf[k - d]              (input delay of d ticks)
-             esc = cmd if k mod P == 0 else esc      (the ESC latches every P ticks: 50 Hz hold)
-             thrust = (1 - beta) thrust + beta esc   (first-order rotor lag)
-             x[k+1] = Ad x + Bd thrust    (eq. 10 linearized at rest, zero-order hold over T)
-
-with the plant linearized at rest at pitch theta0 and tilt phi0 (``model.linearize`` with the true
-plant's holding input) and the controller linearized around the same equilibrium, including the
-derivatives of its input inversion (FFC) or gravity feed-forward (LQR) with respect to the measured
-pitch. The ESC rounding to whole microseconds and the saturation are left out.
-
-The loop is periodic with period P ticks. Its exact stability test is the monodromy matrix
-M = A_hold^(P-1) A_latch (one frame of P ticks, the first one latching): stable iff rho(M) < 1.
-
-**Margins, loop broken at one ESC input at a time.** The ESC reads its input only at the latch tick,
-so the loop broken at ESC channel i, with the other channel closed, is *exactly* a linear
-time-invariant system at the frame rate 1/(P T) = 50 Hz: input w_i[n] (the value latched in frame n),
-output cmd_i at the next latch, x[n+1] = Phi_i x[n] + Gamma_i w_i[n], cmd_i[n] = C_i x[n]. Its loop
-transfer function L_i(z) = -C_i (zI - Phi_i)^-1 Gamma_i is classical, so:
-
-- the gain margins are the factors kappa > 1 and kappa < 1 at which rho(Phi_i + kappa Gamma_i C_i)
-  reaches 1 (found by a sweep in dB and bisection, so a conditionally stable loop gets both an upper
-  and a lower margin);
-- the phase margin is pi - |arg L_i| at the frequencies where |L_i(e^{j w P T})| = 1, the smallest
-  one, for w up to the frame Nyquist frequency pi / (P T).
-
-Limits: the margins are loop-at-a-time (one channel perturbed, the other nominal), at frozen
-operating points; they say nothing about simultaneous perturbations of both channels (the
-parameter-robustness check covers part of that), nor about the rounding, saturation and noise.
+Design side (numpy). Takes a controller and the plant linearized at a frozen operating point (theta0,
+phi0); gives the frame (monodromy) map's spectral radius, the gain and phase margins at each ESC input
+broken one at a time, and the parameter-robustness check. The model, the exact treatment of the hold
+and the limits are in docs/tuning.md (section "Margins with the hold, the lag and the delay").
 """
 
 from __future__ import annotations

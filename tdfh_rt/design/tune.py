@@ -1,59 +1,9 @@
 """Tuning of the FFC poles and the LQR weights under the realistic actuation set (``tdfh-rt tune``).
 
-**Objective** (smaller is better), over the disturbance cases c = 1..5 of the scenario (150 s each),
-simulated with the batched loop (``batch.py``) under ``config.REALISTIC`` plus the pitch end stops:
-
-    J = sum_c (ISE_theta_true + ISE_psi_true)  +  w_u sum_c E_c  +  w_r sum_c R_c
-
-- E_c = T sum_k |U[k] - u_ff(theta*[k])|^2 (% PWM^2 s): the control effort beyond the static holding
-  command of the nominal model at the pitch reference; default w_u = 0.002 (1 % PWM of RMS excess
-  command over a 150 s case costs 0.3).
-- R_c = T sum_k |(U[k] - U[k-1]) / T|^2 ((% PWM/s)^2 s): chatter, the rate of change of the
-  command sent (saturated, then averaged by the output stage); default w_r = 1e-8 (an RMS rate of 100 %/s over a 150 s case costs 0.015, of
-  1000 %/s, 1.5).
-
-**Constraints**, checked before any simulation on the linearized sampled loop of ``margins.py``
-(50 Hz hold, 50 ms rotor lag, the 1-tick delay and the controller's output average included), at the
-pitches -0.8, -0.3 and 0.2 rad:
-
-- upper and lower gain margin >= 6 dB and phase margin >= 30 deg at each ESC input, loop broken one
-  channel at a time with the other closed;
-- stable (monodromy spectral radius < 1) at every corner of +-30 % on J_theta, J_psi, B_theta, B_psi,
-  k_tt, k_pt, k_pp, k_tp (2^8 plant samples plus the nominal one), with phi0 in {-0.6, 0, 0.6} rad
-  frozen, at theta0 = -0.8 and 0.2; the chosen design is re-checked on 64 interior points too, with
-  phi0 in {-0.6, -0.3, 0, 0.3, 0.6};
-- and, from the simulations, no case saturates the rotors for more than 1 % of the run and no run
-  diverges.
-
-A design that fails a margin or the robustness check is not simulated. Its score is 1e6 plus how far
-it is from feasibility; a simulated design that saturates too long or diverges scores 1e4 or 1e5 plus
-its excess: every feasible design ranks ahead of every infeasible one.
-
-**Search**: a seeded differential evolution (best/1/bin with dither, as in scipy's default) written
-with numpy as an ask/tell loop, so that each generation of the FFC and of the LQR is one batched
-simulation task and the two run side by side on the executor (local processes or Dask). Each member
-gets ``alternatives`` (default 6) independent trial points; the worker simulates the first one that
-passes the cheap linear checks, so few simulation slots go to designs that would be rejected anyway.
-``budget`` counts the designs scored (population x generations). The result depends only on the
-seed, the budget and the settings, not on the executor or the number of workers.
-
-**Output average**: both designs are tuned with the same output stage, the moving average of the
-last ``output_average`` clamped commands (``Controller._output``), fixed at 20 ticks for the shipped
-presets (``--output-average``, default: the ESC frame ``esc_period_ticks``). It is not searched: the
-ESC latches the latest command once per 20-tick frame, so the encoder noise the controller passes
-at high frequency aliases down into the loop's band; the 20-tap boxcar has its zeros at every
-multiple of 50 Hz, so what the ESC latches is the frame's mean command whatever the latch phase, and
-it is the shortest average that does so (more taps only add lag, which the phase-margin constraint
-pays for). The linear checks model it (N - 1 states per channel, ``margins.tick_model``).
-
-Search spaces (log10 of the magnitudes):
-
-- FFC of order m (``--ffc-order``, default 1 as in the paper), per axis m + 1 real poles and a
-  complex pair of natural frequency w and damping zeta: the magnitudes in ``pole_range`` (default
-  0.1..300 rad/s), zeta in 0.2..0.99 (2 (m + 3) numbers; 8 for m = 1).
-- LQR: the six diagonal entries of Q in ``weight_range`` (default 1e-3..1e5), R = diag(1, r) with r in
-  1e-2..1e2 (R fixes the scale: only Q/R matters), and the velocity-filter cut-off ``deriv_cutoff`` in
-  ``cutoff_range`` (default 5..500 rad/s), the LQR's counterpart of the FFC's fast pole (8 numbers).
+Design side (numpy, off the real-time path). Takes the search settings (budget, seed, ranges, weights,
+output average) and an executor; gives the best FFC and LQR designs with their scores and margins, a
+seeded differential evolution over batched simulations (``sim/batch.py``) behind the linear checks of
+``margins.py``. The objective, constraints, search spaces and timings are in docs/tuning.md.
 """
 
 from __future__ import annotations
