@@ -1,36 +1,9 @@
 """One MCAP file per run, written in the sidecar process (never on the real-time path).
 
-Channels (all JSON with a JSON Schema, so Foxglove opens and plots the file without plugins):
-
-- ``/tdfh/tick``: every 1 kHz record, the fields of ``tdfh_rt.ipc.layout.RECORD_FIELDS`` plus
-  ``state_name``; log time = run start (wall clock) + ``t_loop``.
-- ``/tdfh/events``: state changes, failsafe reasons, dropped records, slots the loop skipped after a
-  late wake (``overrun``: no tick ran, so no record is missing), logging start and stop, and every
-  command forwarded to the loop (ctl or MAVLink) with its answer. MCU samples lost on the link (jumps
-  of the records' ``sample_seq``) are ``link`` events with their counts, at most one every
-  ``LINK_EVENT_EVERY`` s of loop time, not one per frame.
-- ``/tdfh/config``: the full validated config and the scenario, once, at the start.
-- ``/tdfh/signals``, ``/tdfh/log``, ``/tdfh/tf``, ``/tdfh/scene``: the Foxglove topics of
-  ``tdfh_rt.sidecar.foxglove`` (100 Hz signals, Foxglove log lines, the 3D bench), the same as ``run --foxglove``
-  serves live, so that one layout serves both.
-- metadata ``tdfh-rt``: version, git describe, host, scenario, case, controller, backend, seed.
-- metadata ``tdfh-rt-summary`` at the end: messages, gaps, missing, skipped slots and nulls counted
-  by the writer.
-
-**Why JSON and not protobuf.** Measured on this machine, ``json.dumps`` of one tick (42 fields) plus
-``add_message`` costs about 25 us, i.e. 2.5 % of one core at 1 kHz, in the sidecar; the loop only
-copies its fixed-layout record into shared memory. Protobuf would be about 3x smaller on disk before
-compression, but needs a generated schema and another dependency; zstd chunks close most of the size
-gap. JSON has no NaN: a non-finite value is written as null and the tick's ``flags`` get
-``FLAG_NULLS`` (bit 8). The ticks are encoded with ``orjson`` (5-15x faster than ``json`` on a tick,
-the same values; docs/logging.md has the measurement).
-
-**Crash safety.** Chunks are small (``chunk_size``, 256 KiB uncompressed, about 0.4 s of ticks) and
-the writer also flushes at least every ``flush_interval`` seconds, so a crash loses at most about one
-second; ``tdfh-rt log recover`` rewrites what survives into a valid file.
-
-**Full disk.** A write error stops the logging and raises ``LogStopped``; the sidecar disables this
-consumer, reports the error in ``status`` and in the run summary, and the loop carries on.
+A sidecar consumer: takes batches of ring records, the run's config and metadata; gives a chunked,
+CRC-checked MCAP file (``/tdfh/tick``, ``/tdfh/events``, ``/tdfh/config`` and the Foxglove topics, all
+JSON with a JSON Schema) and a summary on close. A write error raises ``LogStopped`` and stops only the
+logging. The channels, the crash safety and why JSON are in docs/logging.md.
 """
 
 from __future__ import annotations
