@@ -1,29 +1,9 @@
 """Fault injection of the HIL emulator: rates (flags) and timed faults (flags or a schedule file).
 
-Timed faults are ``KIND@T[:ARG]``: T seconds after the clock origin (``--fault-clock``: ``arm``, the
-first armed command the MCU receives, i.e. the start of the daemon's ARMING; or ``start``, the
-emulator's start). A schedule file is TOML::
-
-    [[fault]]
-    kind = "stall"
-    at = 3.0
-    arg = 40        # ms
-
-| KIND | ARG | what |
-|---|---|---|
-| ``stall`` | ms (required) | no frame goes out for ARG ms (a burst stall; those frames are lost) |
-| ``disconnect`` | ms (required) | the device disappears for ARG ms, then comes back (a new pty) |
-| ``freeze`` | ms (optional) | the encoders repeat their last counts (for ARG ms, else for good) |
-| ``garbage`` | bytes (required) | ARG random bytes go out in the middle of the stream |
-| ``envelope`` | ms (optional) | the pitch encoder reads 1.5 rad, beyond the stops |
-| ``servo-stuck`` | ms (optional) | the tilt servo stops following its pulse |
-| ``estop`` | ms (optional) | the e-stop input opens (and closes again after ARG ms) |
-| ``enc-fault`` | ms (optional) | the board's encoder-fault line reports a fault (line break, ...) |
-| ``drop`` | probability | from T on, each frame is lost with this probability, both directions |
-| ``bitflip`` | probability | from T on, each frame gets one flipped bit with this probability |
-| ``reset`` | - | the MCU reboots: fresh state (disarmed, BOOT), sequence and clock from 0, a boot HELLO; the encoder counts continue |
-| ``reset-zero`` | - | the same, and the encoder counts restart at 0 |
-| ``reset-silent`` | - | the same as ``reset``, but the boot HELLO is lost |
+Takes ``--drop``/``--bitflip``/``--garbage`` rates and ``KIND@T[:ARG]`` faults (``--fault`` or a TOML
+``--schedule`` of ``[[fault]]`` tables with ``kind``, ``at``, ``arg``), timed from ``--fault-clock``
+(``arm`` or ``start``); gives the emulator what to do to each frame and tick. The kinds, their
+arguments and the daemon's tested reactions are in docs/hil.md (section "Fault injection").
 """
 
 from __future__ import annotations

@@ -1,30 +1,9 @@
 """The Foxglove topics of a run: one set of topics, live (``run --foxglove``) and in the MCAP log.
 
-Sidecar side, all of it: the records come from the ring, in batches, in the sidecar process; nothing
-here runs in the loop's process. ``VizTopics`` turns records into encoded messages and hands each to
-an ``emit(topic, log_time_ns, data)`` function; the MCAP logger (``tdfh_rt.sidecar.mcaplog``) writes them
-beside ``/tdfh/tick`` and ``FoxgloveLive`` publishes the same bytes, with the same schemas, on a
-Foxglove WebSocket server, so that one layout (``docs/foxglove/tdfh-rt.json``) serves a live run and
-every log.
-
-Topics (``TOPICS``; every one JSON with a JSON Schema, as the rest of the log):
-
-- ``/tdfh/signals`` (``tdfh.Signals``): the plotted signals at ``SIGNAL_RATE_HZ`` (100 Hz): the
-  first tick of every block of ``decimation`` ticks (10 at 1 kHz; the channel's metadata says so),
-  with the worst wake lateness and completion of the block beside the sampled ones, and the last
-  record of the run. ``/tdfh/tick`` in the log keeps every tick.
-- ``/tdfh/log`` (``foxglove.Log``): state changes (ARMING, ACTIVE, FAILSAFE with its reason,
-  DISARMED), commands and their answers, records lost, late wakes, logging start and end.
-- ``/tdfh/tf`` (``foxglove.FrameTransforms``): ``world -> yaw`` (psi about z), ``yaw -> pitch``
-  (theta about the pitch axis, nose up positive) and ``pitch -> tail`` (phi, the tail rotor's tilt
-  about the beam), at the same instants as the signals.
-- ``/tdfh/scene`` (``foxglove.SceneUpdate``): the bench as boxes and cylinders (the stand, the beam,
-  the main rotor, the tilted tail rotor), in those frames, once a second (a client that joins late
-  gets it within a second).
-
-**Why our MCAP writer and not the SDK's.** The SDK can write MCAP too, but the log already has its
-writer (chunk CRCs, crash flushes, recovery, summary metadata). The SDK here only serves the live
-stream; the bytes it publishes are those the log stores.
+Sidecar side, all of it; nothing here runs in the loop's process. ``VizTopics`` takes batches of ring
+records and gives encoded messages to an ``emit(topic, log_time_ns, data)`` function; the MCAP logger
+writes them and ``FoxgloveLive`` publishes the same bytes on a Foxglove WebSocket server, so one
+layout serves a live run and every log. The topics and the layout are in docs/foxglove.md.
 """
 
 from __future__ import annotations
