@@ -1,44 +1,10 @@
 """The sidecar: the process beside the real-time loop that drains the record ring and serves ``ctl``.
 
-Nothing here runs in the loop's process except the small ``Sidecar`` handle (start, stop). The
-sidecar process:
-
-- attaches to the ``RecordRing`` and the ``Mailbox`` by name;
-- drains the ring every few milliseconds (it sleeps in ``Connection.poll``, it never spins) and hands
-  each batch to its consumers;
-- keeps the latest record for ``status``;
-- serves the control socket (one JSON object per line) and forwards arm / disarm / stop / mode to the
-  loop through the mailbox, answering with the loop's ack;
-- on shutdown drains what is left, closes the consumers and returns their summaries.
-
-**Start method: spawn.** The loop process must run no other Python thread (any thread can hold the
-GIL for the 5 ms switch interval) and it holds state a child must not inherit: numpy's BLAS threads
-(``fork`` of a threaded process can deadlock the child), a frozen and disabled GC, locked memory, and
-possibly SCHED_FIFO and a CPU affinity. ``spawn`` starts a fresh interpreter that imports only this
-module and the standard library. It costs a few hundred milliseconds, once, before the loop starts.
-The parent talks to it through one ``multiprocessing`` Pipe. A Pipe starts no thread, whereas a Queue
-starts a feeder thread in the loop process. Scheduling policy and affinity survive fork and exec, so
-start the sidecar before the real-time setup. The sidecar also drops back to SCHED_OTHER if it
-inherited a real-time policy, and takes ``cpus`` if given.
-
-**Consumers** have ``consume(records)``, where ``records`` is a non-empty list of tuples in
-``ipc.FIELD_NAMES`` order (``ipc.FIELD_INDEX`` maps names to positions), and ``close() -> dict``,
-which returns a JSON-serializable summary. A consumer that also has ``attach(link)`` is given a
-``ConsumerLink`` once the sidecar is up: through it, from any thread of the sidecar, it can forward
-commands to the loop as ``ctl`` does, read the ``status`` object, and post notes that every consumer
-with ``on_note(kind, detail)`` receives on the draining thread (the MCAP logger writes them as
-events). Accepted and refused commands are posted as notes too. A consumer is given as a registered name
-(``CONSUMERS``), a ``"module:attr"`` path, a picklable factory (a class, a module-level function or a
-``functools.partial`` of one), or a ``(spec, kwargs)`` pair. Each is built inside the sidecar.
-A consumer that raises is disabled and its error reported; the others and the counting go on.
-
-**Shutdown.** ``Sidecar.stop()`` (after the loop has pushed its last record) drains everything,
-closes the consumers and returns ``{"received", "written", "dropped", "exit", "consumers": {name:
-summary}, ...}``. It also writes the summary to ``summary_path`` if one was given. On SIGTERM, which
-systemd sends to the whole control group, the sidecar keeps draining until the parent stops it, until
-the ring has been quiet for ``quiet_time``, or until ``term_grace`` has passed, so the loop's last
-ticks (the zero command going out) are still recorded. SIGINT is ignored (the loop handles Ctrl-C and
-then stops the sidecar). The sidecar exits on its own when its parent dies.
+Lifecycle side, all of it: the loop's process holds only the small ``Sidecar`` handle (start, stop).
+The spawned process attaches to the ``RecordRing`` and ``Mailbox`` by name, hands record batches to
+its consumers (``consume(records)``, ``close() -> dict``), serves the control socket and returns the
+consumers' summaries at ``stop()``. The start method, the consumer interface and the shutdown rules
+are in docs/daemon.md (section "The sidecar process").
 """
 
 from __future__ import annotations
