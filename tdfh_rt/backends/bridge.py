@@ -1,39 +1,10 @@
 """What the serial and CAN backends share: the MCU's samples in a small queue, the wrap handling of
 the sequence, the timestamp and the counts, the HELLO check and the health report.
 
-The wire format is ``firmware_bridge.codec`` (one codec for the daemon and the emulator). A sample is
-one SENSOR frame (serial) or one COUNTS + META pair (CAN). ``wait`` returns as soon as a sample is waiting and
-makes the oldest one current, so the loop runs one tick per sample, in order; if more than
-``bridge.rx_queue`` are waiting, the oldest are dropped and counted (``overflow``). The first ``wait``
-of a run throws away what piled up in the device since ``open`` (counted as ``flushed``) and waits
-for the first fresh sample: the loop starts on fresh samples. The sequence gap that the flush leaves
-is not counted as ``lost`` (nothing of the run was lost), and neither is what the MCU could not send
-while the device filled up before the run.
-
-Wraps, handled on arrival:
-
-- sequence u16: the difference to the previous frame modulo 2^16; 0 is a duplicate and >= 2^15 an
-  old frame (both dropped and counted), d > 1 counts d - 1 frames lost. ``Sample.seq`` is unwrapped.
-- MCU time u32 in microseconds: unwrapped the same way (``Sample.t_us``).
-- encoder counts int32, free running: unwrapped to unbounded integers, so yaw turns freely and
-  crosses the int32 wrap without a jump. angle = zero_angle + sign * counts * 2 pi / counts_per_rev.
-
-A HELLO (the answer to the backend's HELLO_REQ, or the MCU's own at boot) restarts the unwrapping,
-because a rebooted MCU starts its counters again.
-
-An MCU reset under a running daemon is a failure (``McuResetError``, the loop latches FAILSAFE with
-"MCU reset"), detected three ways, so that losing one indication does not hide it:
-
-- a HELLO that no HELLO_REQ asked for (none sent within ``bridge.hello_timeout`` + 1 s): the boot
-  HELLO;
-- the BOOT flag set again after it had cleared since the handshake (the boot HELLO was lost);
-- a sequence/clock discontinuity: a frame whose sequence step and MCU-time step disagree by more than
-  half a period (plus 2000 ppm of drift), or whose sequence goes back by more than a few frames. Lost
-  frames move both together; a rebooted MCU restarts both.
-
-After a reset the unwrapping restarts on the new MCU's counters.
-
-``_sample``, ``_take``, ``read`` and the handlers are real-time side: scalar code on preallocated lists.
+Takes decoded ``firmware_bridge.codec`` frames; gives one unwrapped ``Sample`` per ``wait``, in order,
+with the counts (lost, overflow, flushed) and ``McuResetError`` on an MCU reset. ``_sample``, ``_take``,
+``read`` and the handlers are real-time side: scalar code on preallocated lists. The queue, the wraps
+and the reset detection are in docs/daemon.md (section "The MCU link").
 """
 
 from __future__ import annotations

@@ -1,18 +1,9 @@
 """``can://INTERFACE/CHANNEL``: the bench MCU over classic CAN with python-can.
 
-``can://socketcan/can0`` on the bench (bring the link up first: ``ip link set can0 up type can
-bitrate 1000000``); ``can://virtual/NAME`` in tests and in ``python -m hil can``, where the emulator
-runs in the same process (python-can's virtual bus reaches only Bus objects of one process). Any other
-python-can interface name is passed through, with ``bridge.can_bitrate`` (or ``?bitrate=N``).
-
-The identifiers and layouts are PROTOCOL.md and ``firmware_bridge/tdfh.dbc``. A sample is the COUNTS
-frame (0x110) followed by its META frame (0x111); META completes the sample only when its pair check
-matches the COUNTS frame before it, so the two halves of different samples are never joined. Lifecycle
-as for ``serial://``: the HELLO handshake in ``open`` (protocol version, counts per revolution,
-watchdog), the zero command in ``close``, and a BackendError that names the interface and channel.
-
-Real-time side: ``wait`` calls ``bus.recv(timeout)`` (no Notifier thread in the loop's process:
-DESIGN.md), ``write`` sends one preallocated Message whose data is rewritten in place.
+Lifecycle side as for ``serial://``: the HELLO handshake in ``open``, the zero command in ``close``, a
+BackendError that names the interface and channel. Real-time side: ``wait`` calls ``bus.recv(timeout)``
+(no Notifier thread), ``write`` sends one preallocated Message rewritten in place; a sample is a COUNTS
++ META pair. The URLs and the framing are in docs/daemon.md (section "The MCU link").
 """
 
 from __future__ import annotations

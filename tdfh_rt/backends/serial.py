@@ -1,26 +1,10 @@
 """``serial://PATH?baud=N``: the bench MCU over a serial device (USB CDC or a UART), with pyserial.
 
-``serial:///dev/ttyACM0`` (absolute path: three slashes), ``serial:///dev/tdfh?baud=921600``, or a
-relative path ``serial://run/hil.pty``. ``baud`` defaults to ``bridge.baud`` (921600) and must be at
-least 460800: a 22-byte sensor frame every millisecond needs 220 kbit/s on the line (PROTOCOL.md).
-
-Lifecycle (``open``): pyserial opens and configures the port (raw, 8N1, exclusive), turns on the
-kernel's low-latency mode where the driver supports it (a pty does not: pyserial raises there, and
-``health()`` says so), then the handshake: HELLO_REQ, and the MCU's HELLO must come within
-``bridge.hello_timeout`` with this daemon's protocol version, the config's counts per revolution and
-a watchdog of at most ``bridge.watchdog_max_ms``; otherwise ``open`` raises a BackendError that names
-the device and the mismatch (the daemon exits 2 and never arms). A missing device names the path.
-After the handshake zero commands go out until the MCU's samples show BOOT clear (its arming edge),
-which also clears the MCU's latches of an earlier run.
-
-Real-time side (``wait``, ``read``, ``write``): the file descriptor that pyserial opened, read with
-``poll`` and ``os.read`` (non-blocking), and written with one ``os.write`` per command. pyserial's own
-``read`` allocates a timeout object per call, and setting its ``timeout`` re-applies the termios
-settings, so neither is used per tick. A write that would block is dropped and counted (the MCU's
-watchdog covers a lost command); ``bridge.tx_fail_limit`` of them in a row, ``bridge.bad_frame_limit``
-refused frames in a row, or the device going away (EIO, hang-up) make ``read`` raise a BackendError,
-and the loop trips the failsafe. While the device is gone, ``wait`` tries to reopen it every
-``bridge.reconnect_s``, and after a reopen the samples are invalid until the MCU's HELLO matches again.
+Lifecycle side: ``open`` configures the port and does the HELLO handshake, raising a BackendError that
+names the device and the mismatch. Real-time side: ``wait``, ``read``, ``write`` on the raw file
+descriptor (``poll``, ``os.read``, one ``os.write`` per command), raising a BackendError when the link
+fails. The URL, the handshake, the reconnects and the failure limits are in docs/daemon.md (section
+"The MCU link").
 """
 
 from __future__ import annotations

@@ -1,21 +1,9 @@
 """``sim://``: the in-process simulated plant as a backend.
 
-The plant is held at the scenario's initial state until the first ACTIVE tick, so a lockstep run and
-``tdfh-rt sim`` start identically; the rotors do not turn while arming. After that the plant always
-advances, with the zero command once the run leaves ACTIVE.
-
-Query options: ``actuation=ideal|realistic`` (default: as the config says), ``seed=N``, and fault
-switches ``fault=KIND@SECONDS`` (repeatable, seconds of ACTIVE time) to exercise the supervisor:
-
-| KIND | from then on |
-|---|---|
-| ``stale`` | no fresh sample (the sample stops updating) |
-| ``nan`` | the measured angles are NaN |
-| ``invalid`` | the sample is flagged invalid |
-| ``estop`` / ``watchdog`` | the MCU reports its e-stop / its watchdog |
-| ``error`` | ``read`` raises a backend error, once; then no fresh sample (the device is gone) |
-| ``jump`` | the measured pitch jumps by 0.5 rad (a rate trip) |
-| ``range`` | the measured pitch reads 1.5 rad (a range trip) |
+Takes the query options ``actuation=ideal|realistic``, ``seed=N`` and ``fault=KIND@SECONDS``
+(repeatable, seconds of ACTIVE time); gives the backend interface over the simulated bench, its plant
+held at the scenario's initial state until the first ACTIVE tick, so a lockstep run and ``tdfh-rt
+sim`` start identically. The fault kinds are in docs/daemon.md (section "Failsafe triggers").
 """
 
 from __future__ import annotations
