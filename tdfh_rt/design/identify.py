@@ -1,32 +1,10 @@
 """Plant identification from logged runs: least squares, then output error, on eq. (10) (design side,
 numpy/scipy).
 
-Eq. (10) is linear in the unknown constants once the angles, their derivatives, U and phi are known:
-
-    (J_t + mL^2) th'' + mL^2 s c ps'^2 + B_t th' + m g L c     = k_tt u1 + (k_pp sin(phi) + k_tp cos(phi)) u2
-    (J_p + mL^2 c^2) ps'' - 2 mL^2 s c th' ps' + B_p ps'        = k_pt u1 + (k_pp cos(phi) + k_tp sin(phi)) u2
-
-(s = sin th, c = cos th). It is unchanged when every term is multiplied by the same factor, so the scale
-must come from outside: m and L (a scale and a balance point) are measured inputs, and the gravity
-term m g L cos(th) then fixes it. The unknowns are p = [J_t, J_p, B_t, B_p, k_tt, k_pt, k_pp, k_tp].
-
-Method, in two stages (docs/identification.md says why):
-
-1. Least squares (``fit``): one zero-phase low-pass filter is applied to every term of both equations
-   over the ACTIVE stretches of each log (derivatives are finite differences of the filtered angles:
-   the filter and d/dt commute), the ends are trimmed, the samples decimated to 100 Hz, both
-   equations stacked and weighted by their residual spread, and solved. Quick and start-free, but the
-   regressors are noisy, so it is biased where the excitation is weak and its OLS intervals are far
-   too narrow: it is only the start of stage 2, and the place of the hard refusals.
-2. Output error (``oe_fit``): the logged commands go through the actuator model, the data are cut
-   into 2 s windows, each window is simulated from its own fitted start state with the bench's RK4
-   step, and the eight constants are fitted to the measured angles. The 95 % intervals are the
-   cluster-robust sandwich over windows. ``identify`` adds the validation on held-out windows, each
-   log's own estimate, and the warnings.
-
-A log the data cannot support at all is refused (no excitation, or a negative inertia without the
-actuator model); a parameter whose 95 % interval is wider than +-5 % is named as not determined, with
-the signal that was too small and the run to add.
+Takes logged runs, the measured m and L and the actuator model; gives the eight constants
+[J_t, J_p, B_t, B_p, k_tt, k_pt, k_pp, k_tp] with cluster-robust 95 % intervals, the held-out
+validation and the warnings (``fit``: least squares, the start and the hard refusals; ``oe_fit``:
+output error over 2 s windows; ``identify``: both and the checks). See docs/identification.md.
 """
 
 from __future__ import annotations

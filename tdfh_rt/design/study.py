@@ -1,26 +1,10 @@
 """Robustness study (``tdfh-rt study robustness``): plant errors and tail-rotor amplitude, seeded.
 
-For each controller, the same N samples (a seeded Latin hypercube in 9 dimensions):
-
-- the true plant's J_theta, J_psi, B_theta, B_psi, k_tt, k_pt, k_pp, k_tp, each multiplied by a factor
-  in [1 - spread, 1 + spread] (default +-30 %); the controllers keep the nominal model;
-- the tail-rotor tilt phi(t) = A sin(t) (the shape of cases 3 and 4), A in [0, phi_max] (default
-  0.8 rad, beyond the 0.6 rad the tuning guarantees);
-- the measurement-noise seed.
-
-Each run is the scenario (default ``paper``, 150 s) under the chosen actuation (default realistic),
-simulated with the batched loop. Two verdicts per run:
-
-- **stayed stable**: the run did not diverge, and the sampled linearized loop (``margins.py``) at that
-  plant is stable with phi frozen at -A, 0 and +A, at theta = -0.8 and 0.2 rad. With the pitch stops
-  and the rotor limits an unstable loop rarely diverges in the simulation: it ends in a bounded limit
-  cycle, which a bound on the simulated error cannot tell apart from a large forced response. The
-  spectral radius of the frame map can.
-- **held**: over the last ``tail`` seconds (30 s, after every reference move) the true error stayed
-  below ``TAIL_ERR_MAX`` rad on both axes (off the pitch stops) and the command was saturated less
-  than ``TAIL_SAT_MAX`` of the time: the tracking was kept.
-
-An instability found is a result: it is counted and reported, and the study carries on.
+Design side (numpy). Takes the controllers, the scenario and the sampling settings (samples, seed,
+spread, phi_max, tail); gives, per controller, the batched runs over the same seeded Latin hypercube
+of plant factors and tilt amplitudes with two verdicts per run (stayed stable, held), their tables
+and figures. An instability found is a result, never an error. See docs/tuning.md (section
+"``tdfh-rt study robustness``").
 """
 
 from __future__ import annotations
