@@ -1,22 +1,9 @@
 """The hardware-in-the-loop emulator: it impersonates the bench MCU over a real pty or a CAN bus.
 
-One tick per millisecond on absolute deadlines (``next += period``), sleeping until each deadline and
-never spinning, never SCHED_FIFO (two spinning FIFO loops on two cores trip the kernel's real-time
-throttling; DESIGN.md). It asks for a better CFS share
-(``nice``, -10 by default, where permitted), which keeps its wake-up jitter low on a loaded machine.
-A tick woken late runs the ticks it missed at once (the plant keeps real
-time and no frame is skipped), up to 100 ms; beyond that the missed ticks are skipped and counted.
-
-Per tick: receive and decode what the host sent (commands take effect ``transport_delay`` ticks
-later), run the MCU's rules (``hil.mcu.Mcu``: watchdog, e-stop, calibration), sense the encoders,
-send the SENSOR frame (and STATUS every 100 ms, HELLO on request), and advance the plant one period
-with the MCU's outputs (``hil.plant.HilPlant``). MCU timestamps are the ideal tick times in
-microseconds from ``t0_us`` (with an optional clock drift), wrapping at 2^32; the sequence starts at
-``seq0`` and wraps at 2^16.
-
-The summary (``summary()``) counts frames, commands, watchdog trips and every injected fault with the
-time until the first zero command arrived from the host (``zero_command_ms``: both ESC pulses 800 us
-and not armed) and until the MCU's ESC outputs were both at 800 us (``outputs_zero_ms``).
+Takes the link, the plant and MCU options and the faults; runs one tick per millisecond on absolute
+deadlines, sleeping and never spinning, never SCHED_FIFO (receive, the MCU's rules, sense, send,
+advance the plant); gives the frames on the link and, at the end, ``summary()`` (traffic, watchdog
+trips, each fault with ``zero_command_ms`` and ``outputs_zero_ms``). See docs/hil.md.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """The firmware in the loop (SITL): the compiled firmware (``main.c`` on the host board,
 ``firmware_bridge/firmware/board/sitl/``) is the MCU, and this emulator is the world around it.
 
-Three links, all real:
-
-- the firmware's serial port is a pty of its own (it opens the slave, raw); the daemon opens the
-  emulator's pty (``--link``) as with the Python MCU. The emulator relays the bytes between the two
-  and injects the link faults on that stream: drop, bitflip, garbage, stall, disconnect;
-- the world link is an ``AF_UNIX`` ``SOCK_SEQPACKET`` socket pair (the layout is in
-  ``board/sitl/board.c``): each firmware tick sends its PWM widths; the emulator steps the plant
-  one millisecond per datagram and answers with the encoder counts, the e-stop input and the
-  encoder-fault line of the next tick. The board-input faults act there (estop, enc-fault, freeze,
-  envelope, servo-stuck), and the plant's imperfections are the Python plant's (``hil.plant``);
-- an MCU reset is a restart of the firmware process (SIGKILL, then a new one on the same pty).
-
-The firmware keeps time (its tick from the host clock, absolute deadlines), so the plant runs at the
-firmware's pace and never drifts from it; and the firmware never runs ahead of its world (before a
-tick it waits up to 100 ms for the world's answer to the last one), so a pause of this process
-pauses the MCU too, as it does the Python MCU, instead of running its watchdog out. Ticks the
-firmware skips after a pause of more than 100 ms come back in ``skipped_ticks``. The emulator learns the MCU's state only from what the
-firmware sends (SENSOR flags, STATUS) and drives (the widths): the rules exist once, in C.
+Three real links: the firmware's own pty, relayed to the daemon's with the link faults; the world
+link, an ``AF_UNIX`` ``SOCK_SEQPACKET`` pair (PWM widths in, encoder counts and board inputs out, one
+plant millisecond per datagram, the board-input faults there); and an MCU reset as a restart of the
+firmware process. The firmware keeps time; the rules exist once, in C. See docs/hil.md (section "The
+firmware in the loop (SITL)").
 """
 
 from __future__ import annotations

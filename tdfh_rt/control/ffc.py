@@ -1,26 +1,10 @@
 """Flat filtering controller (FFC), eqs. (16)-(38), as a discrete compensation network.
 
-Per axis the feedback is the compensation network (35) with extended-state order m:
-
-    e_v(s) = -(k_{m+1} s^{m+1} + ... + k_1 s + k_0) / (s^m (s + k_{m+2})) e(s)
-
-realized with the eta chain (36) and the output with the *corrected* sign (SPEC §2, erratum on (37)):
-
-    e_v = -k_{m+1} e + (k_{m+1} k_{m+2} - k_m) eta_{m+1} - sum_{j=0}^{m-1} k_j eta_{j+1}
-
-Discretization (stated method): discrete pole placement on the ultra-local model sampled with a
-zero-order hold, written in the delta operator delta = (z - 1)/T. The discrete compensator has exactly
-the structure of (35) with s replaced by delta,
-
-    e_v = -(c_{m+1} delta^{m+1} + ... + c_0) / (delta^m (delta + alpha)) e,
-
-realized by the same eta chain with eta_j[k+1] = eta_j[k] + T eta_{j+1}[k]. The m+3 numbers
-(c_0..c_{m+1}, alpha) are solved so that the sampled nominal chain e'' = e_v + xi has its closed-loop
-poles exactly at z_i = exp(s_i T) of the continuous design. As T -> 0, c_j -> k_j and alpha -> k_{m+2}.
-See docs/control.md for the derivation.
-
-Design functions use numpy; ``FFCAxis.step`` and ``FFC.step`` are real-time side: scalar code on
-preallocated state.
+Per axis the compensation network (35) of extended-state order m, realized with the eta chain (36)
+and the corrected output sign of (37), discretized by pole placement in the delta operator so that
+the sampled nominal loop has its poles exactly at exp(s_i T). Design functions use numpy;
+``FFCAxis.step`` and ``FFC.step`` are real-time side: scalar code on preallocated state. See
+docs/control.md (section "Flat filtering controller").
 """
 
 from __future__ import annotations
