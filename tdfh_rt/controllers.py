@@ -1,17 +1,9 @@
 """Controller presets by name, built from a validated config (lifecycle side).
 
-- ``ffc``: the FFC with the poles of the ``[ffc]`` config section (default: Table 2).
-- ``ffc-paper``: the FFC with the Table 2 poles, whatever the config says.
-- ``lqr-paper``: eq. (41) with the corrected sign of its last entry (SPEC §3 erratum).
-- ``lqr``: our LQR from the ``[lqr]`` Q and R (documented defaults in docs/control.md).
-- ``ffc-tuned``: the FFC with the poles that ``tdfh-rt tune`` chose (``presets/tuned.toml``).
-- ``lqr-tuned``: our LQR with the Q, R and velocity-filter cut-off that ``tdfh-rt tune`` chose, designed
-  on the config's plant model (docs/tuning.md).
-
-The output average (``output_average``, the ESC anti-alias filter) comes from the config's ``[ffc]``
-or ``[lqr]`` section for ``ffc``, ``ffc-paper``, ``lqr``, ``lqr-paper`` (default 1 = off), and from
-the preset file for the tuned two: it is part of the tuned design, whose margins were checked with it.
-``loop_settings`` turns the config into the loop's ``LoopSettings``.
+Takes a preset name (``ffc``, ``ffc-paper``, ``lqr``, ``lqr-paper``, ``ffc-tuned``, ``lqr-tuned``) and a
+config; gives the controller with its output average (from ``[ffc]``/``[lqr]``, or from the preset
+file for the tuned two). ``loop_settings`` turns the config into the loop's ``LoopSettings``. The
+presets are in README.md ("Controllers") and docs/control.md; the tuned ones in docs/tuning.md.
 """
 
 from __future__ import annotations

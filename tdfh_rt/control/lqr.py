@@ -1,17 +1,9 @@
 """LQR baseline (eq. 41 and our own design), SPEC §3.
 
-State x = [e_theta, e_psi, e_theta', e_psi', int e_theta, int e_psi] with e = q - q*, and
-u = u_g(theta) - K x with the gravity feed-forward u_g(theta) = K(0)^-1 [m g L cos(theta), 0].
-
-The encoders give angles only, so the velocity errors come from a first-order filtered difference of
-the measured angle (cut-off ``deriv_cutoff`` rad/s) minus the reference velocity. The integral states
-are forward-Euler sums at the loop period. All states start at 0; the difference memory is seeded with
-the first sample so the first derivative estimate is 0 rather than a spike.
-
-The command is clamped, then averaged over ``output_average`` ticks (the output stage shared with
-the FFC, ``tdfh_rt.control.base.Controller._output``; 1 = off).
-
-Design functions use numpy/scipy; ``LQR.step`` is real-time side: scalar code.
+State x = [e_theta, e_psi, e_theta', e_psi', int e_theta, int e_psi], u = u_g(theta) - K x with the
+gravity feed-forward, the velocities from a filtered difference, the command through the output
+stage shared with the FFC (``Controller._output``). Design functions use numpy/scipy; ``LQR.step`` is
+real-time side: scalar code. See docs/control.md (section "LQR baseline").
 """
 
 from __future__ import annotations

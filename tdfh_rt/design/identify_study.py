@@ -1,17 +1,10 @@
 """``tdfh-rt study identify``: do the intervals of ``identify`` mean what they say? (design side)
 
-For each plant and seed, the operator guide's two runs are recorded the way a user records them,
-``tdfh-rt run --lockstep --excitation chirp --case 3`` and ``--excitation steps``, with
-``--backend 'sim://?actuation=realistic&seed=N'`` and ``--log``, and identified with the actuator
-model of the realistic bench (rotor lag, ESC hold, input delay). Each case counts, per parameter,
-whether the 95 % interval covers the true value and how far the estimate is from it. The chirp run
-is also identified alone (the one-run case): there every parameter must be either accurate or named
-as not determined.
-
-The plants are Table 1 and two plants with every constant moved by 15-30 %, fixed in ``PLANTS``
-(chosen before any result was seen; changing them to improve the table would defeat the study).
-The simulated bench flies with the controller's model equal to the plant it simulates: the config
-holds one plant for both.
+Takes the plants (``PLANTS``, fixed before any result was seen), the seeds and the run length; records
+the operator guide's chirp and steps runs per plant and seed through ``tdfh-rt run --lockstep`` on
+``sim://?actuation=realistic``, identifies them with the realistic actuator model, and gives per
+parameter the interval coverage, the accuracy and the one-run verdict. See docs/identification.md
+(section "The study").
 """
 
 from __future__ import annotations

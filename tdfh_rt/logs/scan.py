@@ -1,18 +1,10 @@
 """Reading an MCAP file record by record, damaged or not (lifecycle side; never in the 1 kHz loop).
 
-The mcap library reads finished, intact files; it stops at the first damaged byte and has no
-recovery API. This module walks the file itself at the record level of the MCAP specification
-(opcode byte, uint64 length, content) and checks everything that can be checked:
-
-- every Chunk: its header fields are consistent with its length, the compression is known, it
-  decompresses to ``uncompressed_size`` bytes whose CRC-32 is ``uncompressed_crc``, and the records
-  inside it (Schema, Channel, Message) parse exactly;
-- the data section's CRC in DataEnd, the summary section's CRC in the Footer, and the closing magic.
-
-A damaged record is skipped: the walk resynchronises on the next record that parses exactly
-(a chunk must also pass its CRC). What survives is every intact chunk and its messages, in file
-order. ``tdfh-rt log info --check``, ``tdfh-rt log recover`` and the log readers
-(``tdfh_rt.logs.reader.load``) use it, so they agree on what is damaged.
+Takes the bytes of an MCAP file, finished or not; gives every intact chunk and its messages in file
+order, the damaged stretches with their byte offsets, and the data and summary CRC checks, skipping a
+damaged record and resynchronising on the next one that parses exactly (the mcap library stops at the
+first bad byte). ``log info``, ``log recover`` and ``tdfh_rt.logs.reader.load`` use it. See
+docs/logging.md (section "Reading logs").
 """
 
 from __future__ import annotations

@@ -1,20 +1,10 @@
 """The simulated bench: the plant of eq. (10) plus the switchable realistic-actuation effects.
 
-Effects (each off by default and all off in the ``paper`` scenario):
-
-- ``esc_hold``: the ESC takes a new pulse every ``esc_period_ticks`` ticks (50 Hz at 1 kHz), at ticks
-  with k mod 20 == 0, using the latest command, rounded to whole microseconds:
-  pulse = round(800 + 200 clamp(U, 0, 6)); the rotor sees (pulse - 800) / 200.
-- ``rotor_lag``: first-order thrust lag with that time constant (s).
-- ``counts_per_rev``: encoder quantization; the pitch encoder's zero is at the lower stop.
-- ``noise_counts``: seeded Gaussian measurement noise, RMS in encoder counts (added before rounding).
-- ``input_delay``: ticks between a command being computed and reaching the ESC.
-
-The tick counter k starts at the first ACTIVE tick (``start``), so the offline simulation and the
-daemon's lockstep run see the same ESC phase and the same noise samples.
-
+Takes the plant parameters and the ``[actuation]`` effects (``esc_hold``, ``rotor_lag``,
+``counts_per_rev``, ``noise_counts``, ``input_delay``; each off by default and in ``paper``); gives the
+measured sample and the true state tick by tick, the tick counter starting at the first ACTIVE tick.
 ``sense``, ``actuate`` and ``advance`` are real-time side (the in-process plant runs inside the loop):
-scalar code on preallocated state; the noise is drawn ahead in blocks.
+scalar code on preallocated state. See docs/control.md (section "Simulated bench").
 """
 
 from __future__ import annotations
