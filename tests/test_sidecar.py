@@ -269,23 +269,25 @@ def paced_producer(ring, n, period_ns=1_000_000, spin_ns=200_000):
     return push_ns
 
 
-def test_no_record_lost_at_1khz_over_60_s():
+def test_no_record_lost_at_1khz_over_20_s():
+    """The ring at the loop's pace for 20 s (2.4 times its capacity): every record arrives, in order.
+    The daemon's own 60 s run is tests/test_daemon.py::test_no_record_lost_at_1khz_over_60s."""
     ring = RecordRing.create()  # the default capacity
     try:
         threads = threading.active_count()
         sc = Sidecar(ring, consumers=["counting"]).start()
         assert threading.active_count() == threads  # the loop's process gets no thread
-        push_ns = paced_producer(ring, 60_000)
+        push_ns = paced_producer(ring, 20_000)
         summary = sc.stop()
         push_ns.sort()
-        print(f"1 kHz x 60 s: push median {push_ns[30_000]} ns, p99 {push_ns[59_400]} ns, "
+        print(f"1 kHz x 20 s: push median {push_ns[10_000]} ns, p99 {push_ns[19_800]} ns, "
               f"max {push_ns[-1]} ns; {summary['batches']} batches")
         counting = summary["consumers"]["counting"]
-        assert counting["received"] == 60_000
+        assert counting["received"] == 20_000
         assert counting["gaps"] == 0
-        assert (counting["first_seq"], counting["last_seq"]) == (0, 59_999)
+        assert (counting["first_seq"], counting["last_seq"]) == (0, 19_999)
         assert summary["dropped"] == 0 and ring.dropped == 0
-        assert summary["received"] == summary["written"] == 60_000
+        assert summary["received"] == summary["written"] == 20_000
     finally:
         ring.close()
         ring.unlink()
