@@ -124,22 +124,6 @@ def create_log_file(path, *, replace: bool, unique: bool):
                         "or add --force to overwrite it")
 
 
-def logger_spec(path, cfg, scen, *, controller, case, backend, seed, lockstep, reasons,
-                excitation=None, replace=True, unique=False) -> tuple:
-    """The sidecar consumer spec of the MCAP logger (``reasons``: the failsafe reason names, by
-    number; ``replace``/``unique``: see ``create_log_file``). Lifecycle side."""
-    meta = run_metadata(scenario=scen.name, case=case, controller=controller, backend=backend,
-                        seed=seed)
-    meta["lockstep"] = str(bool(lockstep))
-    config = {"config": cfg.model_dump(mode="json"), "scenario": scen.model_dump(mode="json"),
-              "controller": controller, "case": case, "seed": seed, "backend": backend,
-              "lockstep": bool(lockstep), "excitation": excitation}
-    return ("tdfh_rt.sidecar.mcaplog:McapLogger",
-            {"path": str(path), "config": config, "metadata": meta,
-             "chunk_size": cfg.daemon.log_chunk_kib * 1024, "reasons": list(reasons),
-             "replace": bool(replace), "unique": bool(unique), "period": cfg.loop.period})
-
-
 class McapLogger:
     """Sidecar consumer writing the run's MCAP file. ``consume`` and ``close`` run in the sidecar."""
 
