@@ -10,6 +10,9 @@ Prints one JSON document with the loop figures of each configuration, interleave
 Targets with SCHED_FIFO (issue: the daemon): wake lateness p99 <= 5 us and p99.9 <= 100 us; tick
 completion p99 <= 100 us; misses over 1 ms <= 1e-4 of ticks over a 10-minute run.
 
+A run that does not exit 0 (FAILSAFE on a loaded machine, say) is listed with its exit code and the
+end of its stderr, counted in ``failed``, and left out of the medians.
+
 Usage: python benchmarks/bench_loop.py [--seconds 600] [--repeat 1] [--margins 400,800]
 Run as root (or with LimitRTPRIO) on a quiet machine; nothing here asserts.
 """
@@ -40,7 +43,10 @@ def run(seconds: float, *, fifo: bool, margin_us: float, lockstep: bool = False)
         r = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t0
     if r.returncode != 0:
-        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-2000:]}")
+        # a run that ends in FAILSAFE (exit 3, for example an overrun trip on a loaded machine) is
+        # a figure too: it is reported and left out of the medians instead of ending the benchmark
+        return {"failed": True, "exit_code": r.returncode, "wall_s": wall,
+                "stderr_tail": r.stderr[-600:]}
     s = json.loads(r.stdout)
     lp = s["loop"]
     out = {k: lp[k] for k in ("wake_lateness_us", "compute_us", "completion_us", "sample_age_us",
@@ -75,8 +81,12 @@ def main() -> None:
         results.setdefault("no_fifo", []).append(run(args.seconds, fifo=False, margin_us=margins[-1]))
         results.setdefault("lockstep", []).append(run(150.0, fifo=False, margin_us=0, lockstep=True))
     summary = {}
-    for name, runs in results.items():
-        summary[name] = {
+    for name, all_runs in results.items():
+        runs = [r for r in all_runs if not r.get("failed")]
+        summary[name] = {"runs": len(all_runs), "failed": len(all_runs) - len(runs)}
+        if not runs:
+            continue
+        summary[name] |= {
             "wake_p99_us": med(runs, "wake_lateness_us", "p99"),
             "wake_p999_us": med(runs, "wake_lateness_us", "p999"),
             "completion_p99_us": med(runs, "completion_us", "p99"),
