@@ -33,10 +33,11 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
         p.add_argument("daemon_args", nargs=argparse.REMAINDER, metavar="-- RUN-ARGS",
                        help="virtual: arguments of 'tdfh-rt run' for the daemon run in this process")
     if transport == "serial":
-        p.add_argument("--mcu", choices=("sitl", "python"), default="sitl",
+        p.add_argument("--mcu", default="sitl", metavar="sitl|core",
                        help="the MCU: sitl (the compiled firmware, main.c on the host board, built on "
-                            "demand with gcc and make; default; docs/hil.md) or python (the rules' "
-                            "Python twin, hil/mcu.py)")
+                            "demand with gcc and make; default; docs/hil.md) or core (the firmware's "
+                            "C core in this process through ctypes, firmware_bridge/firmware/build/"
+                            "libtdfh_mcu.so, built on demand; the MCU of hil can too)")
         p.add_argument("--firmware", metavar="PATH", help="--mcu sitl: this binary (default: "
                        "firmware_bridge/firmware/build/tdfh-sitl, built when missing or out of date)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -53,14 +54,16 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
                    help="protocol version the MCU reports at HELLO (default: the current one)")
     g.add_argument("--t0-us", type=int, default=0, metavar="US", help="MCU clock at start (wraps at 2^32)")
     g.add_argument("--seq0", type=int, default=0, help="first sequence number (wraps at 2^16)")
-    g.add_argument("--drift-ppm", type=float, default=0.0, help="MCU clock drift")
+    g.add_argument("--drift-ppm", type=float, default=0.0, metavar="PPM",
+                   help="the MCU's tick clock runs at (1 + PPM 1e-6) of the host's (-10000 to 10000)")
     g = p.add_argument_group("the plant's imperfections")
     g.add_argument("--noise-counts", type=float, default=1.0, help="encoder noise, counts RMS (default 1)")
     g.add_argument("--rotor-lag", type=float, default=0.05, help="s, rotor thrust lag (default 0.05)")
     g.add_argument("--esc-hz", type=float, default=50.0, help="ESC and servo input sampling (default 50)")
     g.add_argument("--servo-slew", type=float, default=5.0, help="rad/s, 0 = instant (default 5)")
-    g.add_argument("--transport-delay-ms", type=int, default=0,
-                   help="extra ms before a command takes effect (the loop adds one tick by itself)")
+    g.add_argument("--transport-delay-ms", type=int, default=0, metavar="MS",
+                   help="extra ms before the host's bytes reach the MCU (the loop adds one tick by "
+                        "itself)")
     g = p.add_argument_group("faults")
     g.add_argument("--drop", type=float, default=0.0, metavar="P", help="frame loss probability")
     g.add_argument("--bitflip", type=float, default=0.0, metavar="P", help="probability of one bit "
@@ -129,13 +132,16 @@ def _check(args):
         raise UsageError(f"--nice: {args.nice} (allowed: -20 to 19)")
     if not 0 <= args.transport_delay_ms <= 1000 or args.seed < 0:
         raise UsageError("--transport-delay-ms (0-1000) or --seed (>= 0) out of range")
-    if getattr(args, "mcu", "python") == "sitl":
-        fixed = [("--drift-ppm", args.drift_ppm != 0.0), ("--transport-delay-ms", args.transport_delay_ms != 0)]
-        for flag, given in fixed:
-            if given:
-                raise UsageError(f"{flag}: the SITL firmware has it built in (leave it out, or use "
-                                 "--mcu python)")
-    elif getattr(args, "firmware", None):
+    if not -10000.0 <= args.drift_ppm <= 10000.0:
+        raise UsageError(f"--drift-ppm: {args.drift_ppm} (allowed: -10000 to 10000)")
+    mcu = getattr(args, "mcu", "core")
+    if mcu == "python":
+        raise UsageError("--mcu python: the Python twin of the MCU's rules is gone; --mcu core runs "
+                         "the firmware's own C core in this process (libtdfh_mcu.so through ctypes), "
+                         "--mcu sitl the whole firmware (docs/hil.md)")
+    if mcu not in ("sitl", "core"):
+        raise UsageError(f"--mcu: '{mcu}' (allowed: sitl, core)")
+    if mcu != "sitl" and getattr(args, "firmware", None):
         raise UsageError("--firmware: only with --mcu sitl")
     try:
         faults = [parse_flag(s) for s in args.fault]
@@ -148,6 +154,7 @@ def _check(args):
 
 def build(args, faults):
     from hil.emulator import CanEmulator, SerialEmulator   # lazy: numpy kept off tdfh-rt --help
+    from hil.fwbuild import FirmwareBuildError            # lazy: with the emulator it serves
     from tdfh_rt import config                             # lazy: pydantic kept off tdfh-rt --help
     cfg, scen = config.load(args.config, args.scenario)
     kw = dict(seed=args.seed, wd_ms=args.watchdog_ms, enc_stuck_ms=args.enc_stuck_ms,
@@ -173,6 +180,8 @@ def build(args, faults):
             return cfg, _sitl(args, cfg, link, scen, kw)
         try:
             return cfg, SerialEmulator(cfg, scen, link, **kw)
+        except FirmwareBuildError as e:
+            raise UsageError(str(e)) from None
         except OSError as e:
             raise UsageError(f"--link: cannot create '{link}': {e.strerror}") from None
     try:
@@ -185,6 +194,8 @@ def build(args, faults):
     try:
         return cfg, CanEmulator(cfg, scen, args.interface, args.channel,
                                 bitrate=cfg.bridge.can_bitrate, **kw)
+    except FirmwareBuildError as e:
+        raise UsageError(str(e)) from None
     except (OSError, can.CanError, ValueError) as e:
         raise UsageError(f"hil can: cannot open {args.interface}/{args.channel}: {e}") from None
 

@@ -19,7 +19,7 @@ import tty
 
 from firmware_bridge import codec
 from hil.faults import RESETS, Fault
-from hil.mcu import Mcu
+from hil.mcu_core import IMPLEMENTATION, McuCore
 from hil.plant import HilPlant
 
 PERIOD_NS = 1_000_000
@@ -44,8 +44,9 @@ class Emulator:
     """Transport-independent core; ``SerialEmulator`` and ``CanEmulator`` move the bytes."""
 
     kind = "?"
-    #: which implementation of the MCU's rules ran (the summary says it)
-    mcu_implementation = "python (hil/mcu.py)"
+    #: which implementation of the MCU's rules ran (the summary says it): the firmware's C core,
+    #: in this process through ctypes (hil/mcu_core.py), unless a subclass runs the firmware itself
+    mcu_implementation = IMPLEMENTATION
 
     def __init__(self, cfg, scenario, *, seed: int = 0, wd_ms: int = 50, enc_stuck_ms: int = 500,
                  pitch_cpr: int | None = None, yaw_cpr: int | None = None,
@@ -64,14 +65,16 @@ class Emulator:
         self._mcu_kw = dict(wd_ms=wd_ms, enc_stuck_ms=enc_stuck_ms,
                             servo_center_us=int(round(cfg.servo.center_us)),
                             pitch_cpr=self.plant.pitch_cpr, yaw_cpr=self.plant.yaw_cpr, proto=proto)
-        self.mcu = Mcu(seed=seed or 1, **self._mcu_kw)
+        self.mcu = self._make_mcu(seed or 1)
         self.count0 = (0, 0)      # encoder counts at the last reset-zero (the counters restart)
         self.resets: list[Fault] = []
         self.wd_trips_before = 0  # watchdog trips of the MCUs before the last reset
         self.mcu.seq = seq0 & 0xFFFF
         self.delay = max(0, int(transport_delay_ms))
         self.t0_us = t0_us
-        self.us_per_tick = 1000.0 * (1.0 + drift_ppm * 1e-6)
+        # --drift-ppm: the MCU's tick clock runs at (1 + ppm 1e-6) of the host's; its timestamps
+        # count its own ticks (1000 us each), as a real MCU's timer does
+        self.period_ns = PERIOD_NS / (1.0 + drift_ppm * 1e-6)
         self.drop = drop
         self.bitflip = bitflip
         self.garbage_rate = garbage_rate
@@ -117,6 +120,10 @@ class Emulator:
         self.output_changes: list[list] = []
         self._out_room = True
         self._out_last = (codec.ESC_ZERO_US, codec.ESC_ZERO_US, -1, codec.CAL_OFF)
+
+    def _make_mcu(self, seed: int):
+        """A fresh MCU (at start and at each reset): the C core through ctypes."""
+        return McuCore(seed=seed, **self._mcu_kw)
 
     # ------------------------------------------------------------------ transport hooks
     def receive(self) -> list[bytes]:
@@ -219,12 +226,12 @@ class Emulator:
         self.log(f"fault {kind}" + (f":{f.arg:g}" if f.arg is not None else "") + f" at {f.injected_s:.3f} s")
 
     def _reboot(self, f: Fault, now: int) -> None:
-        """The MCU reboots: a fresh ``Mcu`` (disarmed, BOOT set), its sequence and clock restart at 0,
+        """The MCU reboots: a fresh MCU core (disarmed, BOOT set), its sequence and clock restart at 0,
         the boot HELLO goes out with the next frame (not for reset-silent); the encoder counts go on,
         or restart at 0 (reset-zero). The plant keeps flying on the rotors' inertia."""
         self.wd_trips_before += self.mcu.wd_trips
-        self.mcu = Mcu(seed=self.mcu.rng or 1, **self._mcu_kw)
-        self.t0_us = -self.k * self.us_per_tick      # the MCU timer restarts: t_us = 0 on this tick
+        self.mcu = self._make_mcu(self.mcu.rng or 1)
+        self.t0_us = -self.k * 1000                  # the MCU timer restarts: t_us = 0 on this tick
         if f.kind == "reset-zero":
             self.count0 = (self.plant.pc, self.plant.yc)
         if f.kind != "reset-silent":
@@ -312,7 +319,8 @@ class Emulator:
             pc = (pc - self.count0[0] + 0x80000000) % 0x100000000 - 0x80000000
             yc = (yc - self.count0[1] + 0x80000000) % 0x100000000 - 0x80000000
         mcu = self.mcu
-        flags = mcu.tick(pc, yc, self.estop, self.enc_line)
+        t_us = (self.t0_us + k * 1000) & 0xFFFFFFFF
+        flags = mcu.tick(pc, yc, self.estop, self.enc_line, t_us)
         self._track_outputs(mcu.out_mr, mcu.out_tr, mcu.out_servo, mcu.cal_state, mcu.armed, now)
         if mcu.wd_trips != self._wd_seen:
             self._wd_seen = mcu.wd_trips
@@ -321,12 +329,12 @@ class Emulator:
                                   if self.last_cmd_ns else None,
                                   "mcu_ticks_since_last_command": mcu.now_ms - mcu.last_cmd_ms})
             self.log(f"MCU watchdog tripped at {self.now_s(now):.3f} s")
-        t_us = int(self.t0_us + k * self.us_per_tick) & 0xFFFFFFFF
         sensor = (mcu.frame_seq, t_us, pc, yc, flags)
         extra = self._replies
         self._replies = []
-        if mcu.status_due():
-            extra.append(mcu.status())
+        status = mcu.status()
+        if status is not None:
+            extra.append(status)
         garbage = b""
         if self.garbage_rate and self.rng.random() < self.garbage_rate * 1e-3:
             garbage = bytes(self.rng.randrange(256) for _ in range(self.rng.randrange(1, 17)))
@@ -354,7 +362,8 @@ class Emulator:
         then none for that long while the link was up (the daemon exited)."""
         end, gone_ns = self._begin(duration, host_gone_s)
         now = time.perf_counter_ns
-        deadline = self.t_start_ns
+        period = self.period_ns       # 1 ms of the MCU's clock in host ns (float: --drift-ppm)
+        deadline = float(self.t_start_ns)
         sleep = time.sleep
         while not self.stop_requested and not (stop is not None and stop()):
             t = now()
@@ -363,20 +372,20 @@ class Emulator:
             if t < deadline:
                 sleep((deadline - t) * 1e-9)
                 continue
-            late = t - deadline
+            late = int(t - deadline)
             if late > PERIOD_NS:
                 self.late_ticks += 1
             if late > self.max_late_ns:
                 self.max_late_ns = late
             if late > CATCH_UP_NS:
-                missed = late // PERIOD_NS
+                missed = int(late // period)
                 self.skipped_ticks += missed
                 self.k += missed
                 # the MCU's sequence keeps step with its clock: those frames are lost, not renumbered
                 self.mcu.seq = (self.mcu.seq + missed) & 0xFFFF
-                deadline += missed * PERIOD_NS
+                deadline += missed * period
             self.tick(t)
-            deadline += PERIOD_NS
+            deadline += period
         return self.summary()
 
     def _begin(self, duration: float | None, host_gone_s: float | None) -> tuple[int | None, int]:

@@ -10,11 +10,9 @@ firmware in the loop (SITL)").
 
 from __future__ import annotations
 
-import fcntl
 import os
 import pty
 import select
-import shutil
 import socket
 import struct
 import subprocess
@@ -26,14 +24,15 @@ from pathlib import Path
 from firmware_bridge import codec
 from hil.emulator import PERIOD_NS, SerialEmulator
 from hil.faults import Fault
+from hil.fwbuild import BUILD_DIR, CORE_SOURCES, FW_DIR, FirmwareBuildError, build_command, ensure_built
 
-FW_DIR = Path(__file__).resolve().parents[1] / "firmware_bridge" / "firmware"
-DEFAULT_BINARY = FW_DIR / "build" / "tdfh-sitl"
-BUILD_COMMAND = "make -C firmware_bridge/firmware sitl"
+DEFAULT_BINARY = BUILD_DIR / "tdfh-sitl"
+BUILD_COMMAND = build_command("sitl")
 WORLD_IN = struct.Struct("<iiBBBB")    # pitch, yaw counts, e-stop open, encoder-fault line, kind, 0
 WORLD_OUT = struct.Struct("<IHHHHQI")  # tick, main-rotor, tail-rotor, servo widths (us), ticks skipped,
                                        # CLOCK_MONOTONIC ns when the firmware set those widths,
                                        # serial bytes the firmware had received (u32, wrapping)
+RATE_BLOCK = 500                       # firmware ticks per block of the tick-rate measurement
 ANSWER, INPUTS = 0, 1                  # kinds of world datagram: the answer to a tick, an input change
 #: faults that change a board input: the change goes to the firmware at once (a kind-1 datagram), so
 #: that its next tick sees it, as a pin read by the real board would be
@@ -60,13 +59,12 @@ def _frames(buf: bytearray):
         yield frame
 
 
-class SitlError(Exception):
-    """The SITL firmware cannot be had or started; the message says what to do."""
+SitlError = FirmwareBuildError   # the SITL firmware cannot be had or started; the message says what to do
 
 
 def _sources() -> list[Path]:
     return [FW_DIR / "main.c", FW_DIR / "board" / "board.h", FW_DIR / "board" / "sitl" / "board.c",
-            *(FW_DIR / n for n in ("tdfh_proto.c", "tdfh_proto.h", "tdfh_mcu.c", "tdfh_mcu.h"))]
+            *(FW_DIR / n for n in CORE_SOURCES)]
 
 
 def ensure_binary(path: str | None = None, log=None) -> Path:
@@ -78,27 +76,7 @@ def ensure_binary(path: str | None = None, log=None) -> Path:
             raise SitlError(f"--firmware: '{path}' is not an executable file (build one with: "
                             f"{BUILD_COMMAND}, it is firmware_bridge/firmware/build/tdfh-sitl)")
         return p
-    srcs = _sources()
-    if not all(s.is_file() for s in srcs):
-        raise SitlError("the firmware sources are not beside this installation of hil (use a source "
-                        "checkout, or give --firmware PATH to a binary built with: " + BUILD_COMMAND + ")")
-    newest = max(s.stat().st_mtime for s in srcs)
-    if DEFAULT_BINARY.is_file() and DEFAULT_BINARY.stat().st_mtime >= newest:
-        return DEFAULT_BINARY
-    if shutil.which("make") is None or shutil.which("gcc") is None:
-        raise SitlError("the SITL firmware is not built and gcc or make is missing (Debian: apt-get "
-                        f"install gcc make), then build it with: {BUILD_COMMAND}")
-    if log:
-        log(f"building the SITL firmware: {BUILD_COMMAND}")
-    DEFAULT_BINARY.parent.mkdir(parents=True, exist_ok=True)
-    with open(DEFAULT_BINARY.parent / ".sitl.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)          # two emulators starting at once build it once
-        r = subprocess.run(["make", "-s", "-C", str(FW_DIR), "sitl"], capture_output=True, text=True,
-                           timeout=300)
-    if r.returncode != 0 or not DEFAULT_BINARY.is_file():
-        tail = (r.stderr or r.stdout).strip().splitlines()[-5:]
-        raise SitlError(f"building the SITL firmware failed ({BUILD_COMMAND}): " + " / ".join(tail))
-    return DEFAULT_BINARY
+    return ensure_built("sitl", DEFAULT_BINARY, _sources(), "the SITL firmware", log=log)
 
 
 class FirmwareView:
@@ -128,10 +106,25 @@ class SitlEmulator(SerialEmulator):
         self.binary = Path(binary)
         self.mcu_implementation = f"sitl ({self.binary.name}: main.c on board/sitl)"
         mk = self._mcu_kw
-        self.mcu = FirmwareView(mk["wd_ms"], mk["servo_center_us"])
         self._env = {"TDFH_SITL_WD_MS": str(mk["wd_ms"]), "TDFH_SITL_ENC_STUCK_MS": str(mk["enc_stuck_ms"]),
                      "TDFH_SITL_CPR": str(mk["pitch_cpr"]), "TDFH_SITL_T0_US": str(self.t0_us & 0xFFFFFFFF),
-                     "TDFH_SITL_SEQ0": str(kw.get("seq0", 0) & 0xFFFF)}
+                     "TDFH_SITL_SEQ0": str(kw.get("seq0", 0) & 0xFFFF),
+                     # --drift-ppm: the board's tick clock runs at (1 + ppm 1e-6) of the host's
+                     "TDFH_SITL_DRIFT_PPB": str(int(round(kw.get("drift_ppm", 0.0) * 1000)))}
+        # --transport-delay-ms: the relay holds the host's bytes this long before the firmware gets them
+        self._delay_ns = self.delay * PERIOD_NS
+        self.delay = 0                     # (the in-process MCU's tick delay; not used here)
+        self._held: list[tuple[int, bytes, int | None, int | None, int]] = []  # (due ns, bytes,
+        # where the last command and a zero command end in them, when the relay got them)
+        self._cmd_relay_ns = 0             # when the relay got the command that ends at _cmd_end
+        self._cmd_lat = [0, 0, None]       # commands timed, the sum and the least of their latencies
+        self._drift_ppm = kw.get("drift_ppm", 0.0)
+        # the firmware's tick rate, measured from its own stamps: per block of RATE_BLOCK ticks the
+        # least (stamp - k ms), a tick's deadline plus its smallest lateness; since the last (re)start
+        # or skip, which move the deadlines
+        self._rate_blocks: list[int] = []
+        self._rate_skipped = 0
+        self._rate_k0 = 0
         # --protocol-version N: the firmware's HELLO reaches the host as an MCU of version N answers
         self.proto = None if mk["proto"] == codec.PROTOCOL_VERSION else mk["proto"]
         self._stall_left = 0       # SENSOR frames a stall still withholds (one per firmware tick)
@@ -163,6 +156,10 @@ class SitlEmulator(SerialEmulator):
         except BaseException:
             self.close()
             raise
+
+    def _make_mcu(self, seed: int):
+        """Not an MCU: the view of the firmware's state (the firmware runs the rules)."""
+        return FirmwareView(self._mcu_kw["wd_ms"], self._mcu_kw["servo_center_us"])
 
     # ------------------------------------------------------------------ the firmware process
     def _counts(self) -> tuple[int, int]:
@@ -252,6 +249,9 @@ class SitlEmulator(SerialEmulator):
         except termios.error:
             pass
         self._fw_tx = 0
+        self._held.clear()              # bytes in transit to the old firmware are lost with it
+        self._rate_blocks = []          # the new firmware's deadlines start afresh
+        self._rate_skipped = 0
         self._cmd_end = self._cmd_tick = self._zero_end = None
         self.mcu = FirmwareView(self.mcu.wd_ms, self.mcu.out_servo)
         if f.kind == "reset-zero":
@@ -351,6 +351,7 @@ class SitlEmulator(SerialEmulator):
         buf = self._host_buf
         buf += data
         out = bytearray()
+        cmd_end = zero_end = None           # where in ``out`` the last command / a zero command ends
         for frame in _frames(buf):
             if self.drop and self.rng.random() < self.drop:
                 self.commands_dropped += 1
@@ -359,23 +360,20 @@ class SitlEmulator(SerialEmulator):
             n = len(self._rx)
             self.dec.feed(frame)
             if len(self._rx) > n and self._rx[-1][0] == codec.COMMAND:
-                self._cmd_end = (self._fw_tx + len(out)) & 0xFFFFFFFF
+                cmd_end = len(out)
                 _, _seq, mr, tr, word = codec.COMMAND_S.unpack(self._rx[-1])
-                if (self._zero_end is None and not word & codec.CMD_ARMED and mr == tr == codec.ESC_ZERO_US
+                if (zero_end is None and not word & codec.CMD_ARMED and mr == tr == codec.ESC_ZERO_US
                         and any(f.injected_ns and f.zero_command_ticks is None for f in self.faults)):
-                    self._zero_end = self._cmd_end
+                    zero_end = cmd_end
         if len(buf) > HOST_BUF_MAX:     # no delimiter in sight: the firmware's decoder sorts it out
             out += buf
             self.dec.feed(bytes(buf))
             buf.clear()
         if out:
-            try:
-                n = os.write(self.fw_master, out)
-            except OSError:
-                n = 0
-            self._fw_tx = (self._fw_tx + n) & 0xFFFFFFFF
-            if n < len(out):
-                self.fw_rx_overflow += 1
+            if self._delay_ns:
+                self._held.append((now + self._delay_ns, bytes(out), cmd_end, zero_end, now))
+            else:
+                self._to_fw(out, cmd_end, zero_end, now)
         for p in self._rx:
             t = p[0]
             if t == codec.COMMAND:
@@ -384,6 +382,30 @@ class SitlEmulator(SerialEmulator):
             else:
                 self._count_request(t)
         self._rx.clear()
+
+    def _to_fw(self, out, cmd_end: int | None, zero_end: int | None, relay_ns: int) -> None:
+        """The host's bytes into the firmware's UART; ``cmd_end``/``zero_end``: where in them the
+        last command and the first zero command after a fault end (to find the tick that took them),
+        ``relay_ns``: when the relay got them from the host."""
+        if cmd_end is not None:
+            self._cmd_end = (self._fw_tx + cmd_end) & 0xFFFFFFFF
+            self._cmd_relay_ns = relay_ns
+        if zero_end is not None and self._zero_end is None:
+            self._zero_end = (self._fw_tx + zero_end) & 0xFFFFFFFF
+        try:
+            n = os.write(self.fw_master, out)
+        except OSError:
+            n = 0
+        self._fw_tx = (self._fw_tx + n) & 0xFFFFFFFF
+        if n < len(out):
+            self.fw_rx_overflow += 1
+
+    def _release_held(self, now: int) -> None:
+        """--transport-delay-ms: the held bytes whose time has come, in order."""
+        held = self._held
+        while held and held[0][0] <= now:
+            _, out, cmd_end, zero_end, relay_ns = held.pop(0)
+            self._to_fw(out, cmd_end, zero_end, relay_ns)
 
     # ------------------------------------------------------------------ the world
     def _world_step(self, now: int) -> bool:
@@ -405,12 +427,31 @@ class SitlEmulator(SerialEmulator):
             if self._cmd_end is not None and (rx - self._cmd_end) & 0xFFFFFFFF < 0x80000000:
                 self._cmd_tick = k           # this tick's receive took the last command
                 self._cmd_end = None
+                lat = self._cmd_lat          # from the relay's receipt to the tick that took it
+                d = fw_ns - self._cmd_relay_ns
+                lat[0] += 1
+                lat[1] += d
+                if lat[2] is None or d < lat[2]:
+                    lat[2] = d
             if self._zero_end is not None and (rx - self._zero_end) & 0xFFFFFFFF < 0x80000000:
                 self._zero_end = None        # and the first zero command after a fault
                 for f in self.faults:
                     if f.injected_ns and f.zero_command_ticks is None:
                         f.zero_command_ticks = k - f.tick
             self.skipped_ticks = self._skipped_before + skipped
+            off = fw_ns - k * PERIOD_NS
+            b = k // RATE_BLOCK
+            if skipped != self._rate_skipped or (self._rate_blocks and b < self._rate_k0):
+                self._rate_skipped = skipped       # a skip or a restart: the deadlines moved
+                self._rate_blocks = []
+            blocks = self._rate_blocks
+            if not blocks:
+                self._rate_k0 = b
+            i = b - self._rate_k0
+            if i == len(blocks):
+                blocks.append(off)
+            elif 0 <= i < len(blocks) and off < blocks[i]:
+                blocks[i] = off
             m = self.mcu
             m.tick, m.out_mr, m.out_tr, m.out_servo = k, mr, tr, servo
             late = now - fw_ns           # the world's delay: the firmware's tick to this step
@@ -447,8 +488,11 @@ class SitlEmulator(SerialEmulator):
                 break
             self._faults(t)
             fds = [self.world, self.fw_master] + ([self.master] if self.master >= 0 else [])
+            wait = 0.005
+            if self._held:          # wake when the oldest held bytes are due
+                wait = min(wait, max(0.0, (self._held[0][0] - t) * 1e-9))
             try:
-                ready = sel(fds, [], [], 0.005)[0]
+                ready = sel(fds, [], [], wait)[0]
             except InterruptedError:
                 continue
             t = now()
@@ -456,6 +500,8 @@ class SitlEmulator(SerialEmulator):
             # firmware's next tick (it reads its serial after the answer), as a UART would have it
             if self.master >= 0 and self.master in ready:
                 self._relay_from_host(t)
+            if self._held:
+                self._release_held(t)
             if self.fw_master in ready:
                 self._relay_from_fw(t)
             if self.world in ready and not self._world_step(t):
@@ -477,10 +523,28 @@ class SitlEmulator(SerialEmulator):
         self.fw_master = self.fw_slave = -1
         super().close()
 
+    def tick_rate_ppm(self) -> float | None:
+        """How much faster than the host's clock the firmware ticked (ppm), from the lower envelope
+        of its stamps over the first and the last complete block since its last start or skip;
+        None with fewer than 4 blocks."""
+        b = self._rate_blocks[1:-1]          # complete blocks only
+        if len(b) < 2:
+            return None
+        ns_per_tick = PERIOD_NS + (b[-1] - b[0]) / ((len(b) - 1) * RATE_BLOCK)
+        return round((PERIOD_NS / ns_per_tick - 1.0) * 1e6, 1)
+
     def describe(self) -> dict:
         return {**super().describe(),
                 "sitl": {"binary": str(self.binary), "firmware_pty": self.fw_pty,
                          "restarts": self.restarts, "exit_codes": self.exit_codes,
                          "world_bad": self.world_bad, "firmware_rx_overflow": self.fw_rx_overflow,
-                         "firmware_ticks": self.mcu.tick + 1}}
+                         "firmware_ticks": self.mcu.tick + 1, "drift_ppm": self._drift_ppm,
+                         "tick_rate_ppm": self.tick_rate_ppm(),
+                         "transport_delay_ms": self._delay_ns // PERIOD_NS,
+                         # from the relay's receipt of a command to the firmware tick that took it
+                         "command_latency_ms": {"count": self._cmd_lat[0],
+                                                "mean": round(self._cmd_lat[1] / self._cmd_lat[0] / 1e6, 3)
+                                                if self._cmd_lat[0] else None,
+                                                "min": None if self._cmd_lat[2] is None
+                                                else round(self._cmd_lat[2] / 1e6, 3)}}}
 

@@ -21,9 +21,9 @@ def env():
             if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
 
 
-#: ``TDFH_TEST_MCU=python`` runs every emulator of the tests with ``--mcu python`` (the Python twin of
-#: the MCU's rules); unset, each test's own choice: the emulator's default, the compiled firmware
-#: (``--mcu sitl``, docs/hil.md)
+#: ``TDFH_TEST_MCU=core`` runs every emulator of the tests with ``--mcu core`` (the firmware's C core
+#: in the emulator's process, through ctypes); unset, each test's own choice: the emulator's default,
+#: the compiled firmware (``--mcu sitl``, docs/hil.md)
 TEST_MCU = os.environ.get("TDFH_TEST_MCU", "")
 
 

@@ -1,6 +1,7 @@
 """The serial and CAN backends against a real pty and python-can's virtual bus: URL checks, the HELLO
 handshake and its refusals, sample conversion and the wraps, bad frames, disconnects, the zero command
-at close. The test plays the MCU with the real codec and the emulator's MCU rules."""
+at close. The test plays the MCU with the real codec and the firmware's own C core (through the
+emulator's ctypes binding, hil/mcu_core.py: built on demand, skipped without gcc and make)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,16 @@ import tty
 import pytest
 
 from firmware_bridge import codec as C
-from hil.mcu import Mcu
+from hil.fwbuild import FirmwareBuildError
+from hil.mcu_core import McuCore
+
+
+def Mcu(**kw) -> McuCore:
+    """The MCU's rules: the C core, or a skip where it cannot be built."""
+    try:
+        return McuCore(**kw)
+    except FirmwareBuildError as e:
+        pytest.skip(str(e))
 from tdfh_rt.backends import BackendURLError, open_backend
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.config import Config, ScenarioConfig, load
@@ -154,12 +164,12 @@ def test_handshake_then_zero_command(opened):
 
 
 @pytest.mark.parametrize("mcu,needle", [
-    (Mcu(proto=2), "protocol version mismatch: the MCU on"),
-    (Mcu(pitch_cpr=2048), "counts per revolution mismatch"),
-    (Mcu(wd_ms=200), "command watchdog of 200 ms"),
+    (dict(proto=2), "protocol version mismatch: the MCU on"),
+    (dict(pitch_cpr=2048), "counts per revolution mismatch"),
+    (dict(wd_ms=200), "command watchdog of 200 ms"),
 ])
 def test_handshake_mismatch_refuses_with_a_clear_message(tmp_path, mcu, needle):
-    f = FakeMcuPty(tmp_path, mcu)
+    f = FakeMcuPty(tmp_path, Mcu(**mcu))
     try:
         b = serial_backend(f.path)
         with pytest.raises(BackendError) as e:

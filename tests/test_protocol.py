@@ -404,11 +404,24 @@ def scenarios(path: Path):
 SCENARIOS = list(scenarios(FB / "mcu_scenarios.txt"))
 
 
+@pytest.fixture(scope="module")
+def core():
+    """The C core through ctypes (hil/mcu_core.py), built on demand; skipped without gcc and make."""
+    from hil import mcu_core
+    from hil.fwbuild import FirmwareBuildError
+    try:
+        mcu_core.load()
+    except FirmwareBuildError as e:
+        pytest.skip(str(e))
+    return mcu_core
+
+
 @pytest.mark.parametrize("name,cfg,steps", SCENARIOS, ids=[s[0] for s in SCENARIOS])
-def test_mcu_twin_follows_the_shared_scenarios(name, cfg, steps):
-    from hil.mcu import Mcu
-    m = Mcu(**cfg)
-    reply = None
+def test_the_ctypes_binding_of_the_c_core_follows_the_shared_scenarios(core, name, cfg, steps):
+    """The same behaviour file as the C test (make test), through the emulator's binding: its
+    structs, its message packing and its reading of the outputs and counters."""
+    m = core.McuCore(**cfg)
+    reply = status = None
     last_ack = last_hello = None
     last_cmd = None
     seq = 0
@@ -433,11 +446,12 @@ def test_mcu_twin_follows_the_shared_scenarios(name, cfg, steps):
                     m.on_payload(last_cmd)
                 m.tick(int(kv.get("pitch", 0)), int(kv.get("yaw", 0)), bool(int(kv.get("estop", 0))),
                        bool(int(kv.get("hwfault", 0))))
+                status = m.status()
                 assert 800 <= m.out_mr <= 2000 and 800 <= m.out_tr <= 2000 and 500 <= m.out_servo <= 2500
         elif kind == "expect":
             got = {"mr": m.out_mr, "tr": m.out_tr, "servo": m.out_servo, "flags": m.flags, "seq": m.seq,
                    "wd_trips": m.wd_trips, "rx_ok": m.rx_ok, "rx_bad": m.rx_bad, "cal_state": m.cal_state,
-                   "status": int(m.status_due()),
+                   "status": int(status is not None),
                    "reply": C.TYPE_NAMES[reply[0]] if reply else "none"}
             if last_ack:
                 a = C.fields(last_ack)
@@ -456,11 +470,38 @@ def test_mcu_twin_follows_the_shared_scenarios(name, cfg, steps):
                 last_hello = reply
 
 
-def test_mcu_status_and_hello_payloads():
-    from hil.mcu import Mcu
-    m = Mcu(wd_ms=50, pitch_cpr=2048)
+def test_mcu_status_and_hello_payloads(core):
+    m = core.McuCore(wd_ms=50, pitch_cpr=2048)
     assert C.fields(m.hello()) == {"type": "HELLO", "proto": C.PROTOCOL_VERSION, "wd_ms": 50,
                                    "pitch_cpr": 2048, "yaw_cpr": 4096}
+    assert C.fields(core.McuCore(proto=2).hello())["proto"] == 2    # an MCU of another version
     m.on_bad_frame()
+    for _ in range(100):
+        m.tick(0, 0)
     s = C.fields(m.status())
     assert (s["fw_major"], s["fw_minor"]) == C.FW_VERSION and s["rx_bad"] == 1
+    assert m.on_payload(C.hello_req_payload()) == m.hello() and m.on_payload(b"\x02\x00") is None
+    assert m.rx_bad == 2         # a payload the C unpacker refuses counts as a bad frame
+
+
+def test_the_ctypes_mirror_matches_the_c_layout_and_a_change_is_refused(core, monkeypatch):
+    import ctypes
+    lib = core.load()
+    for name, mirror in core.MIRRORS.items():
+        assert lib.tdfh_layout_sizeof(name.encode()) == ctypes.sizeof(mirror) > 0
+    assert set(core.layout(core.McuState)) >= {"cfg.wd_ms", "out.servo_us", "rng", "wd_trips"}
+
+    class Shifted(ctypes.Structure):     # the header gained a field the mirror does not have
+        _fields_ = [(n, t) for n, t in core.McuState._fields_ if n != "boot"]
+    monkeypatch.setitem(core.MIRRORS, "tdfh_mcu_t", Shifted)
+    with pytest.raises(core.FirmwareBuildError, match=r"tdfh_mcu_t\)? .*hil/mcu_core.py"):
+        core.check_layout(lib)
+
+
+def test_a_missing_build_names_the_command(tmp_path, monkeypatch):
+    from hil.fwbuild import FirmwareBuildError, ensure_built
+    monkeypatch.setenv("PATH", str(tmp_path))           # no gcc, no make
+    with pytest.raises(FirmwareBuildError, match="gcc or make is missing .* then build it with: "
+                       "make -C firmware_bridge/firmware libmcu"):
+        ensure_built("libmcu", tmp_path / "libtdfh_mcu.so", [FB / "firmware" / "tdfh_mcu.c"],
+                     "the MCU core library")

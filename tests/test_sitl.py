@@ -98,6 +98,29 @@ def test_a_short_case3_flight_over_the_firmware_ends_as_the_lockstep_sim(tmp_pat
     assert log_is_intact(r["log"])["verify"]["ok"]
 
 
+def test_clock_drift_and_transport_delay_over_the_firmware(tmp_path, firmware, tolerant):
+    """--drift-ppm: the board's tick clock runs 2000 ppm fast (TDFH_SITL_DRIFT_PPB); --transport-
+    delay-ms: the relay holds the host's bytes 3 ms before the firmware's UART gets them. The flight
+    completes, nothing is lost, the daemon sees no reset (the timestamps count the firmware's own
+    ticks); the firmware's stamps show the rate, and no command reached it sooner than the delay."""
+    r = finish(tmp_path, start(tmp_path, "drift", firmware,
+                               ["--drift-ppm", "2000", "--transport-delay-ms", "3", *TOLERANT_EMU],
+                               ["--arm", "--case", "3", "--duration", "3"], tolerant))
+    assert r["rc"] == 0, r["err"]
+    out = r["out"]
+    assert out["completed"] and not out["failsafe_reason"]
+    h = out["backend_health"]
+    assert h["mcu_resets"] == 0 and h["lost"] <= r["emu"]["skipped_ticks"] and h["hello_ok"]
+    sitl = r["emu"]["sitl"]
+    assert sitl["drift_ppm"] == 2000 and sitl["transport_delay_ms"] == 3
+    lat = sitl["command_latency_ms"]
+    assert lat["count"] > 1000 and lat["min"] >= 3.0, lat     # held at least 3 ms, whatever the load
+    if sitl["tick_rate_ppm"] is None:     # skips (a host > 100 ms late) reset the measurement
+        assert r["emu"]["skipped_ticks"] > 0
+    else:
+        assert sitl["tick_rate_ppm"] == pytest.approx(2000, abs=500), sitl
+
+
 #: kind -> (failsafe reason, bound on outputs_zero_ticks: firmware ticks from the fault to zero ESC
 #: widths, load-independent where the wall clock of a loaded machine is not). The e-stop reaches the
 #: firmware with the world's next datagram and the firmware zeroes its outputs on that tick: 2. The
@@ -147,8 +170,10 @@ def test_faults_latch_failsafe_through_the_real_firmware(trips, kind):
 @pytest.mark.parametrize("args,needle", [
     (["--mcu", "sitl", "--firmware", "/nonexistent/tdfh-sitl"], "--firmware: '/nonexistent/tdfh-sitl' is "
      "not an executable file (build one with: make -C firmware_bridge/firmware sitl"),
-    (["--mcu", "sitl", "--drift-ppm", "5"], "--drift-ppm: the SITL firmware has it built in"),
-    (["--mcu", "python", "--firmware", "x"], "--firmware: only with --mcu sitl"),
+    (["--mcu", "sitl", "--drift-ppm", "20000"], "--drift-ppm: 20000.0 (allowed: -10000 to 10000)"),
+    (["--mcu", "core", "--firmware", "x"], "--firmware: only with --mcu sitl"),
+    (["--mcu", "python"], "--mcu python: the Python twin of the MCU's rules is gone; --mcu core runs"),
+    (["--mcu", "twin"], "--mcu: 'twin' (allowed: sitl, core)"),
 ])
 def test_bad_sitl_options_exit_2_with_one_message(tmp_path, args, needle):
     r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "x.pty"), *args],

@@ -5,6 +5,9 @@
 #   make board-check the board layers and main.c compiled for syntax and warnings on the host
 #   make sitl        the firmware in the loop: main.c on the host board (board/sitl/), the binary
 #                    $(BUILD)/tdfh-sitl that `python -m hil serial --mcu sitl` runs (docs/hil.md)
+#   make libmcu      the MCU core as a host shared library, $(BUILD)/libtdfh_mcu.so (tdfh_mcu.c,
+#                    tdfh_proto.c and host/tdfh_layout.c), that the in-process emulator drives through
+#                    ctypes (hil/mcu_core.py: `python -m hil can`, `python -m hil serial --mcu core`)
 #   make firmware    the Nucleo-F446RE image with arm-none-eabi-gcc (FW_DEFS=-DTDFH_USE_CAN=1: the CAN
 #                    link; see firmware_bridge/PROTOCOL.md)
 #
@@ -21,7 +24,7 @@ DATA := $(HERE)..
 CORE := $(HERE)tdfh_proto.c $(HERE)tdfh_mcu.c
 HDRS := $(HERE)tdfh_proto.h $(HERE)tdfh_mcu.h $(HERE)tests/testutil.h
 
-.PHONY: test asan board-check sitl firmware clean
+.PHONY: test asan board-check sitl libmcu firmware clean
 
 $(BUILD)/test_vectors: $(HERE)tests/test_vectors.c $(CORE) $(HDRS)
 	@mkdir -p $(BUILD)
@@ -55,6 +58,14 @@ $(BUILD)/tdfh-sitl: $(SITL_SRC) $(HERE)board/board.h $(HERE)tdfh_proto.h $(HERE)
 	$(CC) $(CFLAGS) $(WARN) -I$(HERE) -o $@ $(SITL_SRC)
 
 sitl: $(BUILD)/tdfh-sitl
+
+LIB_SRC := $(CORE) $(HERE)host/tdfh_layout.c
+
+$(BUILD)/libtdfh_mcu.so: $(LIB_SRC) $(HERE)tdfh_proto.h $(HERE)tdfh_mcu.h
+	@mkdir -p $(BUILD)
+	$(CC) $(CFLAGS) $(WARN) -fPIC -shared -I$(HERE) -o $@ $(LIB_SRC)
+
+libmcu: $(BUILD)/libtdfh_mcu.so
 
 ARM_CC ?= arm-none-eabi-gcc
 ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -std=c99 -O2 -g \

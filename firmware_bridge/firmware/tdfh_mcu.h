@@ -3,8 +3,11 @@
  * ESC-calibration mode, the encoder-stuck detector, and the frames the MCU sends.
  *
  * Portable C99 with no hardware access: the board layer (board/) feeds it bytes, encoder counts,
- * the e-stop input and a 1 ms tick, and writes its outputs to the PWM timers. The HIL emulator
- * (hil/mcu.py) implements the same rules in Python; PROTOCOL.md states them.
+ * the e-stop input and a 1 ms tick, and writes its outputs to the PWM timers. The rules exist only
+ * here; PROTOCOL.md states them. The HIL emulator runs this file as the SITL firmware, or in its
+ * own process as the host library `make libmcu` (build/libtdfh_mcu.so) through ctypes: its mirror
+ * of these structs, hil/mcu_core.py, is checked against host/tdfh_layout.c at load, so a change
+ * here must be followed there.
  *
  * Output rules (SPEC section 6):
  * - The ESC outputs are 800 us (the zero command) unless armed or calibrating. The PWM signal is

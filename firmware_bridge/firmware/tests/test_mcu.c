@@ -1,5 +1,5 @@
-/* The MCU side against firmware_bridge/mcu_scenarios.txt (the HIL emulator's Python twin runs the
- * same file). Also checks, on every tick of every scenario, that the ESC outputs never leave
+/* The MCU side against firmware_bridge/mcu_scenarios.txt (tests/test_protocol.py runs the same
+ * file through the emulator's ctypes binding of this core, hil/mcu_core.py). Also checks, on every tick of every scenario, that the ESC outputs never leave
  * 800..2000 us and the servo never leaves 500..2500 us: the PWM signal is never switched off.
  * usage: test_mcu PATH/mcu_scenarios.txt */
 #define _POSIX_C_SOURCE 200809L

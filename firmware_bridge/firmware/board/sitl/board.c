@@ -3,6 +3,10 @@
  * simulated world of the HIL emulator (hil/sitl.py) around it. Not real-time side: this is the board.
  *
  *   tick      CLOCK_MONOTONIC, absolute deadlines (clock_nanosleep TIMER_ABSTIME, next += 1 ms);
+ *             TDFH_SITL_DRIFT_PPB (signed, at most 1e7 either way) makes the board's crystal run
+ *             at (1 + ppb 1e-9) of the host clock: each tick is 1 ms / (1 + ppb 1e-9) of host time,
+ *             exactly (a remainder is carried from tick to tick), and micros still counts 1000 per
+ *             tick, as a timer clocked by that crystal does;
  *             a host up to 100 ms late runs the missed ticks 0.25 ms apart; beyond that they are
  *             skipped and counted (the MCU's clock pauses with its host, as the Python MCU's does)
  *   lockstep  the firmware never runs far ahead of its world: before tick k it waits for the world's
@@ -16,7 +20,7 @@
  *   world     TDFH_SITL_WORLD=FD: an inherited AF_UNIX SOCK_SEQPACKET socket (see below); unset:
  *             a still world (counts 0, e-stop closed, no encoder fault)
  *   config    TDFH_SITL_WD_MS, TDFH_SITL_ENC_STUCK_MS, TDFH_SITL_CPR, TDFH_SITL_SEQ0 override main.c's
- *             defaults
+ *             defaults (TDFH_SITL_T0_US and TDFH_SITL_DRIFT_PPB: the clock, above)
  *   CAN       none (board_can_* receive and send nothing); watchdog: none (the host has its own)
  *
  * The world link, one datagram per message, little-endian:
@@ -55,6 +59,8 @@
 #define WORLD_AHEAD 4u
 #define WORLD_IN_LEN 12
 #define WORLD_OUT_LEN 24
+#define DRIFT_PPB_MAX 10000000L
+#define PPB 1000000000LL
 
 static int serial_fd = -1, world_fd = -1;
 static struct timespec deadline, last_tick;
@@ -62,6 +68,8 @@ static int tick_due;
 static uint32_t tick_count, t0_us, world_count, skipped, rx_bytes;
 static int32_t enc_pitch, enc_yaw;
 static int estop_open, enc_fault;
+/* one tick in host ns is PERIOD_NS * PPB / drift_den: whole ns per tick, the remainder carried */
+static long long drift_den = PPB, drift_acc;
 
 static void die(const char *what)
 {
@@ -85,6 +93,32 @@ static unsigned long env_num(const char *name, unsigned long lo, unsigned long h
     return v;
 }
 
+static long env_signed(const char *name, long lo, long hi)
+{
+    const char *s = getenv(name);
+    char *end;
+    long v;
+    if (!s || !*s)
+        return 0;
+    errno = 0;
+    v = strtol(s, &end, 10);
+    if (errno || *end || v < lo || v > hi) {
+        fprintf(stderr, "sitl: %s=%s (allowed: %ld to %ld)\n", name, s, lo, hi);
+        exit(2);
+    }
+    return v;
+}
+
+/* host ns to the next tick's deadline */
+static long tick_ns(void)
+{
+    long long step;
+    drift_acc += (long long)PERIOD_NS * PPB;
+    step = drift_acc / drift_den;
+    drift_acc -= step * drift_den;
+    return (long)step;
+}
+
 void board_config(tdfh_mcu_config_t *cfg)
 {
     cfg->wd_ms = (uint16_t)env_num("TDFH_SITL_WD_MS", 1, 255, cfg->wd_ms);
@@ -92,6 +126,7 @@ void board_config(tdfh_mcu_config_t *cfg)
     cfg->pitch_cpr = cfg->yaw_cpr = (uint32_t)env_num("TDFH_SITL_CPR", 16, 16777215, cfg->pitch_cpr);
     cfg->seq0 = (uint16_t)env_num("TDFH_SITL_SEQ0", 0, 65535, cfg->seq0);
     t0_us = (uint32_t)env_num("TDFH_SITL_T0_US", 0, 4294967295ul, 0);
+    drift_den = PPB + env_signed("TDFH_SITL_DRIFT_PPB", -DRIFT_PPB_MAX, DRIFT_PPB_MAX);
 }
 
 static void set_raw(int fd)
@@ -211,7 +246,7 @@ int board_tick_pending(void)
         tick_due = 0;
         return 1;
     }
-    deadline.tv_nsec += PERIOD_NS;
+    deadline.tv_nsec += tick_ns();
     if (deadline.tv_nsec >= 1000000000L) {
         deadline.tv_nsec -= 1000000000L;
         deadline.tv_sec++;
