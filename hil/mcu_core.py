@@ -172,13 +172,23 @@ class McuCore:
         self._cfg = McuConfig(wd_ms, enc_stuck_ms, status_period_ms, servo_center_us, pitch_cpr, yaw_cpr,
                               seq0 & 0xFFFF)
         lib.tdfh_mcu_init(byref(self.s), byref(self._cfg), seed & 0xFFFFFFFF)
+        # preallocated: the structs, their byref()s, their sub-structure views and the C functions,
+        # so that a tick or a message costs one foreign call and a few field reads
         self._ps = byref(self.s)
         self._msg = Msg()
         self._reply = Msg()
         self._sensor = Msg()
+        self._pmsg, self._preply, self._psensor = byref(self._msg), byref(self._reply), byref(self._sensor)
+        self._cmd = self._msg.u.command
+        self._ss = self._sensor.u.sensor
+        self._out = self.s.out
         self._buf = (c_uint8 * 16)()         # TDFH_MAX_PAYLOAD
         self._hello_req = Msg(type=codec.HELLO_REQ)
         self._hello_req.u.hello_req_proto = codec.PROTOCOL_VERSION
+        self._f_tick = lib.tdfh_mcu_tick
+        self._f_msg = lib.tdfh_mcu_on_message
+        self._f_status = lib.tdfh_mcu_status
+        self._status_period = status_period_ms
         self.flags = 0             # the flags of the last SENSOR frame
         self.frame_seq = 0         # the sequence number of the last SENSOR frame
 
@@ -188,7 +198,7 @@ class McuCore:
         self._lib.tdfh_mcu_on_bad_frame(self._ps)
 
     def _payload(self, m: Msg) -> bytes:
-        n = self._lib.tdfh_pack(byref(m), self._buf)
+        n = self._lib.tdfh_pack(m, self._buf)
         p = bytes(self._buf[:n])
         if m.type == codec.HELLO and self.proto != codec.PROTOCOL_VERSION:
             p = p[:1] + bytes([self.proto & 0xFF]) + p[2:]
@@ -198,54 +208,64 @@ class McuCore:
         """Any decoded payload from the host (type byte first); returns the reply payload, if any.
         Tick side."""
         payload = bytes(payload)
-        if self._lib.tdfh_unpack(payload, len(payload), byref(self._msg)) != 0:
+        if self._lib.tdfh_unpack(payload, len(payload), self._pmsg) != 0:
             self.on_bad_frame()
             return None
-        if self._lib.tdfh_mcu_on_message(self._ps, byref(self._msg), byref(self._reply)):
+        if self._f_msg(self._ps, self._pmsg, self._preply):
             return self._payload(self._reply)
         return None
 
     def on_command(self, mr: int, tr: int, servo: int, armed: bool, reserved: int = 0) -> bool:
         """A decoded COMMAND. Returns True when it was valid (it fed the watchdog). Tick side."""
-        m = self._msg
-        m.type = codec.COMMAND
-        c = m.u.command
-        c.seq, c.mr_us, c.tr_us, c.servo_us, c.armed, c.reserved = 0, mr, tr, servo, 1 if armed else 0, reserved
-        ok = self.s.rx_ok
-        self._lib.tdfh_mcu_on_message(self._ps, byref(m), byref(self._reply))
-        return self.s.rx_ok != ok
+        self._msg.type = codec.COMMAND
+        c = self._cmd
+        c.mr_us, c.tr_us, c.servo_us, c.armed, c.reserved = mr, tr, servo, 1 if armed else 0, reserved
+        s = self.s
+        ok = s.rx_ok
+        self._f_msg(self._ps, self._pmsg, self._preply)
+        return s.rx_ok != ok
 
     def hello(self) -> bytes:
         """The HELLO payload this MCU answers a HELLO_REQ with (its boot HELLO too)."""
-        self._lib.tdfh_mcu_on_message(self._ps, byref(self._hello_req), byref(self._reply))
+        self._f_msg(self._ps, byref(self._hello_req), self._preply)
         return self._payload(self._reply)
 
     # ------------------------------------------------------------------ the 1 ms tick (tick side)
     def tick(self, pitch: int, yaw: int, estop_open: bool = False, enc_hw_fault: bool = False,
              t_us: int = 0) -> int:
         """One tick: latches, watchdog, outputs, and the SENSOR flags (returned). Tick side."""
-        self._lib.tdfh_mcu_tick(self._ps, t_us & 0xFFFFFFFF, pitch, yaw, 1 if estop_open else 0,
-                                1 if enc_hw_fault else 0, byref(self._sensor))
-        s = self._sensor.u.sensor
-        self.flags = s.flags
+        self._f_tick(self._ps, t_us & 0xFFFFFFFF, pitch, yaw, 1 if estop_open else 0,
+                     1 if enc_hw_fault else 0, self._psensor)
+        s = self._ss
         self.frame_seq = s.seq
-        return s.flags
+        f = self.flags = s.flags
+        return f
 
     def status(self) -> bytes | None:
         """The STATUS payload when one is due after this tick, else None. Tick side."""
-        if self._lib.tdfh_mcu_status(self._ps, byref(self._reply)):
+        p = self._status_period          # the C's rule, asked only when it can be due
+        if p and self.s.now_ms % p == 0 and self._f_status(self._ps, self._preply):
             return self._payload(self._reply)
         return None
 
     def status_due(self) -> bool:
-        return bool(self.s.cfg.status_period_ms) and self.s.now_ms % self.s.cfg.status_period_ms == 0
+        p = self._status_period
+        return bool(p) and self.s.now_ms % p == 0
 
     # ------------------------------------------------------------------ state the emulator reads
     def __getattr__(self, name):
-        # the C state's fields by name (armed, wd_trips, rx_ok, rx_bad, now_ms, last_cmd_ms, ...)
+        # the C state's other fields by name (rx_ok, now_ms, last_cmd_ms, rng, ...)
         if name != "s" and "s" in self.__dict__ and name in _STATE_FIELDS:
             return getattr(self.s, name)
         raise AttributeError(name)
+
+    @property
+    def cal_state(self) -> int:
+        return self.s.cal_state
+
+    @property
+    def wd_trips(self) -> int:
+        return self.s.wd_trips
 
     @property
     def seq(self) -> int:
@@ -265,19 +285,19 @@ class McuCore:
 
     @property
     def out_mr(self) -> int:
-        return self.s.out.mr_us
+        return self._out.mr_us
 
     @property
     def out_tr(self) -> int:
-        return self.s.out.tr_us
+        return self._out.tr_us
 
     @property
     def out_servo(self) -> int:
-        return self.s.out.servo_us
+        return self._out.servo_us
 
     @property
     def outputs_zero(self) -> bool:
-        return self.s.out.mr_us == codec.ESC_ZERO_US and self.s.out.tr_us == codec.ESC_ZERO_US
+        return self._out.mr_us == codec.ESC_ZERO_US and self._out.tr_us == codec.ESC_ZERO_US
 
 
-_STATE_FIELDS = frozenset(n for n, _ in McuState._fields_) - {"cfg", "out", "cmd", "seq", "armed"}
+_STATE_FIELDS = frozenset(n for n, _ in McuState._fields_) - {"cfg", "out", "cmd", "seq", "armed", "cal_state", "wd_trips"}

@@ -227,7 +227,7 @@ class SitlEmulator(SerialEmulator):
             self._send_world(INPUTS)
 
     def _fault_report(self, f: Fault) -> dict:
-        """As the Python MCU's, with ``outputs_zero_ticks``: firmware ticks from the fault to the
+        """As the in-process MCU's, with ``outputs_zero_ticks``: firmware ticks from the fault to the
         first tick whose ESC widths were both 800 us, and ``zero_command_ticks``: to the tick whose
         receive took the host's first zero command (the MCU's clock, which a loaded host slows)."""
         return {**super()._fault_report(f), "outputs_zero_ticks": getattr(f, "zero_ticks", None),

@@ -86,7 +86,7 @@ def test_a_short_case3_flight_over_the_firmware_ends_as_the_lockstep_sim(tmp_pat
     h = out["backend_health"]
     assert h["hello_ok"] and h["mcu_resets"] == 0 and h["duplicates"] == 0 and h["decoder"]["bad"] == 0
     # every frame the firmware sent arrived (lost counts sequence gaps); a tick whose frame came late
-    # waits it out (a frame timeout), more often than with the Python MCU: one more process is in the
+    # waits it out (a frame timeout), more often than with the in-process MCU: one more process is in the
     # way here (docs/hil.md, the figures)
     assert h["lost"] == 0 and h["overflow"] <= 0.005 * h["samples"]
     assert h["samples"] >= 0.8 * out["ticks"]

@@ -8,7 +8,7 @@
  *             exactly (a remainder is carried from tick to tick), and micros still counts 1000 per
  *             tick, as a timer clocked by that crystal does;
  *             a host up to 100 ms late runs the missed ticks 0.25 ms apart; beyond that they are
- *             skipped and counted (the MCU's clock pauses with its host, as the Python MCU's does)
+ *             skipped and counted (the MCU's clock pauses with its host, as the in-process MCU's does)
  *   lockstep  the firmware never runs far ahead of its world: before tick k it waits for the world's
  *             answer to tick k-5 at least, at most 100 ms (then the tick runs on the last counts);
  *             the inputs of a tick are the newest the world has sent
