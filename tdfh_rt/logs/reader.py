@@ -444,16 +444,45 @@ def _run_open_loop(ticks, controller, prev_state=None):
 
 
 def _first_difference(ticks, controller, prev_state=None):
-    """(ACTIVE ticks checked, the first one whose commands differ from the logged ones, or None)."""
+    """(ACTIVE ticks checked, the first one whose commands differ from the logged ones, or None).
+
+    The same check as ``_run_open_loop`` followed by a comparison of each tick's outputs, in one
+    loop on local names: ``replay --verify`` runs it on every tick of a log (docs/logging.md)."""
     n = 0
-    for d, out in _run_open_loop(ticks, controller, prev_state):
+    step = controller.step
+    for d in ticks:
+        state = d["state"]
+        if state != 2:
+            prev_state = state
+            continue
+        if prev_state != 2:
+            controller.reset()
+        prev_state = 2
         n += 1
-        logged = tuple(d[k] for k in _COMPARED)
-        if out is None or any(not (a == b or (a != a and b is None)) for a, b in zip(out, logged)):
-            diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
-                     zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
-            return n, {"seq": d["seq"], "t": d["t"], "fields": diffs}
+        if not (d.get("flags") or 0) & FLAG_HELD:
+            theta = d["theta"]
+            psi = d["psi"]
+            if theta is None or psi is None:
+                return n, _difference(d, None)
+            step(theta, psi, d["theta_ref"], d["theta_ref_d"], d["theta_ref_dd"], d["psi_ref"],
+                 d["psi_ref_d"], d["psi_ref_dd"], d["phi"])
+        # held (no new MCU sample): the controller did not step, the command was held
+        u1, u2 = controller.u_theta, controller.u_psi
+        r1, r2 = controller.u_theta_raw, controller.u_psi_raw
+        if u1 == d["u_theta"] and u2 == d["u_psi"] and r1 == d["u_theta_raw"] and r2 == d["u_psi_raw"]:
+            continue
+        out = (u1, u2, r1, r2)
+        if any(not (a == b or (a != a and b is None)) for a, b in zip(out, (d[k] for k in _COMPARED))):
+            return n, _difference(d, out)
     return n, None
+
+
+def _difference(d, out):
+    """The first difference of ``_first_difference``: the tick and its differing fields."""
+    logged = tuple(d[k] for k in _COMPARED)
+    diffs = {k: {"logged": lv, "replayed": rv} for k, lv, rv in
+             zip(_COMPARED, logged, out or (None,) * 4) if lv != rv}
+    return {"seq": d["seq"], "t": d["t"], "fields": diffs}
 
 
 def _stepped(d) -> bool:

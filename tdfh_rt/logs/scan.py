@@ -22,6 +22,7 @@ ATTACHMENT, ATTACHMENT_INDEX, STATISTICS, METADATA, METADATA_INDEX, SUMMARY_OFFS
 _REC = struct.Struct("<BQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")          # start, end, uncompressed size, uncompressed crc
 _MSG_HEAD = struct.Struct("<HIQQ")            # channel id, sequence, log time, publish time
+_MSG_REC = struct.Struct("<BQHIQQ")           # a whole Message record's head: opcode, length, _MSG_HEAD
 _FOOTER_LEN = 9 + 20                          # Footer record: summary_start, summary_offset_start, crc
 #: records the walk may resynchronise on (each is checked to parse exactly)
 _RESYNC = (CHUNK, MESSAGE_INDEX, METADATA, DATA_END)
@@ -172,7 +173,8 @@ def _decompress(comp: str, data: bytes, usize: int) -> bytes:
 
 
 def _chunk(b, o: int, end: int, records: bool = True):
-    """Decompress and check one chunk; returns (start, end, records) or raises ValueError. With
+    """Decompress and check one chunk; returns (start, end, messages, schemas and channels) or
+    raises ValueError. With
     ``records=False`` a chunk whose CRC matches is not parsed further (it holds what was written)."""
     start, stop, usize, crc, comp, q, e = _chunk_parts(b, o, end)
     if usize > 1 << 31:
@@ -186,10 +188,24 @@ def _chunk(b, o: int, end: int, records: bool = True):
     if crc and zlib.crc32(raw) != crc:
         raise ValueError("CRC mismatch")
     if crc and not records:
-        return start, stop, []
-    records = []
+        return start, stop, [], []
+    msgs = []          # (channel id, sequence, log time, publish time, data), in file order
+    others = []        # (opcode, parsed) of the schemas and channels
+    take = msgs.append
+    head = _MSG_REC.unpack_from
+    hsize = _MSG_REC.size
     p, n = 0, len(raw)
     while p < n:
+        if raw[p] == MESSAGE and p + hsize <= n:     # the common record: one unpack
+            _, ln, cid, seq, lt, pt = head(raw, p)
+            stop_r = p + 9 + ln
+            if ln < _MSG_HEAD.size:
+                raise ValueError("a message record is too short")
+            if stop_r > n:
+                raise ValueError("a record inside the chunk runs past it")
+            take((cid, seq, lt, pt, raw[p + hsize:stop_r]))
+            p = stop_r
+            continue
         if p + 9 > n:
             raise ValueError("a record inside the chunk is cut")
         op, ln = _REC.unpack_from(raw, p)
@@ -198,16 +214,13 @@ def _chunk(b, o: int, end: int, records: bool = True):
             raise ValueError("a record inside the chunk runs past it")
         stop_r = p + ln
         if op == MESSAGE:
-            if ln < _MSG_HEAD.size:
-                raise ValueError("a message record is too short")
-            cid, seq, lt, pt = _MSG_HEAD.unpack_from(raw, p)
-            records.append((MESSAGE, (cid, seq, lt, pt, raw[p + _MSG_HEAD.size:stop_r])))
-        elif op == SCHEMA:
-            records.append((SCHEMA, _schema(raw, p, stop_r)))
+            raise ValueError("a message record is too short")
+        if op == SCHEMA:
+            others.append((SCHEMA, _schema(raw, p, stop_r)))
         elif op == CHANNEL:
-            records.append((CHANNEL, _channel(raw, p, stop_r)))
+            others.append((CHANNEL, _channel(raw, p, stop_r)))
         p = stop_r
-    return start, stop, records
+    return start, stop, msgs, others
 
 
 def _exact(b, op: int, o: int, end: int):
@@ -322,10 +335,10 @@ def scan(data, messages: bool = True, sink=None) -> Scan:
         try:
             if op == CHUNK:
                 s.chunks += 1
-                _, _, records = _chunk(b, body, end, messages)
+                _, _, msgs, others = _chunk(b, body, end, messages)
                 if not _CHUNK_HEAD.unpack_from(b, body)[3]:
                     s.unchecked += 1
-                _take(s, records)
+                _take(s, msgs, others)
                 s.chunks_ok += 1
             elif op == METADATA:
                 s.metadata.append(_metadata(b, body, end))
@@ -339,7 +352,7 @@ def scan(data, messages: bool = True, sink=None) -> Scan:
                 if ln < _MSG_HEAD.size:
                     raise ValueError("a message record is too short")
                 cid, seq, lt, pt = _MSG_HEAD.unpack_from(b, body)
-                _take(s, [(MESSAGE, (cid, seq, lt, pt, bytes(b[body + _MSG_HEAD.size:end])))])
+                _take(s, [(cid, seq, lt, pt, bytes(b[body + _MSG_HEAD.size:end]))], ())
             elif op == DATA_END:
                 if ln != 4:
                     raise ValueError("DataEnd length")
@@ -385,12 +398,9 @@ def _damaged(s: Scan, pos: int, length: int, what: str, **kw) -> None:
     s.before_damage.append(s.n_messages)
 
 
-def _take(s: Scan, records) -> None:
-    msgs = []
-    for op, val in records:
-        if op == MESSAGE:
-            msgs.append(val)
-        elif op == SCHEMA:
+def _take(s: Scan, msgs: list, others) -> None:
+    for op, val in others:
+        if op == SCHEMA:
             s.schemas.setdefault(val[0], val[1])
         else:
             s.channels.setdefault(val[0], val[1])
