@@ -9,7 +9,6 @@ logging. The channels, the crash safety and why JSON are in docs/logging.md.
 from __future__ import annotations
 
 import json
-import math
 import os
 import socket
 import subprocess
@@ -21,6 +20,7 @@ import orjson
 from tdfh_rt import __version__
 from tdfh_rt import ipc
 from tdfh_rt.states import FAILSAFE_REASONS
+from tdfh_rt.logs.mcapwrite import LeanWriter
 from tdfh_rt.logs.scan import writer_crcs
 from tdfh_rt.sidecar import foxglove as viz
 from tdfh_rt.sidecar.process import SidecarError
@@ -32,6 +32,9 @@ CONFIG_TOPIC = "/tdfh/config"
 SUMMARY_META = "tdfh-rt-summary"
 FLAG_NULLS = 256
 LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples) events at most
+#: zstd level of the log's chunks: level 1 compressed the ticks of a 150 s run twice as fast as
+#: the library's default 3, and smaller (docs/logging.md)
+ZSTD_LEVEL = 1
 #: the loop puts the index of the failsafe reason (tdfh_rt.states.FAILSAFE_REASONS) in flags bits 10-15
 REASON_SHIFT = 10
 
@@ -132,16 +135,21 @@ class McapLogger:
     def __init__(self, path: str, config: dict, metadata: dict, *, chunk_size: int = 256 * 1024,
                  compression: str = "zstd", flush_interval: float = 1.0, reasons=(),
                  replace: bool = True, unique: bool = False, period: float = 0.001) -> None:
-        from mcap.writer import CompressionType, Writer  # lazy: mcap, off the run start-up
-
+        if compression not in ("zstd", "lz4", "none"):
+            raise SidecarError(f"log compression {compression!r} (allowed: zstd, lz4, none)")
         self.reasons = tuple(reasons)
         self._f, p = create_log_file(path, replace=replace, unique=unique)
         self.path = str(p)
         self._created = not replace
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}[compression]
-        # the data section's CRC lets ``log info`` see damage outside the chunks too
-        self.w = Writer(self._f, chunk_size=chunk_size, compression=comp, **writer_crcs(Writer))
+        if compression == "lz4":
+            from mcap.writer import CompressionType, Writer  # lazy: mcap, only for lz4 chunks
+            # the data section's CRC lets ``log info`` see damage outside the chunks too
+            self.w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.LZ4,
+                            **writer_crcs(Writer))
+        else:
+            # the same file as mcap's Writer, a fifth of its cost per message (docs/logging.md)
+            self.w = LeanWriter(self._f, chunk_size=chunk_size, compression=compression,
+                                level=ZSTD_LEVEL)
         self.w.start(profile="", library=f"tdfh-rt {__version__}")
         tick = self.w.register_schema("tdfh.Tick", "jsonschema", json.dumps(tick_schema()).encode())
         ev = self.w.register_schema("tdfh.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
@@ -172,7 +180,7 @@ class McapLogger:
         self._last_tloop = 0.0
         self._last_state = None
         self._names = ipc.FIELD_NAMES
-        self._float_idx = [i for i, (_, code) in enumerate(ipc.RECORD_FIELDS) if code not in _INT]
+        self._state_names = tuple(ipc.STATE_NAMES)
         self._i_seq = ipc.FIELD_INDEX["seq"]
         self._i_state = ipc.FIELD_INDEX["state"]
         self._i_flags = ipc.FIELD_INDEX["flags"]
@@ -230,59 +238,65 @@ class McapLogger:
 
     def _consume(self, records) -> None:
         names = self._names
-        fidx = self._float_idx
-        i_seq, i_state, i_flags, i_tloop = self._i_seq, self._i_state, self._i_flags, self._i_tloop
+        i_seq, i_state, i_flags, i_tloop, i_sseq = (self._i_seq, self._i_state, self._i_flags,
+                                                    self._i_tloop, self._i_sseq)
         add = self.w.add_message
         ch = self.ch_tick
         t0 = self.t0_ns
         dumps = self._encode
-        isfinite = math.isfinite
-        for r in records:
-            seq = r[i_seq]
-            if self._last_seq is not None and seq != self._last_seq + 1:
-                n = seq - self._last_seq - 1
-                if n > 0 and r[i_flags] & ipc.FLAG_OVERRUN:
-                    # the loop woke late and skipped these slots: no tick ran, nothing is missing
-                    self.skipped += 1
-                    self.skipped_ticks += n
-                    self._event(seq, r[i_tloop], "overrun", f"{n} slot(s) skipped after a late wake")
-                else:
-                    self.gaps += 1
-                    self.missing += n
-                    self._event(seq, r[i_tloop], "drop", f"{n} record(s) missing")
-            self._last_seq = seq
-            self._last_tloop = r[i_tloop]
-            ss = r[self._i_sseq]
-            if self._last_sseq is not None and ss != self._last_sseq:
-                d = (ss - self._last_sseq) & 0xFFFFFFFF
-                if 1 < d < 0x10000:          # not a restart of the MCU's counters
-                    self._lost_pending += d - 1
-                    self.samples_lost += d - 1
-            self._last_sseq = ss
-            if self._lost_pending and r[i_tloop] - self._lost_since >= LINK_EVENT_EVERY:
-                self._link_event(seq, r[i_tloop])
-            state = r[i_state]
-            if state != self._last_state:
-                name = ipc.STATE_NAMES[state] if state < len(ipc.STATE_NAMES) else str(state)
-                if state == ipc.STATE_FAILSAFE:
-                    code = r[i_flags] >> REASON_SHIFT
-                    why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
-                    self._event(seq, r[i_tloop], "failsafe", why)
-                self._event(seq, r[i_tloop], "state", name)
-                self._last_state = state
-            d = dict(zip(names, r))
-            bad = False
-            for i in fidx:
-                if not isfinite(r[i]):
-                    d[names[i]] = None
-                    bad = True
-            if bad:
-                d["flags"] = r[i_flags] | FLAG_NULLS
-                self.nulls += 1
-            d["state_name"] = ipc.STATE_NAMES[state] if state < len(ipc.STATE_NAMES) else str(state)
-            ns = t0 + int(r[i_tloop] * 1e9)
-            add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=dumps(d))
-            self.messages += 1
+        state_names = self._state_names
+        n_states = len(state_names)
+        last_seq, last_sseq, last_state = self._last_seq, self._last_sseq, self._last_state
+        try:
+            for r in records:
+                seq = r[i_seq]
+                t_loop = r[i_tloop]
+                if last_seq is not None and seq != last_seq + 1:
+                    n = seq - last_seq - 1
+                    if n > 0 and r[i_flags] & ipc.FLAG_OVERRUN:
+                        # the loop woke late and skipped these slots: no tick ran, nothing is missing
+                        self.skipped += 1
+                        self.skipped_ticks += n
+                        self._event(seq, t_loop, "overrun", f"{n} slot(s) skipped after a late wake")
+                    else:
+                        self.gaps += 1
+                        self.missing += n
+                        self._event(seq, t_loop, "drop", f"{n} record(s) missing")
+                last_seq = seq
+                self._last_tloop = t_loop
+                ss = r[i_sseq]
+                if last_sseq is not None and ss != last_sseq:
+                    d = (ss - last_sseq) & 0xFFFFFFFF
+                    if 1 < d < 0x10000:          # not a restart of the MCU's counters
+                        self._lost_pending += d - 1
+                        self.samples_lost += d - 1
+                last_sseq = ss
+                if self._lost_pending and t_loop - self._lost_since >= LINK_EVENT_EVERY:
+                    self._link_event(seq, t_loop)
+                state = r[i_state]
+                if state != last_state:
+                    name = state_names[state] if state < n_states else str(state)
+                    if state == ipc.STATE_FAILSAFE:
+                        code = r[i_flags] >> REASON_SHIFT
+                        why = self.reasons[code] if 0 < code < len(self.reasons) else "unknown"
+                        self._event(seq, t_loop, "failsafe", why)
+                    self._event(seq, t_loop, "state", name)
+                    last_state = state
+                d = dict(zip(names, r))
+                d["state_name"] = state_names[state] if state < n_states else str(state)
+                data = dumps(d)
+                # orjson writes NaN and the infinities as null, and no other field can be null
+                # (integers, and state_name is one of the state names): a non-finite value is
+                # the rare case, flagged and written again
+                if b"null" in data:
+                    d["flags"] = r[i_flags] | FLAG_NULLS
+                    data = dumps(d)
+                    self.nulls += 1
+                ns = t0 + int(t_loop * 1e9)
+                add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=data)
+                self.messages += 1
+        finally:
+            self._last_seq, self._last_sseq, self._last_state = last_seq, last_sseq, last_state
         now = time.monotonic()
         if now >= self._next_flush:
             self.w.flush()
