@@ -5,13 +5,12 @@ in ``tdfh_rt.cli.parser`` (docs/daemon.md lists the codes); ``TDFH_DEBUG=1`` sho
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import sys
-from importlib.metadata import entry_points
 
 from tdfh_rt import __version__
-from tdfh_rt.cli import bench, ctl, design, identify, logs, run, service, telemetry
 from tdfh_rt.cli.options import actuation_label, actuation_overrides, parse_cases
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError
@@ -108,7 +107,10 @@ def cmd_bode(args) -> int:
 
 # ------------------------------------------------------------------------------------ parser
 
-def build_parser() -> Parser:
+def build_parser(command: str | None = None) -> Parser:
+    """The whole command line, or only what ``command`` needs when it is one of this package's
+    commands (``COMMAND_MODULES``): ``tdfh-rt run`` then imports neither the other command modules
+    nor the entry points of other packages (start-up time; docs/daemon.md, "Start-up")."""
     p = Parser(prog="tdfh-rt", description="Flat filtering controller for the 2-DOF helicopter bench.")
     p.add_argument("--version", action="version", version=f"tdfh-rt {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
@@ -145,23 +147,50 @@ def build_parser() -> Parser:
     c.add_argument("file", metavar="FILE", help="config or scenario TOML to validate")
     c.set_defaults(func=cmd_check_config)
 
-    for module in COMMANDS:
-        module.register(sub)
+    if command in ("sim", "bode", "check-config"):
+        return p
+    if command in COMMAND_MODULES:
+        command_module(COMMAND_MODULES[command]).register(sub)
+        return p
+    for name in MODULE_ORDER:
+        command_module(name).register(sub)
+    from importlib.metadata import entry_points   # lazy: 40-150 ms, only for --help and other packages' commands
     for ep in entry_points(group=ENTRY_POINT_GROUP):   # other packages' commands (hil)
         ep.load()(sub)
     return p
 
 
-#: the modules that add subcommands, each with ``register(subparsers)``; heavy imports stay in
-#: their handlers so that ``--help`` imports no numpy or pydantic
-COMMANDS = (run, ctl, logs, service, identify, design, telemetry, bench)
+#: the modules of ``tdfh_rt.cli`` that add subcommands, each with ``register(subparsers)``, in
+#: the order of ``--help``; heavy imports stay in their handlers so that ``--help`` imports no
+#: numpy or pydantic
+MODULE_ORDER = ("run", "ctl", "logs", "service", "identify", "design", "telemetry", "bench")
+#: command -> the module that registers it (``build_parser`` imports only that one)
+COMMAND_MODULES = {"run": "run", "ctl": "ctl", "log": "logs", "replay": "logs", "report": "logs",
+                   "service": "service", "identify": "identify", "tune": "design", "study": "design",
+                   "keygen": "telemetry", "calibrate": "bench", "check": "bench"}
 #: the entry-point group through which another installed package adds a command (``register(sub)``)
 ENTRY_POINT_GROUP = "tdfh_rt.commands"
 
 
+def command_module(name: str):
+    """``tdfh_rt.cli.<name>``, one of ``MODULE_ORDER``, imported on first use."""
+    return importlib.import_module(f"tdfh_rt.cli.{name}")
+
+
+def __getattr__(name: str):
+    """``COMMANDS`` (the command modules, imported) and each command module by name, on demand."""
+    if name == "COMMANDS":
+        return tuple(command_module(m) for m in MODULE_ORDER)
+    if name in MODULE_ORDER:
+        return command_module(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    first = args[0] if args and not args[0].startswith("-") else None
     try:
-        parser = build_parser()       # imports the command modules: Ctrl-C can land here
+        parser = build_parser(first)   # imports the command modules: Ctrl-C can land here
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
