@@ -66,6 +66,9 @@ class RunPlan:
     choices: list | None = None            # what MAV_CMD_USER_1 may select (with telemetry)
     foxglove: tuple | None = None          # (host, port) or None
     say: Callable[[str], None] = lambda line: None   # the operator's notes (stale blocks, RT setup)
+    #: a sidecar interpreter started early (``tdfh_rt.sidecar.process.launch``), or None: ``run``
+    #: configures it, or ends it when the start is refused before the sidecar step
+    sidecar_launch: object = None
 
 
 @dataclass
@@ -170,7 +173,7 @@ def _start_sidecar(plan: RunPlan, parts: _Parts, consumers: list) -> None:
         raise SetupError(f"cannot create the folder of '{plan.socket_path}': {e.strerror}",
                          where="--ctl-socket") from None
     parts.sidecar = Sidecar(parts.ring, parts.mailbox, socket_path=plan.socket_path,
-                            consumers=consumers, cpus=None)
+                            consumers=consumers, cpus=None, launched=plan.sidecar_launch)
     parts.sidecar.start()
     if plan.log_path is not None and not plan.log_named:
         d = plan.cfg.daemon
@@ -228,6 +231,8 @@ def _shut_down(plan: RunPlan, parts: _Parts, refused: bool) -> tuple[dict, tuple
         loop.send_zero()
     else:
         _zero(plan.backend)
+    if plan.sidecar_launch is not None:
+        plan.sidecar_launch.discard()     # not taken (refused before the sidecar step): end it
     try:
         plan.backend.close()
     except Exception:

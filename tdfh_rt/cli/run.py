@@ -12,7 +12,7 @@ from tdfh_rt.errors import EXIT_FAILSAFE, EXIT_OK, UsageError
 from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
 from tdfh_rt.rt import sdnotify
 from tdfh_rt.sidecar import foxglove
-from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
+from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket, launch
 
 
 def register(sub) -> None:
@@ -87,6 +87,26 @@ def _validate(args, cfg, scen):
 
 
 def cmd_run(args) -> int:
+    # the sidecar's interpreter starts first: it imports what it runs on the other core while this
+    # process imports and validates the config (docs/daemon.md, "Start-up"); a refused start ends it
+    early = launch(_sidecar_modules(args))
+    try:
+        return _run(args, early)
+    finally:
+        early.discard()        # a no-op once the daemon took it
+
+
+def _sidecar_modules(args) -> list:
+    """What the sidecar of this run will import (hints: a miss costs only time)."""
+    mods = ["tdfh_rt.sidecar.consumers"]
+    if not args.no_log:
+        mods += ["tdfh_rt.sidecar.mcaplog", "zstandard"]
+    if args.mavlink:
+        mods.append("tdfh_rt.sidecar.telemetry")
+    return mods
+
+
+def _run(args, early) -> int:
     from tdfh_rt import config                       # lazy: pydantic kept off --help
     from tdfh_rt import daemon                       # lazy: numpy kept off --help
 
@@ -129,7 +149,8 @@ def cmd_run(args) -> int:
         log_named=bool(args.log), log_replace=bool(args.force), status_line=not quiet,
         telemetry=tele, choices=selectable(args, cfg, scen) if tele is not None else None,
         foxglove=prepare_foxglove(args.foxglove),
-        say=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr)))
+        say=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr)),
+        sidecar_launch=early)
     summary = daemon.run(plan)
     if stats_path is not None:
         write_atomic(stats_path, json.dumps(summary["loop"], indent=1, allow_nan=False))

@@ -13,13 +13,16 @@ import collections
 import importlib
 import json
 import math
-import multiprocessing
 import os
+import pickle
 import signal
 import socket
 import stat
+import subprocess
+import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 from tdfh_rt.errors import SetupError
@@ -743,6 +746,100 @@ def _child_main(cfg: dict, conn) -> None:
         pass
 
 
+#: the sidecar interpreter's first lines (``python -c``): ignore Ctrl-C (the loop handles it), take
+#: the parent's ``sys.path`` from the pipe, then import only this module
+_BOOT = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+         "from multiprocessing.connection import Connection; conn = Connection(int(sys.argv[1])); "
+         "sys.path[:] = conn.recv(); from tdfh_rt.sidecar.process import _launched_main; "
+         "_launched_main(conn)")
+
+
+def _launched_main(conn) -> None:
+    """The sidecar interpreter after its boot lines: import the modules it was told it will need
+    while the parent validates its config, then wait for its configuration and run. A closed pipe
+    before that (the start was refused) ends it quietly."""
+    try:
+        warm = conn.recv()
+        for name in warm:
+            try:
+                importlib.import_module(name)
+            except Exception:     # a hint only: the consumer that needs it reports the error
+                pass
+        cfg = conn.recv()
+    except (EOFError, OSError):
+        return
+    _child_main(cfg, conn)
+
+
+def _interpreter_flags() -> list:
+    """The flags of this interpreter that a child should get too (-X, -W, -I...)."""
+    flags = getattr(subprocess, "_args_from_interpreter_flags", None)
+    try:
+        return list(flags()) if flags else []
+    except Exception:
+        return []
+
+
+class Launch:
+    """A sidecar interpreter started ahead of its configuration (``launch``). Lifecycle side.
+
+    A new interpreter takes a few hundred milliseconds to import what the sidecar runs; started
+    first, it does that on the other core while the loop's process reads and validates its config,
+    so ``Sidecar.start`` finds it ready. ``discard`` ends it (a refused start); a launch that is
+    never used ends by itself when its pipe closes, and when this process dies.
+    """
+
+    def __init__(self, warm=()) -> None:
+        parent, child = socket.socketpair()
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, *_interpreter_flags(), "-c", _BOOT, str(child.fileno())],
+                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL)
+        except OSError as e:
+            parent.close()
+            raise SidecarError(f"the sidecar could not start: {e.strerror or e}") from None
+        finally:
+            child.close()
+        self.conn = Connection(parent.detach())
+        self.taken = False
+        try:
+            self.conn.send(list(sys.path))
+            self.conn.send([str(m) for m in warm])
+        except OSError:
+            pass   # it died already: ``Sidecar.start`` reports it
+
+    def discard(self) -> None:
+        """End an interpreter that was not taken by a ``Sidecar`` (it holds nothing yet: no
+        socket, no file, no shared memory). Safe to call twice."""
+        if self.taken:
+            return
+        self.taken = True
+        try:
+            self.proc.kill()
+        except OSError:
+            pass
+        self.proc.wait()
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+def launch(warm=()) -> Launch:
+    """Start a sidecar interpreter now and let it import ``warm`` (module names: hints) until a
+    ``Sidecar(..., launched=...)`` configures it. Lifecycle side."""
+    return Launch(warm)
+
+
+def _wait(proc, timeout: float | None) -> bool:
+    """Wait for ``proc`` to end; False if it still runs after ``timeout``."""
+    try:
+        proc.wait(timeout=timeout)
+        return True
+    except subprocess.TimeoutExpired:
+        return False
+
+
 # --------------------------------------------------------------------------------------------------
 # the handle in the loop's process (lifecycle side only)
 # --------------------------------------------------------------------------------------------------
@@ -753,12 +850,13 @@ class Sidecar:
 
     ``ring`` and ``mailbox`` are the objects (or their shared-memory names) created by the loop
     process. ``socket_path=None`` serves no control socket; ``mailbox=None`` forwards no commands.
+    ``launched`` is an interpreter ``launch`` started earlier (else ``start`` starts one).
     """
 
     def __init__(self, ring, mailbox=None, *, socket_path: str | None = None,
                  consumers=("counting",), drain_interval: float = 0.004,
                  summary_path: str | None = None, term_grace: float = 2.0, quiet_time: float = 0.2,
-                 mailbox_timeout: float = 1.0, cpus=None) -> None:
+                 mailbox_timeout: float = 1.0, cpus=None, launched: Launch | None = None) -> None:
         consumers = list(consumers)
         for spec in consumers:
             check_consumer_spec(spec)
@@ -776,41 +874,42 @@ class Sidecar:
             "mailbox_timeout": float(mailbox_timeout),
             "cpus": sorted(cpus) if cpus else None,
         }
+        self._launched = launched
         self._proc = None
         self._conn = None
         self.summary: dict | None = None
 
     def start(self, timeout: float = 30.0) -> "Sidecar":
-        """Spawn the sidecar and wait until it is attached and listening. Raises SidecarError."""
+        """Start the sidecar (or configure the interpreter launched for it) and wait until it is
+        attached and listening. Raises SidecarError."""
         if self._proc is not None:
             raise SidecarError("the sidecar is already started")
         self._cfg["parent_pid"] = os.getpid()
-        ctx = multiprocessing.get_context("spawn")
-        parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_child_main, args=(self._cfg, child), name="tdfh-rt-sidecar",
-                           daemon=True)
-        proc.start()
-        child.close()
+        got = self._launched if self._launched is not None and not self._launched.taken else Launch()
+        got.taken = True
+        proc, parent = got.proc, got.conn
         msg = None
         try:
+            try:
+                parent.send(self._cfg)
+            except (pickle.PicklingError, TypeError, AttributeError) as e:
+                got.taken = False
+                got.discard()
+                raise SidecarError(f"the sidecar's consumers cannot be sent to it: {e}") from None
             if parent.poll(timeout):
                 msg = parent.recv()
         except (EOFError, OSError):
             msg = None
         if not isinstance(msg, dict) or not msg.get("ready"):
-            proc.join(timeout=2.0)
-            if proc.is_alive():
+            if not _wait(proc, 2.0):
                 proc.kill()
-                proc.join()
+                proc.wait()
             parent.close()
             if isinstance(msg, dict) and "error" in msg:
                 raise SidecarError(msg["error"])
-            if proc.exitcode is not None:
-                raise SidecarError(f"the sidecar exited while starting (exit code {proc.exitcode}); "
-                                   "with the spawn start method the main module must guard its entry "
-                                   "point with `if __name__ == '__main__':`")
-            raise SidecarError(f"the sidecar did not start within {timeout:g} s "
-                               f"(exit code {proc.exitcode})")
+            if proc.returncode is not None:
+                raise SidecarError(f"the sidecar exited while starting (exit code {proc.returncode})")
+            raise SidecarError(f"the sidecar did not start within {timeout:g} s")
         self._proc = proc
         self._conn = parent
         return self
@@ -821,7 +920,7 @@ class Sidecar:
 
     @property
     def alive(self) -> bool:
-        return bool(self._proc and self._proc.is_alive())
+        return bool(self._proc and self._proc.poll() is None)
 
     def stop(self, timeout: float = 10.0) -> dict:
         """Tell the sidecar to drain, close its consumers and exit; return its summary.
@@ -841,15 +940,14 @@ class Sidecar:
                 msg = self._conn.recv()
         except (EOFError, OSError):
             msg = None
-        self._proc.join(timeout=timeout)
-        if self._proc.is_alive():
+        if not _wait(self._proc, timeout):
             self._proc.kill()
-            self._proc.join()
+            self._proc.wait()
         self._conn.close()
         if isinstance(msg, dict) and "summary" in msg:
             self.summary = msg["summary"]
         else:
-            self.summary = {"exit": f"no summary from the sidecar (exit code {self._proc.exitcode})"}
+            self.summary = {"exit": f"no summary from the sidecar (exit code {self._proc.returncode})"}
         return self.summary
 
     def kill(self, why: str = "") -> dict:
@@ -861,10 +959,10 @@ class Sidecar:
             self._proc.kill()
         except OSError:
             pass
-        self._proc.join(timeout=10.0)
+        _wait(self._proc, 10.0)
         self._conn.close()
         self.summary = {"exit": f"lost: {why}" if why else "killed",
-                        "exitcode": self._proc.exitcode}
+                        "exitcode": self._proc.returncode}
         return self.summary
 
     def __enter__(self) -> "Sidecar":
