@@ -15,12 +15,17 @@ import copy
 import difflib
 import ipaddress
 import math
+import os
 import tomllib
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
+
+# pydantic reads the entry points of every installed distribution for plugins when it builds the
+# first model, at each start of the daemon (docs/daemon.md, "Start-up"); these models use none
+os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 from tdfh_rt.control import model as _model

@@ -75,7 +75,9 @@ def git_describe() -> str:
 
 
 def run_metadata(*, scenario: str, case: int, controller: str, backend: str, seed: int) -> dict:
-    return {"version": __version__, "git": git_describe(), "host": socket.gethostname(),
+    """The ``tdfh-rt`` metadata of a run's log. ``git`` is None here: ``git describe`` is a
+    process of its own, run by the logger in the sidecar, off the loop's start-up."""
+    return {"version": __version__, "git": None, "host": socket.gethostname(),
             "scenario": scenario, "case": str(case), "controller": controller, "backend": backend,
             "seed": str(seed), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
@@ -161,6 +163,8 @@ class McapLogger:
         for topic, (sname, schema, meta) in viz.topics(viz.decimation_for(period)).items():
             sid = self.w.register_schema(sname, "jsonschema", json.dumps(schema).encode())
             self._viz_ch[topic] = [self.w.register_channel(topic, "json", sid, metadata=meta), 0]
+        if "git" in metadata and metadata["git"] is None:
+            metadata = {**metadata, "git": git_describe()}
         self.w.add_metadata("tdfh-rt", {k: str(v) for k, v in metadata.items()})
         self.t0_ns = time.time_ns()
         self.viz = viz.VizTopics(self._viz_emit, period=period, t0_ns=self.t0_ns,
