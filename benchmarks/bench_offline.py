@@ -130,6 +130,16 @@ def run_startup(repeat: int, keep: str) -> dict:
     return out
 
 
+def compile_bytecode() -> bool:
+    """Compile the project's modules to bytecode first, as a user's first run leaves them: with
+    PYTHONDONTWRITEBYTECODE (CI sets it) nothing is cached, and every process start would compile
+    tdfh_rt from source, which the start-up figures would measure instead of the start-up."""
+    import compileall
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return all(compileall.compile_dir(os.path.join(root, d), quiet=1)
+               for d in ("tdfh_rt", "firmware_bridge", "hil") if os.path.isdir(os.path.join(root, d)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
@@ -137,7 +147,8 @@ def main() -> None:
     args = ap.parse_args()
     only = set(filter(None, args.only.split(",")))
     want = (lambda n: not only or n in only)
-    out = {"python": sys.version.split()[0], "machine_before": baseline.machine()}
+    out = {"python": sys.version.split()[0], "machine_before": baseline.machine(),
+           "bytecode_compiled": compile_bytecode()}
     base = baseline.measure(5, args.repeat)
     out["baseline"] = base
     bw = base["wall_median_s"]
