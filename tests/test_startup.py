@@ -124,3 +124,16 @@ def test_a_launched_sidecar_whose_consumer_fails_reports_it_and_exits():
     finally:
         ring.close()
         ring.unlink()
+
+
+def test_the_logger_fills_in_git_describe_that_the_loop_process_left_to_it(tmp_path):
+    """``run_metadata`` leaves ``git`` to the logger in the sidecar (``git describe`` is a process
+    of its own, run while the sidecar warms up): the file still carries it."""
+    from tdfh_rt.sidecar import mcaplog
+    meta = mcaplog.run_metadata(scenario="paper", case=1, controller="ffc", backend="sim://", seed=0)
+    assert meta["git"] is None
+    lg = mcaplog.McapLogger(str(tmp_path / "a.mcap"), {"config": {}}, meta)
+    lg.close()
+    with open(tmp_path / "a.mcap", "rb") as f:
+        run = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["tdfh-rt"]
+    assert run["git"] == mcaplog.git_describe() and run["git"] not in ("", "None")

@@ -8,6 +8,7 @@ logging. The channels, the crash safety and why JSON are in docs/logging.md.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import socket
@@ -61,8 +62,10 @@ class LogStopped(Exception):
     """Logging had to stop (for example a full disk); the run goes on."""
 
 
+@functools.lru_cache(maxsize=1)
 def git_describe() -> str:
-    """``git describe`` of the source tree when it is a checkout, else the package version."""
+    """``git describe`` of the source tree when it is a checkout, else the package version (once
+    per process: the tree does not change during a run)."""
     here = Path(__file__).resolve().parent.parent
     try:
         r = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty", "--tags"],
@@ -72,6 +75,12 @@ def git_describe() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     return f"v{__version__}"
+
+
+def warm_up() -> None:
+    """What a sidecar launched early does while the loop's process validates its config
+    (``tdfh_rt.sidecar.process.launch``): run ``git describe``, a process of its own. Sidecar side."""
+    git_describe()
 
 
 def run_metadata(*, scenario: str, case: int, controller: str, backend: str, seed: int) -> dict:

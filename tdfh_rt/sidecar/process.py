@@ -756,13 +756,16 @@ _BOOT = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
 
 def _launched_main(conn) -> None:
     """The sidecar interpreter after its boot lines: import the modules it was told it will need
-    while the parent validates its config, then wait for its configuration and run. A closed pipe
-    before that (the start was refused) ends it quietly."""
+    (and run their ``warm_up()``, if they have one) while the parent validates its config, then
+    wait for its configuration and run. A closed pipe before that (the start was refused) ends it
+    quietly."""
     try:
         warm = conn.recv()
         for name in warm:
             try:
-                importlib.import_module(name)
+                warm_up = getattr(importlib.import_module(name), "warm_up", None)
+                if callable(warm_up):
+                    warm_up()
             except Exception:     # a hint only: the consumer that needs it reports the error
                 pass
         cfg = conn.recv()
