@@ -12,7 +12,7 @@ from support import Emu
 END_TO_END = {"test_hil.py", "test_daemon.py", "test_logging.py", "test_identify.py", "test_bringup.py",
               "test_telemetry.py", "test_report.py", "test_firmware_c.py", "test_service.py",
               "test_sidecar.py", "test_study.py", "test_tune.py", "test_seams.py", "test_mcu_seam.py",
-              "test_readme.py", "test_container.py", "test_foxglove.py", "test_sitl.py"}
+              "test_readme.py", "test_container.py", "test_foxglove.py", "test_sitl.py", "test_startup.py"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,98 +1,17 @@
-"""Start-up and the log's writer: the lean MCAP writer writes what mcap's Writer writes, the command
-line imports only the module of the command it runs, and a sidecar interpreter launched early is
-either configured by the daemon or ended (issue: offline speed)."""
+"""Start-up through real processes: a sidecar interpreter launched early is configured by the
+daemon or ended, a refused start leaves nothing behind, and the logger fills in what the loop's
+process left to it (issue: offline speed)."""
 
 from __future__ import annotations
 
-import argparse
-import io
-import random
 import subprocess
 import sys
 
-import orjson
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
 
-from tdfh_rt.cli import main as cli_main
 from tdfh_rt.ipc import RecordRing
-from tdfh_rt.logs.mcapwrite import LeanWriter
-from tdfh_rt.logs.scan import scan, writer_crcs
 from tdfh_rt.sidecar.process import Sidecar, SidecarError, launch
-
-
-def _write(w) -> bytes:
-    """The calls the run logger makes, in its order: schemas and channels, metadata, messages on
-    two channels (one with jittered times), a flush in the middle, metadata at the end."""
-    w.start(profile="", library="tdfh-rt test")
-    s1 = w.register_schema("tdfh.Tick", "jsonschema", b'{"type":"object"}')
-    s2 = w.register_schema("tdfh.Event", "jsonschema", b'{"type":"object","title":"e"}')
-    c1 = w.register_channel("/tdfh/tick", "json", s1)
-    c2 = w.register_channel("/tdfh/events", "json", s2, metadata={"k": "v"})
-    w.add_metadata("tdfh-rt", {"version": "x", "case": "3"})
-    rnd = random.Random(7)
-    for i in range(6000):
-        ch = c2 if i % 9 == 0 else c1
-        t = 1_700_000_000_000_000_000 + i * 1_000_000 + (rnd.randint(0, 3) if ch == c2 else 0)
-        w.add_message(ch, log_time=t, data=orjson.dumps({"seq": i, "u": rnd.random()}),
-                      publish_time=t, sequence=i)
-        if i == 2500:
-            w.flush()
-    w.add_metadata("tdfh-rt-summary", {"messages": "6000"})
-    w.finish()
-
-
-@pytest.mark.parametrize("comp", ["zstd", "none"])
-def test_the_lean_writer_writes_the_bytes_of_the_mcap_library(comp):
-    """Same calls, same chunk size, the library's zstd level (3): the same file, byte for byte."""
-    ours, theirs = io.BytesIO(), io.BytesIO()
-    _write(LeanWriter(ours, chunk_size=16384, compression=comp, level=3))
-    _write(Writer(theirs, chunk_size=16384, compression=CompressionType.ZSTD if comp == "zstd"
-                  else CompressionType.NONE, **writer_crcs(Writer)))
-    assert len(ours.getvalue()) > 10000
-    assert ours.getvalue() == theirs.getvalue()
-
-
-def test_a_lean_file_at_the_log_level_reads_back_whole_with_the_library_and_the_walk():
-    f = io.BytesIO()
-    _write(LeanWriter(f, chunk_size=16384, compression="zstd", level=1))
-    f.seek(0)
-    reader = make_reader(f)
-    summary = reader.get_summary()
-    assert summary.statistics.message_count == 6000 and summary.statistics.chunk_count > 3
-    seqs = [m.sequence for _, _, m in reader.iter_messages()]
-    assert sorted(seqs) == list(range(6000))
-    s = scan(f.getvalue())
-    assert s.intact and s.data_crc == "ok" and s.summary_crc == "ok" and s.n_messages == 6000
-    with pytest.raises(ValueError, match="compression"):
-        LeanWriter(io.BytesIO(), compression="lz5")
-
-
-def test_every_command_is_registered_by_the_module_the_command_line_imports_for_it():
-    """``tdfh-rt CMD`` builds only CMD's module: the table must name the module of every command
-    the full parser has (hil comes from an entry point and takes the full build)."""
-    p = cli_main.build_parser()
-    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-    for name in cli_main.MODULE_ORDER:
-        q = argparse.ArgumentParser()
-        cli_main.command_module(name).register(q.add_subparsers())
-        for command in q._actions[-1].choices:
-            assert cli_main.COMMAND_MODULES[command] == name, command
-    own = set(sub.choices) - {"sim", "bode", "check-config", "hil"}
-    assert own == set(cli_main.COMMAND_MODULES)
-    assert cli_main.ctl in cli_main.COMMANDS
-
-
-def test_run_imports_only_its_own_command_module_and_no_entry_points():
-    code = ("import sys\nfrom tdfh_rt.cli.main import build_parser\n"
-            "p = build_parser('run')\np.parse_args(['run', '--lockstep'])\n"
-            "print(' '.join(sorted(m for m in sys.modules if m.startswith('tdfh_rt.cli.') "
-            "or m == 'importlib.metadata')))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["tdfh_rt.cli.main", "tdfh_rt.cli.options", "tdfh_rt.cli.parser",
-                                "tdfh_rt.cli.run"]
 
 
 def test_a_launched_sidecar_is_configured_by_the_sidecar_or_ended_by_discard():
