@@ -128,6 +128,7 @@ def test_fused_kernel_equals_the_object_loop_bit_for_bit(overrides):
             ref = simulate(cfg, scen, case, ctrl, kernel="reference")
             fused.pop("wall_seconds")
             ref.pop("wall_seconds")
+            assert ref.pop("kernel") == "loop" and fused.pop("kernel") in ("c", "python", "loop")
             assert fused == ref, (ctrl, case)
     # the kernel really ran (not a fallback to the object loop) for the plain controllers
     from tdfh_rt.controllers import make_controller
@@ -148,7 +149,7 @@ def test_fused_kernel_traces_what_the_daemons_loop_records(ctrl):
     ref = simulate(cfg, scen, 5, ctrl, trace_every=7, kernel="reference")
     plain = simulate(cfg, scen, 5, ctrl)
     for r in (fused, ref, plain):
-        r.pop("wall_seconds")
+        r.pop("wall_seconds"), r.pop("kernel")
     assert len(fused["trace"].t) == math.ceil(3600 / 7)
     assert fused["trace"] == ref["trace"]
     fused.pop("trace"), ref.pop("trace")
@@ -171,6 +172,7 @@ def test_fused_kernel_equals_the_loop_with_the_realistic_actuation_set(ctrl):
         fused = simulate(cfg, scen, 5, ctrl, seed=seed, trace_every=5)
         ref = simulate(cfg, scen, 5, ctrl, seed=seed, trace_every=5, kernel="reference")
         fused.pop("wall_seconds"), ref.pop("wall_seconds")
+        assert (fused.pop("kernel"), ref.pop("kernel")) == ("python", "loop")  # C: ideal bench only
         assert fused["ise_theta"] != fused["ise_theta_true"]     # the sensing really is not ideal
         assert fused["trace"] == ref["trace"], (ctrl, seed)
         fused.pop("trace"), ref.pop("trace")
@@ -190,6 +192,7 @@ def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
     a = simulate(cfg, scen, 3, "ffc", duration=0.5)
     b = simulate(cfg, scen, 3, "ffc", duration=0.5, kernel="reference")
     a.pop("wall_seconds"), b.pop("wall_seconds")
+    assert a.pop("kernel") == b.pop("kernel") == "loop"
     assert a == b
     with pytest.raises(ValueError, match="kernel"):
         simulate(cfg, scen, 3, "ffc", duration=0.01, kernel="numba")

@@ -23,10 +23,11 @@ from tdfh_rt.ipc import TickRecord
 from tdfh_rt.rt.loop import Loop
 from tdfh_rt.rt.supervisor import ACTIVE, FAILSAFE, Supervisor
 from tdfh_rt.rt.timing import SimClock
+from tdfh_rt.sim import ckernel
 from tdfh_rt.sim import kernel as fused_kernel
 from tdfh_rt.sim.plant import bench_from_config
 
-
+KERNELS = ("fused", "python", "c", "reference")
 
 
 @dataclass
@@ -141,11 +142,16 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
              trace_every: int = 0, kernel: str = "fused") -> dict:
     """Run one closed-loop simulation and return its summary (and a ``trace`` when asked).
 
-    ``kernel="fused"`` runs ``tdfh_rt.sim.kernel`` when it covers the run (the ideal bench, FFC or
-    LQR; a trace too): equal bit for bit, several times faster. ``kernel="reference"`` always runs the
-    daemon's loop. Lifecycle side (it builds the objects, then runs offline)."""
-    if kernel not in ("fused", "reference"):
-        raise ValueError(f"kernel must be 'fused' or 'reference', got {kernel!r}")
+    ``kernel="fused"`` runs the fused kernel when it covers the run (FFC or LQR without the output
+    average; a trace too), equal bit for bit and many times faster: the compiled one
+    (``tdfh_rt.sim.ckernel``, on the ideal bench) unless ``TDFH_SIM_KERNEL=python`` or no compiler,
+    else ``tdfh_rt.sim.kernel``. ``kernel="python"`` or ``"c"`` asks for one of the two (``"c"``
+    falls back to the Python kernel where it does not cover the run, and raises ``KernelError``
+    without a compiler); ``kernel="reference"`` always runs the daemon's loop. The summary's
+    ``kernel`` says which ran: ``c``, ``python`` or ``loop``. Lifecycle side (it builds the objects,
+    then runs offline)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}; got {kernel!r}")
     T = cfg.loop.period
     dur = scenario.duration if duration is None else duration
     n_ticks = int(round(dur / T))
@@ -156,18 +162,31 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
     plant = bench.plant
     sink = TraceSink(trace_every, T) if trace_every else None
     ref_th, ref_ps = scenario_references(scenario)
+    fused = kernel != "reference" and fused_kernel.supported(ctrl, bench, ref_th, ref_ps)
+    phi_of = phi_case(case)
+    lib = None
+    if fused and kernel != "python" and ckernel.supported(bench, phi_of):
+        lib = ckernel.choose("c" if kernel == "c" else None)
+    used = "loop"
     wall0 = time.perf_counter()
     if n_ticks == 0:
         sq_th = sq_ps = sq_th_true = sq_ps_true = 0.0
         saturated = ticks = 0
         diverged = False
-    elif kernel == "fused" and fused_kernel.supported(ctrl, bench, ref_th, ref_ps):
+        used = "c" if lib is not None else ("python" if fused else "loop")
+    elif fused:
         lo = cfg.saturation.u_min
         hi = cfg.saturation.u_max
-        sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = fused_kernel.run(
-            ctrl, bench, servo_from_config(cfg), ref_th, ref_ps, phi_case(case), n_ticks, lo, hi,
-            trace=sink.trace if sink is not None else None)
+        args = (ctrl, bench, servo_from_config(cfg), ref_th, ref_ps, phi_of, n_ticks, lo, hi)
+        tr = sink.trace if sink is not None else None
+        if lib is None:
+            sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = fused_kernel.run(
+                *args, trace=tr)
+        else:
+            sq_th, sq_ps, sq_th_true, sq_ps_true, saturated, k, diverged = ckernel.run(
+                lib, *args, trace=tr)
         ticks = k + 1
+        used = "c" if lib is not None else "python"
     else:
         backend.url = f"sim://?seed={seed}"
         loop = build_loop(cfg, scenario, case, ctrl, backend, supervisor=OfflineSupervisor(T),
@@ -198,6 +217,7 @@ def simulate(cfg: Config, scenario: ScenarioConfig, case: int, controller: str, 
         "diverged": diverged,
         "final_theta": plant.th,
         "final_psi": plant.ps,
+        "kernel": used,
     }
     for key in ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true", "final_theta", "final_psi"):
         if not math.isfinite(out[key]):

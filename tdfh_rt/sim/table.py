@@ -7,6 +7,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from tqdm import tqdm
 
+from tdfh_rt.sim import ckernel
 from tdfh_rt.sim.logged import simulate_logged
 from tdfh_rt.sim.paper import paper_ise
 from tdfh_rt.sim.scalar import simulate
@@ -26,8 +27,12 @@ def run_many(cfg, scen, specs, *, seed=0, actuation="custom", duration=None, job
     """Run every (case, controller) in ``specs``; results keep the order of ``specs``.
 
     With ``log_dir`` each run goes through the daemon's lockstep loop and writes its MCAP file there
-    (same ISE, bit for bit); plots then need a separate run without ``--log``.
+    (same ISE, bit for bit); plots then need a separate run without ``--log``. Without it the C
+    kernel is built (or found in its cache) here, once, before any worker starts; a
+    ``TDFH_SIM_KERNEL`` that names no kernel, or asks for C without a compiler, fails here.
     """
+    if not log_dir:
+        ckernel.choose()
     work = [(cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir)
             for case, ctrl in specs]
     bar = tqdm(total=len(work), file=sys.stderr, unit="run", desc="sim",
@@ -86,5 +91,15 @@ def format_table(runs: list[dict], scenario: str, actuation: str, seed: int) -> 
                      + (best[1] if best else "-"))
     walls = [r["wall_seconds"] for r in runs]
     lines.append(f"{len(runs)} runs, {sum(r['sim_seconds'] for r in runs):.0f} s simulated, "
-                 f"slowest run {max(walls):.2f} s wall")
+                 f"slowest run {max(walls):.2f} s wall, {kernel_note(runs)}")
     return "\n".join(lines)
+
+
+def kernel_note(runs: list[dict]) -> str:
+    """Which kernels ran (``kernel c``, ``kernel python``, ``kernel loop``: docs/simulation.md) and,
+    when the Python kernel ran where C was not ruled out, why."""
+    used = list(dict.fromkeys(r.get("kernel", "loop") for r in runs))
+    note = "kernel " + ", ".join(used)
+    if "python" in used and ckernel.wanted() is None and ckernel.status() != "c":
+        note += f" ({ckernel.status().split(': ', 1)[1]})"
+    return note
