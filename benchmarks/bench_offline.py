@@ -12,6 +12,10 @@ printed as an absolute and as a ratio to the baseline:
 The machine's load averages before and after say whether it was quiet. Not a test: nothing here
 asserts; the targets are printed beside the figures (issue: offline speed).
 
+``sim_case`` gives the 150 s case with each fused kernel (``by_kernel``: ``c`` and ``python``, each
+absolute and as a ratio to the baseline) and with the default one (``kernel``); ``sim_table`` the
+table with the default kernel and with ``TDFH_SIM_KERNEL=python``.
+
 Usage: python benchmarks/bench_offline.py [--repeat 3] [--only NAME[,NAME...]]
   NAMES: sim_case, sim_table, lockstep_log, replay_verify, help, run_startup
 """
@@ -37,9 +41,10 @@ TARGETS = {"sim_case_realtime_factor": 150.0, "sim_case_ratio_to_baseline": 1.2,
            "run_startup_s": 0.3}
 
 
-def _cli(args, cwd=None, check=True, ok=(0,)):
+def _cli(args, cwd=None, check=True, ok=(0,), env=None):
     t0 = time.perf_counter()
-    r = subprocess.run([PY, "-m", "tdfh_rt", *args], capture_output=True, text=True, env=ENV, cwd=cwd)
+    r = subprocess.run([PY, "-m", "tdfh_rt", *args], capture_output=True, text=True, env=env or ENV,
+                       cwd=cwd)
     wall = time.perf_counter() - t0
     if check and r.returncode not in ok:
         raise SystemExit(f"tdfh-rt {' '.join(args)} failed ({r.returncode}): {r.stderr[-2000:]}")
@@ -47,21 +52,43 @@ def _cli(args, cwd=None, check=True, ok=(0,)):
 
 
 def sim_case(repeat: int) -> dict:
-    """One 150 s case (5, ffc, paper) in the sim's loop, in this process, as ``tdfh-rt sim`` runs it."""
+    """One 150 s case (5, ffc, paper) as ``tdfh-rt sim`` runs it, in this process: with each fused
+    kernel (``c``: tdfh_rt/sim/ckernel.c, ``python``: tdfh_rt/sim/kernel.py), then the default (what
+    the command runs here: C when a compiler is found), and the command itself once."""
     from tdfh_rt import config
+    from tdfh_rt.sim import ckernel
     from tdfh_rt.sim.scalar import simulate
     cfg, scen = config.load(None, "paper")
-    walls = [simulate(cfg, scen, 5, "ffc")["wall_seconds"] for _ in range(repeat)]
-    w = statistics.median(walls)
+    by = {}
+    kernels = ("c", "python") if ckernel.load() is not None else ("python",)
+    for kernel in kernels:
+        walls = [simulate(cfg, scen, 5, "ffc", kernel=kernel)["wall_seconds"] for _ in range(repeat)]
+        w = statistics.median(walls)
+        by[kernel] = {"wall_median_s": w, "wall_all_s": walls, "realtime_factor": scen.duration / w}
+    default = simulate(cfg, scen, 5, "ffc", duration=0.01)["kernel"]
     _, cli = _cli(["sim", "--case", "5", "--json", "--no-progress"])
-    return {"sim_seconds": scen.duration, "wall_median_s": w, "wall_all_s": walls,
-            "realtime_factor": scen.duration / w, "cli_wall_s": cli}
+    return {"sim_seconds": scen.duration, "kernel": default, **by[default], "by_kernel": by,
+            "c_kernel_status": ckernel.status(), "cli_wall_s": cli}
 
 
 def sim_table(repeat: int) -> dict:
-    walls = [_cli(["sim", "--case", "all", "--controller", "all", "--json", "--no-progress"])[1]
-             for _ in range(repeat)]
-    return {"runs": 15, "wall_median_s": statistics.median(walls), "wall_all_s": walls}
+    """``sim --case all --controller all`` (15 runs, both cores) with the default kernel, then with
+    ``TDFH_SIM_KERNEL=python``."""
+    out = {"runs": 15}
+    for name, env in (("default", ENV), ("python", dict(ENV, TDFH_SIM_KERNEL="python"))):
+        walls, kernels = [], set()
+        for _ in range(repeat):
+            r, w = _cli(["sim", "--case", "all", "--controller", "all", "--json", "--no-progress"],
+                        env=env)
+            walls.append(w)
+            kernels.update(x["kernel"] for x in json.loads(r.stdout)["runs"])
+        fig = {"wall_median_s": statistics.median(walls), "wall_all_s": walls,
+               "kernels": sorted(kernels)}
+        if name == "default":
+            out.update(fig)
+        else:
+            out["python_kernel"] = fig
+    return out
 
 
 def lockstep_log(repeat: int, keep: str) -> dict:
@@ -146,10 +173,13 @@ def main() -> None:
         if want("sim_case"):
             r = sim_case(args.repeat)
             r["ratio_to_baseline"] = r["realtime_factor"] / bf
+            for v in r["by_kernel"].values():
+                v["ratio_to_baseline"] = v["realtime_factor"] / bf
             out["sim_case"] = r
         if want("sim_table"):
             r = sim_table(args.repeat)
             r["baseline_units"] = r["wall_median_s"] / bw
+            r["python_kernel"]["baseline_units"] = r["python_kernel"]["wall_median_s"] / bw
             out["sim_table"] = r
         log = None
         if want("lockstep_log") or want("replay_verify"):
