@@ -100,6 +100,21 @@ static inline double phi_of(int which, double t, const double *steps, long nstep
     }
 }
 
+/* The plant's constants (model.Plant.step). */
+struct plant {
+    double mL2, d11, mgL, Bt, Bp, Jp;
+};
+
+/* One RK4 stage of eq. (10): the accelerations at (theta, theta', psi') with the torques held. */
+static inline void accel(const struct plant *P, double t1, double t2, double th, double thd,
+                         double psd, double *a, double *b)
+{
+    double c = cos(th);
+    double msc = P->mL2 * sin(th) * c;
+    *a = (t1 - msc * psd * psd - P->Bt * thd - P->mgL * c) / P->d11;
+    *b = (t2 + 2.0 * msc * thd * psd - P->Bp * psd) / (P->Jp + P->mL2 * c * c);
+}
+
 static inline double clamp_out(double a, double lo, double hi)
 {
     if (a - a != 0.0)   /* inf or NaN: NaN, as Controller._output */
@@ -117,7 +132,8 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
 {
     const double T = p[P_T], hh = p[P_HH], h6 = p[P_H6];
     const double mL2 = p[P_ML2], d11 = p[P_D11], mgL = p[P_MGL], Bt = p[P_BT], Bp = p[P_BP];
-    const double Jp = p[P_JP], ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
+    const struct plant pc = {mL2, d11, mgL, Bt, Bp, p[P_JP]};
+    const double ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
     const double th_min = p[P_TH_MIN], th_max = p[P_TH_MAX], beta = p[P_BETA];
     const double s_min = p[P_S_MIN], s_max = p[P_S_MAX], s_step = p[P_S_STEP];
     const double c_lo = p[P_C_LO], c_hi = p[P_C_HI], lo = p[P_LO], hi = p[P_HI];
@@ -266,31 +282,20 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
         double cp = cos(phi);
         double t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2;
         double t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2;
-        c = cos(th);
-        double msc = mL2 * sin(th) * c;
-        double a1 = (t1 - msc * psd * psd - Bt * thd - mgL * c) / d11;
-        double b1 = (t2 + 2.0 * msc * thd * psd - Bp * psd) / (Jp + mL2 * c * c);
+        double a1, b1, a2, b2, a3, b3, a4, b4;
+        accel(&pc, t1, t2, th, thd, psd, &a1, &b1);
         double th2 = th + hh * thd;
         double thd2 = thd + hh * a1;
         double psd2 = psd + hh * b1;
-        c = cos(th2);
-        msc = mL2 * sin(th2) * c;
-        double a2 = (t1 - msc * psd2 * psd2 - Bt * thd2 - mgL * c) / d11;
-        double b2 = (t2 + 2.0 * msc * thd2 * psd2 - Bp * psd2) / (Jp + mL2 * c * c);
+        accel(&pc, t1, t2, th2, thd2, psd2, &a2, &b2);
         double th3 = th + hh * thd2;
         double thd3 = thd + hh * a2;
         double psd3 = psd + hh * b2;
-        c = cos(th3);
-        msc = mL2 * sin(th3) * c;
-        double a3 = (t1 - msc * psd3 * psd3 - Bt * thd3 - mgL * c) / d11;
-        double b3 = (t2 + 2.0 * msc * thd3 * psd3 - Bp * psd3) / (Jp + mL2 * c * c);
+        accel(&pc, t1, t2, th3, thd3, psd3, &a3, &b3);
         double th4 = th + T * thd3;
         double thd4 = thd + T * a3;
         double psd4 = psd + T * b3;
-        c = cos(th4);
-        msc = mL2 * sin(th4) * c;
-        double a4 = (t1 - msc * psd4 * psd4 - Bt * thd4 - mgL * c) / d11;
-        double b4 = (t2 + 2.0 * msc * thd4 * psd4 - Bp * psd4) / (Jp + mL2 * c * c);
+        accel(&pc, t1, t2, th4, thd4, psd4, &a4, &b4);
         th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4);
         ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4);
         thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
