@@ -14,6 +14,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -177,6 +178,19 @@ def test_without_a_compiler_the_python_kernel_runs_and_says_why(tmp_path):
                        text=True, env=env, cwd=ROOT, timeout=120)
     assert r.returncode == 0 and r.stdout.rstrip().endswith(
         "kernel python (no C compiler found (cc, gcc or $CC))"), r.stdout
+
+
+def test_a_failed_build_falls_back_and_leaves_no_file(tmp_path):
+    """A compiler that fails (here ``false``): the Python kernel runs, the reason names the compiler,
+    and the cache holds no half-built file."""
+    false = shutil.which("false")
+    env = dict(ENV, XDG_CACHE_HOME=str(tmp_path), CC=false)
+    r = _py(PROBE, env)
+    assert r.returncode == 0, r.stderr
+    kernel, _, status = r.stdout.split(" ", 2)
+    assert kernel == "python" and status.startswith(f"python: the C kernel could not be built: {false} "
+                                                    "failed (1)"), status
+    assert list((tmp_path / "tdfh-rt").iterdir()) == []
 
 
 def test_a_kernel_name_that_is_not_one_is_refused(tmp_path):

@@ -112,7 +112,8 @@ def _build(cc: str, target: Path) -> None:
         r = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), *LIBS], capture_output=True, text=True,
                            timeout=120)
         if r.returncode != 0:
-            raise OSError(f"{cc} failed ({r.returncode}): {r.stderr.strip()[-600:]}")
+            err = r.stderr.strip()[-600:]
+            raise OSError(f"{cc} failed ({r.returncode})" + (f": {err}" if err else ""))
         if r.stderr.strip():
             raise OSError(f"{cc} warned (the kernel builds without warnings): {r.stderr.strip()[-600:]}")
         digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
