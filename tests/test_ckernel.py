@@ -250,3 +250,51 @@ def test_the_daemons_path_never_imports_the_c_kernel():
     loaded = eval(r.stdout)
     assert "tdfh_rt.sim.plant" in loaded      # the check sees the sim modules the daemon does load
     assert "tdfh_rt.sim.ckernel" not in loaded and "tdfh_rt.sim.kernel" not in loaded, loaded
+
+
+def _numpy_trig_is_libm() -> bool:
+    x = np.linspace(-4.0, 4.0, 20001)
+    return all(float(a) == math.sin(float(t)) and float(b) == math.cos(float(t))
+               for a, b, t in zip(np.sin(x), np.cos(x), x))
+
+
+@needs_cc
+@pytest.mark.parametrize("overrides", [
+    {"actuation": dict(config.REALISTIC), "plant": {"stops": True},
+     "ffc": {"output_average": 20}, "lqr": {"output_average": 20}},
+    {"actuation": dict(config.REALISTIC, counts_per_rev=0, esc_hold=False)},
+    {"ffc": {"phi_known": True}, "servo": {"slew": 2.0}, "lqr": {"gravity_ff": "trim"}},
+], ids=["realistic-stops-average", "noise-delay-lag", "phi-known-slew-trim"])
+def test_the_batched_path_in_c_equals_numpy_bit_for_bit(overrides):
+    """``simulate_batch`` (tune, study) runs each run's tick in C: every figure (ISE measured and
+    true, effort, chatter, saturation, tail metrics, final state) equals the numpy batch's as exact
+    text, with the realistic set, the output average, phi scales and seeds, over a chunk end."""
+    if not _numpy_trig_is_libm():
+        pytest.skip("numpy's sin/cos differ from the C library's on this machine: the two batched "
+                    "paths then agree to rounding only (docs/simulation.md)")
+    from tdfh_rt.sim.batch import RunSpec, simulate_batch
+    cfg, scen = config.load(None, "paper", overrides)
+    runs = [RunSpec(c, case=k, seed=k, phi_scale=1.5 if k == 4 else 1.0)
+            for c in ("ffc", "lqr") for k in (2, 4, 5)]
+    c = simulate_batch(cfg, scen, runs, duration=1.25, tail=0.3, kernel="c")
+    py = simulate_batch(cfg, scen, runs, duration=1.25, tail=0.3, kernel="python")
+    for a, b in zip(c, py):
+        a.pop("wall_seconds"), b.pop("wall_seconds")
+        assert repr(a) == repr(b), (a["controller"], a["case"])
+    assert any(r["saturated_fraction"] > 0 for r in c) or overrides.get("servo")
+    assert simulate_batch(cfg, scen, runs[:1], duration=0.2, kernel="auto")[0]["ticks"] == 200
+
+
+@needs_cc
+def test_a_diverging_batched_run_ends_as_in_numpy():
+    """Negative yaw friction: flagged at the same chunk end, parked, its figures as numpy's."""
+    from tdfh_rt.sim.batch import RunSpec, simulate_batch
+    cfg, scen = config.load(None, "paper", {"actuation": dict(config.REALISTIC)})
+    bad = PlantParams(B_psi=-8.0)
+    runs = [RunSpec("ffc", case=1, plant=bad, seed=1), RunSpec("lqr", case=3, plant=bad)]
+    c = simulate_batch(cfg, scen, runs, duration=4.0, kernel="c")
+    py = simulate_batch(cfg, scen, runs, duration=4.0, kernel="python")
+    for a, b in zip(c, py):
+        a.pop("wall_seconds"), b.pop("wall_seconds")
+        assert a["diverged"] and a["final_psi"] is None and a["ticks"] < 4000
+        assert repr(a) == repr(b)

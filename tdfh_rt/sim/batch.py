@@ -22,6 +22,8 @@ from tdfh_rt.control.ffc import FFC, AxisDesign
 from tdfh_rt.control.lqr import LQR
 from tdfh_rt.control.model import PlantParams, steady_input
 from tdfh_rt.controllers import make_controller
+from tdfh_rt.control.model import Plant
+from tdfh_rt.sim import ckernel
 from tdfh_rt.sim.plant import NOISE_BLOCK, TWO_PI
 from tdfh_rt.control.reference import scenario_references as references
 
@@ -167,8 +169,12 @@ def _group_key(ctrl: Controller) -> tuple:
 
 
 def simulate_batch(cfg: Config, scenario: ScenarioConfig, runs: list[RunSpec], *,
-                   duration: float | None = None, tail: float = 30.0) -> list[dict]:
-    """Simulate every run of ``runs``; results keep their order. Runs are grouped by controller type."""
+                   duration: float | None = None, tail: float = 30.0, kernel: str = "auto") -> list[dict]:
+    """Simulate every run of ``runs``; results keep their order. Runs are grouped by controller type
+    for numpy; with the C kernel (``kernel="auto"``: when ``ckernel.choose()`` gives it; ``"c"``;
+    ``"python"``: numpy) each run runs the same tick in C, one after the other, equal bit for bit."""
+    if kernel not in ("auto", "c", "python"):
+        raise ValueError(f"kernel must be auto, c or python; got {kernel!r}")
     if not runs:
         return []
     T = cfg.loop.period
@@ -185,6 +191,9 @@ def simulate_batch(cfg: Config, scenario: ScenarioConfig, runs: list[RunSpec], *
     groups: dict[tuple, list[int]] = {}
     for i, c in enumerate(ctrls):
         groups.setdefault(_group_key(c), []).append(i)
+    lib = ckernel.choose() if kernel == "auto" else ckernel.choose(kernel)
+    if lib is not None:
+        return [_run_c(lib, cfg, scenario, r, c, n, sig, tail) for r, c in zip(runs, ctrls)]
     out: list[dict | None] = [None] * len(runs)
     for key, idx in groups.items():
         res = _simulate_group(cfg, scenario, [runs[i] for i in idx], [ctrls[i] for i in idx], key,
@@ -192,6 +201,79 @@ def simulate_batch(cfg: Config, scenario: ScenarioConfig, runs: list[RunSpec], *
         for i, r in zip(idx, res):
             out[i] = r
     return out  # type: ignore[return-value]
+
+
+def _run_c(lib, cfg, scenario, run, ctrl, n_ticks, sig, tail) -> dict:
+    """One run of ``_simulate_group``'s tick in C (tdfh_rt/sim/ckernel.c, ``tdfh_batch_run``)."""
+    T = cfg.loop.period
+    act = cfg.actuation
+    pl = cfg.plant
+    key = _group_key(ctrl)
+    if key[0] == "ffc" and key[2] != key[1]:
+        raise ValueError("the batch FFC needs the same order m on both axes")
+    plant = Plant(run.plant if run.plant is not None else cfg.plant.params(), scenario.theta0,
+                  scenario.psi0, stops=pl.stops, theta_min=pl.theta_min, theta_max=pl.theta_max)
+    beta = (1.0 - math.exp(-T / act.rotor_lag)) if act.rotor_lag > 0.0 else 1.0
+    servo = getattr(cfg, "servo", None)
+    if servo is not None:
+        sv = (servo.phi_min, servo.phi_max, servo.slew * T if servo.slew > 0.0 else math.inf)
+    else:
+        sv = (0.0, 0.0, math.inf)
+    p = ckernel.params(T, plant, beta, *sv, ctrl, cfg.saturation.u_min, cfg.saturation.u_max)
+    res = TWO_PI / (act.counts_per_rev if act.counts_per_rev > 0 else 4096)
+    navg = key[-1]
+    q = [1.0 if pl.stops else 0.0, scenario.theta0, scenario.psi0,
+         pl.theta_min if pl.stops else scenario.theta0, scenario.psi0,
+         1.0 if act.counts_per_rev > 0 else 0.0, res, act.noise_counts, act.input_delay,
+         1.0 if act.esc_hold else 0.0, act.esc_period_ticks, 1.0 if servo is not None else 0.0,
+         float(run.phi_scale), navg, max(0, n_ticks - int(round(tail / T))),
+         min(CHUNK, max(n_ticks, 1)), 1.0 if key[0] == "ffc" and key[3] else 0.0,
+         1.0 if key[0] == "lqr" and ctrl._ff_measured else 0.0]
+    noise = None
+    if act.noise_counts > 0.0:
+        rng = np.random.default_rng(run.seed)
+        blocks = -(-n_ticks // NOISE_BLOCK)
+        noise = np.concatenate([rng.standard_normal(2 * NOISE_BLOCK) for _ in range(blocks)])
+        noise *= act.noise_counts
+    shape = np.ascontiguousarray(sig["shapes"][:, sig["case_index"][run.case]])
+    R = np.ascontiguousarray(sig["R"].reshape(n_ticks, 6))
+    uff = np.ascontiguousarray(sig["uff"].reshape(n_ticks, 2))
+    wall0 = time.perf_counter()
+    v = ckernel.batch_run(lib, p, q, ctrl, R, shape, uff, noise, n_ticks, act.input_delay, navg)
+    wall = time.perf_counter() - wall0
+    ticks = int(v[10])
+    diverged = bool(v[11])
+    tail_ticks = n_ticks - int(q[14])
+    d = {
+        "scenario": scenario.name,
+        "case": run.case,
+        "phi_scale": run.phi_scale,
+        "controller": _label(run.controller),
+        "seed": run.seed,
+        "ise_theta": T * v[0],
+        "ise_psi": T * v[1],
+        "ise_theta_true": T * v[2],
+        "ise_psi_true": T * v[3],
+        "saturated_fraction": v[6] / ticks if ticks else 0.0,
+        "effort": T * v[4],
+        "chatter": T * v[5],
+        "tail_max_err_theta": v[7],
+        "tail_max_err_psi": v[8],
+        "tail_saturated_fraction": v[9] / tail_ticks if tail_ticks else 0.0,
+        "sim_seconds": ticks * T,
+        "wall_seconds": wall,
+        "ticks": ticks,
+        "diverged": diverged,
+        "final_theta": None if diverged else v[12],
+        "final_psi": None if diverged else v[13],
+    }
+    for key_ in ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true", "effort", "chatter"):
+        if not math.isfinite(d[key_]):
+            d[key_] = None
+            d["diverged"] = True
+    if run.tag:
+        d["tag"] = dict(run.tag)
+    return d
 
 
 def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list[dict]:

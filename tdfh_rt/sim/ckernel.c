@@ -347,3 +347,318 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
     iout[3] = tr_rows;
     return status;
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * One run of tdfh_rt/sim/batch.py's tick (the batched path of tune and study), as the numpy code
+ * does it element by element: the realistic set (noise, quantization, input delay, ESC hold, rotor
+ * lag), the servo, FFC or LQR, the output stage with its moving average, RK4 and the stops, the
+ * reductions every `chunk` ticks (sums in tick order within a chunk, then added to the totals) and
+ * the divergence test at the chunk ends, after which the run is parked (at rest, theta0, psi 0) and
+ * runs on with its totals frozen (multiplied by 0.0, as the batch's alive weight).
+ *   p      parameters (P_* above; P_S_* the servo, P_C_LO/P_C_HI the controller's clamp, P_LO/P_HI
+ *          the saturation count's)
+ *   q      the batch's own settings (Q_* below)
+ *   R      per tick: theta*, psi*, theta*', psi*', theta*'', psi*'' (6 doubles)
+ *   shape  per tick: the case's phi(t) (before the run's scale)
+ *   uff    per tick: the feed-forward command (2 doubles)
+ *   noise  per tick: 2 standard normals times noise_counts (NULL without noise)
+ *   ring, a_ring  scratch of (delay + 1) * 2 and navg * 2 doubles; eta (m + 1) * 2 (pitch, yaw)
+ *   res    sq_m[2], sq_t[2], effort, chatter, n_sat, tail_err[2], tail_sat, ticks, diverged,
+ *          theta, psi, theta', psi' (16 doubles)
+ */
+enum {
+    Q_STOPS, Q_THETA0, Q_PSI0, Q_ZERO_TH, Q_ZERO_PS, Q_QUANTIZE, Q_RES, Q_NOISE, Q_DELAY, Q_ESC_HOLD,
+    Q_ESC_PERIOD, Q_SERVO, Q_SCALE, Q_NAVG, Q_TAIL_START, Q_CHUNK, Q_PHI_KNOWN, Q_FF_MEASURED,
+    Q_N
+};
+
+static inline double np_max(double a, double b) { return (a >= b || a != a) ? a : b; }
+static inline double np_min(double a, double b) { return (a <= b || a != a) ? a : b; }
+
+int tdfh_batch_nq(void) { return Q_N; }
+
+int tdfh_batch_run(const double *p, const double *q, int is_ffc, long m, const double *c1,
+                   const double *c2, const double *R, const double *shape, const double *uff,
+                   const double *noise, double *ring, double *a_ring, double *eta, long n_ticks,
+                   double *res)
+{
+    const double T = p[P_T], hh = p[P_HH], h6 = p[P_H6];
+    const struct plant pc = {p[P_ML2], p[P_D11], p[P_MGL], p[P_BT], p[P_BP], p[P_JP]};
+    const double ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
+    const double th_min = p[P_TH_MIN], th_max = p[P_TH_MAX], beta = p[P_BETA];
+    const double sv_lo = p[P_S_MIN], sv_hi = p[P_S_MAX], sv_step = p[P_S_STEP];
+    const double lo = p[P_C_LO], hi = p[P_C_HI], lo_sat = p[P_LO], hi_sat = p[P_HI];
+    const int stops = q[Q_STOPS] != 0.0, quantize = q[Q_QUANTIZE] != 0.0, servo = q[Q_SERVO] != 0.0;
+    const int esc_hold = q[Q_ESC_HOLD] != 0.0, phi_known = q[Q_PHI_KNOWN] != 0.0;
+    const int ff_measured = q[Q_FF_MEASURED] != 0.0;
+    const double theta0 = q[Q_THETA0], zero0 = q[Q_ZERO_TH], zero1 = q[Q_ZERO_PS], rsl = q[Q_RES];
+    const double scale = q[Q_SCALE];
+    const long delay = (long)q[Q_DELAY], esc_period = (long)q[Q_ESC_PERIOD], navg = (long)q[Q_NAVG];
+    const long tail_start = (long)q[Q_TAIL_START], ch = (long)q[Q_CHUNK];
+    const double a_nf = (double)navg;
+    const double nct1 = -p[P_CT1], nct2 = -p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
+    const double al1 = p[P_AL1], al2 = p[P_AL2];
+    const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
+    const double f_ktt = p[P_F_KTT], f_kpt = p[P_F_KPT], f_kpp = p[P_F_KPP], f_ktp = p[P_F_KTP];
+    const double i11 = p[P_I11], i12 = p[P_I12], i21 = p[P_I21], i22 = p[P_I22];
+    const double la = p[P_LA], lb = p[P_LB], g1 = p[P_G1], g2 = p[P_G2];
+    const double *K = p + P_K10;
+    double *eta1 = eta, *eta2 = eta + (m + 1);
+
+    double th = q[Q_THETA0], ps = q[Q_PSI0], thd = 0.0, psd = 0.0;
+    if (stops) {
+        if (th <= th_min) th = th_min; else if (th >= th_max) th = th_max;
+    }
+    double sv_phi = 0.0, thrust1 = 0.0, thrust2 = 0.0, esc1 = 0.0, esc2 = 0.0;
+    double z1 = 0.0, z2 = 0.0, qd1 = 0.0, qd2 = 0.0, prev1 = 0.0, prev2 = 0.0;
+    double a_sum1 = 0.0, a_sum2 = 0.0;
+    long ri = 0, a_i = 0, j = 0;
+    double sq_m1 = 0.0, sq_m2 = 0.0, sq_t1 = 0.0, sq_t2 = 0.0, effort = 0.0, chatter = 0.0;
+    double n_sat = 0.0, tail_e1 = 0.0, tail_e2 = 0.0, tail_sat = 0.0;
+    double ul1 = 0.0, ul2 = 0.0;
+    double alive = 1.0;
+    long ticks = n_ticks;
+    int diverged = 0;
+    /* the chunk's partial sums */
+    double c_m1 = 0.0, c_m2 = 0.0, c_t1 = 0.0, c_t2 = 0.0, c_e1 = 0.0, c_e2 = 0.0, c_d1 = 0.0;
+    double c_d2 = 0.0, c_sat = 0.0, c_tsat = 0.0, c_x1 = 0.0, c_x2 = 0.0;
+    int c_tail = 0;
+
+    for (long k = 0; k < n_ticks; k++) {
+        /* sense */
+        double qm1, qm2;
+        if (noise) {
+            double n1 = noise[2 * k], n2 = noise[2 * k + 1];
+            if (quantize) {
+                qm1 = zero0 + rint((th - zero0) / rsl + n1) * rsl;
+                qm2 = zero1 + rint((ps - zero1) / rsl + n2) * rsl;
+            } else {
+                qm1 = th + n1 * rsl;
+                qm2 = ps + n2 * rsl;
+            }
+        } else if (quantize) {
+            qm1 = zero0 + rint((th - zero0) / rsl) * rsl;
+            qm2 = zero1 + rint((ps - zero1) / rsl) * rsl;
+        } else {
+            qm1 = th;
+            qm2 = ps;
+        }
+        const double *Rk = R + 6 * k;
+        double phi = scale * shape[k];
+        if (servo) {
+            if (phi != phi) phi = 0.0;
+            phi = np_min(np_max(phi, sv_lo), sv_hi);
+            double d = phi - sv_phi;
+            if (sv_step != INFINITY) d = np_min(np_max(d, -sv_step), sv_step);
+            sv_phi += d;
+            phi = sv_phi;
+        }
+        double em1 = qm1 - Rk[0], em2 = qm2 - Rk[1];
+        double raw1, raw2;
+        if (is_ffc) {
+            double top1 = eta1[m], top2 = eta2[m];
+            double ev1 = nct1 * em1, ev2 = nct2 * em2;
+            ev1 += ht1 * top1;
+            ev2 += ht2 * top2;
+            for (long jj = 0; jj < m; jj++) {
+                ev1 -= c1[jj] * eta1[jj];
+                ev2 -= c2[jj] * eta2[jj];
+            }
+            for (long jj = 0; jj < m; jj++) {
+                eta1[jj] += T * eta1[jj + 1];
+                eta2[jj] += T * eta2[jj + 1];
+            }
+            eta1[m] = top1 + T * (em1 - al1 * top1);
+            eta2[m] = top2 + T * (em2 - al2 * top2);
+            double v1 = Rk[4] + ev1, v2 = Rk[5] + ev2;
+            double c = cos(qm1);
+            double w1 = f_d11 * v1 + f_mgL * c;
+            double w2 = (f_Jp + f_mL2 * c * c) * v2;
+            if (phi_known) {
+                double sp = sin(phi), cp = cos(phi);
+                double k12 = f_kpp * sp + f_ktp * cp;
+                double k22 = f_kpp * cp + f_ktp * sp;
+                double det = f_ktt * k22 - k12 * f_kpt;
+                raw1 = (k22 * w1 - k12 * w2) / det;
+                raw2 = (f_ktt * w2 - f_kpt * w1) / det;
+            } else {
+                raw1 = i11 * w1 + i12 * w2;
+                raw2 = i21 * w1 + i22 * w2;
+            }
+        } else {
+            if (k == 0) {
+                prev1 = qm1;
+                prev2 = qm2;
+            }
+            qd1 *= la;
+            qd2 *= la;
+            qd1 += (qm1 - prev1) * lb;
+            qd2 += (qm2 - prev2) * lb;
+            prev1 = qm1;
+            prev2 = qm2;
+            double ed1 = qd1 - Rk[2], ed2 = qd2 - Rk[3];
+            double acc1 = K[0] * em1, acc2 = K[6] * em1;
+            acc1 += K[1] * em2;
+            acc2 += K[7] * em2;
+            acc1 += K[2] * ed1;
+            acc2 += K[8] * ed1;
+            acc1 += K[3] * ed2;
+            acc2 += K[9] * ed2;
+            acc1 += K[4] * z1;
+            acc2 += K[10] * z1;
+            acc1 += K[5] * z2;
+            acc2 += K[11] * z2;
+            double c = ff_measured ? cos(qm1) : 1.0;
+            raw1 = g1 * c - acc1;
+            raw2 = g2 * c - acc2;
+            z1 += T * em1;
+            z2 += T * em2;
+        }
+        /* the output stage: infinities become NaN (raw * 0 + raw), clamp, moving average */
+        double f1 = raw1 * 0.0, f2 = raw2 * 0.0;
+        f1 += raw1;
+        f2 += raw2;
+        double u1, u2;
+        if (navg == 1) {
+            u1 = np_min(np_max(f1, lo), hi);
+            u2 = np_min(np_max(f2, lo), hi);
+        } else {
+            double s1 = np_min(np_max(f1, lo), hi), s2 = np_min(np_max(f2, lo), hi);
+            a_sum1 += s1 - a_ring[2 * a_i];
+            a_sum2 += s2 - a_ring[2 * a_i + 1];
+            a_ring[2 * a_i] = s1;
+            a_ring[2 * a_i + 1] = s2;
+            a_i += 1;
+            if (a_i == navg) {
+                a_i = 0;
+                a_sum1 = 0.0;
+                a_sum2 = 0.0;
+                for (long jj = 0; jj < navg; jj++) {
+                    a_sum1 += a_ring[2 * jj];
+                    a_sum2 += a_ring[2 * jj + 1];
+                }
+            }
+            u1 = np_min(np_max(a_sum1 / a_nf, lo), hi);
+            u2 = np_min(np_max(a_sum2 / a_nf, lo), hi);
+        }
+        double et1 = th - Rk[0], et2 = ps - Rk[1];
+        /* record into the chunk's sums */
+        c_m1 += em1 * em1;
+        c_m2 += em2 * em2;
+        c_t1 += et1 * et1;
+        c_t2 += et2 * et2;
+        double dv1 = u1 - uff[2 * k], dv2 = u2 - uff[2 * k + 1];
+        c_e1 += dv1 * dv1;
+        c_e2 += dv2 * dv2;
+        double du1 = (u1 - ul1) / T, du2 = (u2 - ul2) / T;
+        if (k == 0) {
+            du1 = (u1 - u1) / T;
+            du2 = (u2 - u2) / T;
+        }
+        c_d1 += du1 * du1;
+        c_d2 += du2 * du2;
+        ul1 = u1;
+        ul2 = u2;
+        int sat = !((lo_sat < raw1) && (raw1 < hi_sat) && (lo_sat < raw2) && (raw2 < hi_sat));
+        c_sat += sat;
+        if (k >= tail_start) {
+            double a1 = fabs(et1), a2 = fabs(et2);
+            c_x1 = c_tail ? np_max(c_x1, a1) : a1;      /* numpy's max: NaN wins */
+            c_x2 = c_tail ? np_max(c_x2, a2) : a2;
+            c_tail = 1;
+            c_tsat += sat;
+        }
+        /* actuate */
+        double cmd1 = u1, cmd2 = u2;
+        if (delay) {
+            ring[2 * ri] = u1;
+            ring[2 * ri + 1] = u2;
+            ri += 1;
+            if (ri > delay) ri = 0;
+            cmd1 = ring[2 * ri];
+            cmd2 = ring[2 * ri + 1];
+        }
+        if (esc_hold) {
+            if (k % esc_period == 0) {
+                double pw1 = cmd1 > 0.0 ? np_min(cmd1, 6.0) : 0.0;
+                double pw2 = cmd2 > 0.0 ? np_min(cmd2, 6.0) : 0.0;
+                pw1 = rint(pw1 * 200.0 + 800.0) - 800.0;
+                pw2 = rint(pw2 * 200.0 + 800.0) - 800.0;
+                esc1 = pw1 / 200.0;
+                esc2 = pw2 / 200.0;
+            }
+        } else {
+            esc1 = cmd1;
+            esc2 = cmd2;
+        }
+        thrust1 += (esc1 - thrust1) * beta;
+        thrust2 += (esc2 - thrust2) * beta;
+        /* plant */
+        double sp = sin(phi), cp = cos(phi);
+        double t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2;
+        double t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2;
+        double a1, b1, a2, b2, a3, b3, a4, b4;
+        accel(&pc, t1, t2, th, thd, psd, &a1, &b1);
+        double th2 = th + hh * thd, thd2 = thd + hh * a1, psd2 = psd + hh * b1;
+        accel(&pc, t1, t2, th2, thd2, psd2, &a2, &b2);
+        double th3 = th + hh * thd2, thd3 = thd + hh * a2, psd3 = psd + hh * b2;
+        accel(&pc, t1, t2, th3, thd3, psd3, &a3, &b3);
+        double th4 = th + T * thd3, thd4 = thd + T * a3, psd4 = psd + T * b3;
+        accel(&pc, t1, t2, th4, thd4, psd4, &a4, &b4);
+        th = th + h6 * (thd + thd2 * 2.0 + thd3 * 2.0 + thd4);
+        ps = ps + h6 * (psd + psd2 * 2.0 + psd3 * 2.0 + psd4);
+        thd = thd + h6 * (a1 + a2 * 2.0 + a3 * 2.0 + a4);
+        psd = psd + h6 * (b1 + b2 * 2.0 + b3 * 2.0 + b4);
+        if (stops) {
+            int low = th <= th_min, high = th >= th_max;
+            if (low && thd < 0.0) thd = 0.0;
+            if (high && thd > 0.0) thd = 0.0;
+            if (low) th = th_min;
+            if (high) th = th_max;
+        }
+        /* reductions */
+        j += 1;
+        if (j == ch || k == n_ticks - 1) {
+            sq_m1 += c_m1 * alive;
+            sq_m2 += c_m2 * alive;
+            sq_t1 += c_t1 * alive;
+            sq_t2 += c_t2 * alive;
+            effort += (c_e1 + c_e2) * alive;
+            chatter += (c_d1 + c_d2) * alive;
+            n_sat += c_sat * alive;
+            if (c_tail) {
+                if (alive != 0.0) {
+                    tail_e1 = np_max(tail_e1, c_x1);
+                    tail_e2 = np_max(tail_e2, c_x2);
+                }
+                tail_sat += c_tsat * alive;
+            }
+            c_m1 = c_m2 = c_t1 = c_t2 = c_e1 = c_e2 = c_d1 = c_d2 = c_sat = c_tsat = 0.0;
+            c_tail = 0;
+            if (alive != 0.0 && !(fabs(th) < 1e3 && fabs(ps) < 1e6)) {
+                diverged = 1;
+                ticks = k + 1;
+                alive = 0.0;
+                th = theta0;
+                ps = psd = thd = 0.0;
+                thrust1 = thrust2 = esc1 = esc2 = 0.0;
+                for (long jj = 0; jj < 2 * (delay + 1); jj++) ring[jj] = 0.0;
+                if (navg > 1) {
+                    for (long jj = 0; jj < 2 * navg; jj++) a_ring[jj] = 0.0;
+                    a_sum1 = a_sum2 = 0.0;
+                }
+                if (is_ffc) {
+                    for (long jj = 0; jj < 2 * (m + 1); jj++) eta[jj] = 0.0;
+                } else {
+                    z1 = z2 = qd1 = qd2 = 0.0;
+                }
+            }
+            j = 0;
+        }
+    }
+    res[0] = sq_m1; res[1] = sq_m2; res[2] = sq_t1; res[3] = sq_t2; res[4] = effort;
+    res[5] = chatter; res[6] = n_sat; res[7] = tail_e1; res[8] = tail_e2; res[9] = tail_sat;
+    res[10] = (double)ticks; res[11] = diverged; res[12] = th; res[13] = ps; res[14] = thd;
+    res[15] = psd;
+    return 0;
+}

@@ -38,6 +38,7 @@ CHOICES = ("python", "c")
 # ckernel.c's P_* and S_* layouts
 N_PARAMS = 60
 N_STATE = 21
+N_BATCH = 18        # Q_* of the batch's tick
 F_STOPS, F_FFC, F_PHI_KNOWN, F_FF_MEASURED = 1, 2, 4, 8
 _CASES = {fn: case for case, fn in disturbance._TABLE.items()}
 _CASE2 = [x for step in disturbance.CASE2_STEPS for x in step]
@@ -128,6 +129,12 @@ def _open(path: Path):
     lib = ctypes.CDLL(str(path))
     if lib.tdfh_abi() != ABI or lib.tdfh_nparams() != N_PARAMS or lib.tdfh_nstate() != N_STATE:
         raise OSError(f"{path}: built for another layout")
+    if lib.tdfh_batch_nq() != N_BATCH:
+        raise OSError(f"{path}: built for another layout")
+    b = lib.tdfh_batch_run
+    b.restype = ctypes.c_int
+    b.argtypes = [_D, _D, ctypes.c_int, ctypes.c_long, _D, _D, _D, _D, _D, _D, _D, _D, _D,
+                  ctypes.c_long, _D]
     f = lib.tdfh_run
     f.restype = ctypes.c_int
     f.argtypes = [_D, _D, _D, _D, ctypes.c_long, ctypes.c_long, _D, _D,
@@ -204,6 +211,25 @@ def supported(bench, phi_of) -> bool:
     return phi_of in _CASES
 
 
+def params(T, plant, beta, s_min, s_max, s_step, ctrl, lo, hi) -> list:
+    """ckernel.c's parameter array (P_*): the period, a ``model.Plant``'s constants and stops, the
+    rotor lag, the servo, the controller's gains and clamp, the saturation count's bounds."""
+    p = [0.0] * N_PARAMS
+    p[0:23] = [T, 0.5 * T, T / 6.0, plant._mL2, plant._d11, plant._mgL, plant._Bt, plant._Bp,
+               plant._Jp, plant._ktt, plant._kpt, plant._kpp, plant._ktp, plant.th_min,
+               plant.th_max, beta, s_min, s_max, s_step, ctrl.u_min, ctrl.u_max, lo, hi]
+    if type(ctrl) is FFC:
+        pa, ya = ctrl.pitch, ctrl.yaw
+        p[23:43] = [pa._c_top, ya._c_top, pa._h_top, ya._h_top, pa._alpha, ya._alpha, pa.T, ya.T,
+                    ctrl._d11, ctrl._mgL, ctrl._Jp, ctrl._mL2, ctrl._ktt, ctrl._kpt, ctrl._kpp,
+                    ctrl._ktp, ctrl._i11, ctrl._i12, ctrl._i21, ctrl._i22]
+    else:
+        p[43:60] = [ctrl._a, ctrl._b, *ctrl.K[0], *ctrl.K[1], ctrl._g1, ctrl._g2, ctrl.T]
+    if len(p) != N_PARAMS:
+        raise AssertionError("ckernel.params: the packing does not match ckernel.c's layout")
+    return p
+
+
 def _arr(values):
     return (ctypes.c_double * max(1, len(values)))(*values)
 
@@ -215,11 +241,7 @@ def run(lib, ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float
     T = bench.T
     plant = bench.plant
     is_ffc = type(ctrl) is FFC
-    p = [0.0] * N_PARAMS
-    p[0:23] = [T, 0.5 * T, T / 6.0, plant._mL2, plant._d11, plant._mgL, plant._Bt, plant._Bp,
-               plant._Jp, plant._ktt, plant._kpt, plant._kpp, plant._ktp, plant.th_min,
-               plant.th_max, bench.lag_beta, servo.phi_min, servo.phi_max, servo.max_step,
-               ctrl.u_min, ctrl.u_max, lo, hi]
+    p = params(T, plant, bench.lag_beta, servo.phi_min, servo.phi_max, servo.max_step, ctrl, lo, hi)
     st = [0.0] * N_STATE
     st[0:14] = [plant.th, plant.ps, plant.thd, plant.psd, bench.thrust1, bench.thrust2, servo.phi,
                 ctrl.u_theta, ctrl.u_psi, ctrl.u_theta_raw, ctrl.u_psi_raw, bench.phi, bench.th_m,
@@ -228,15 +250,11 @@ def run(lib, ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float
     if is_ffc:
         pa, ya = ctrl.pitch, ctrl.yaw
         flags |= F_FFC | (F_PHI_KNOWN if ctrl.phi_known else 0)
-        p[23:43] = [pa._c_top, ya._c_top, pa._h_top, ya._h_top, pa._alpha, ya._alpha, pa.T, ya.T,
-                    ctrl._d11, ctrl._mgL, ctrl._Jp, ctrl._mL2, ctrl._ktt, ctrl._kpt, ctrl._kpp,
-                    ctrl._ktp, ctrl._i11, ctrl._i12, ctrl._i21, ctrl._i22]
         m1, m2 = pa.m, ya.m
         eta1, eta2 = _arr(pa.eta), _arr(ya.eta)
         c1, c2 = _arr(pa._c), _arr(ya._c)
     else:
         flags |= F_FF_MEASURED if ctrl._ff_measured else 0
-        p[43:60] = [ctrl._a, ctrl._b, *ctrl.K[0], *ctrl.K[1], ctrl._g1, ctrl._g2, ctrl.T]
         st[14:21] = [ctrl.qd_th, ctrl.qd_ps, ctrl.prev_th, ctrl.prev_ps, ctrl.z_th, ctrl.z_ps,
                      1.0 if ctrl._fresh else 0.0]
         m1 = m2 = 0
@@ -244,7 +262,7 @@ def run(lib, ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float
     segs1, segs2 = ref_th._segments, ref_ps._segments
     hold1 = [ref_th.initial] + [g0 + dg for _, _, g0, dg, _ in segs1]
     hold2 = [ref_ps.initial] + [g0 + dg for _, _, g0, dg, _ in segs2]
-    if len(p) != N_PARAMS or len(st) != N_STATE:
+    if len(st) != N_STATE:
         raise AssertionError("ckernel.run: the packing does not match ckernel.c's layout")
     pa_ = _arr(p)
     sa = _arr(st)
@@ -290,3 +308,33 @@ def run(lib, ctrl, bench, servo, ref_th, ref_ps, phi_of, n_ticks: int, lo: float
     ctrl.u_theta, ctrl.u_psi = u_th, u_ps
     ctrl.u_theta_raw, ctrl.u_psi_raw = u1, u2
     return sq_th, sq_ps, sq_th, sq_ps, saturated, k, diverged
+
+
+def _ptr(a):
+    return a.ctypes.data_as(_D)
+
+
+def batch_run(lib, p: list, q: list, ctrl, R, shape, uff, noise, n_ticks: int, delay: int,
+              navg: int) -> list:
+    """One run of the batch's tick in C (``tdfh_rt.sim.batch`` packs ``q`` and the per-tick arrays:
+    C-contiguous float64 numpy arrays); returns ckernel.c's 16 result values. Lifecycle side."""
+    import numpy as np       # lazy: the batched path has numpy already; the scalar path needs none
+    if len(q) != N_BATCH:
+        raise AssertionError("ckernel.batch_run: the packing does not match ckernel.c's layout")
+    is_ffc = type(ctrl) is FFC
+    if is_ffc:
+        m = ctrl.pitch.m
+        c1, c2 = _arr(ctrl.pitch._c), _arr(ctrl.yaw._c)
+    else:
+        m = 0
+        c1 = c2 = _arr(())
+    ring = (ctypes.c_double * (2 * (delay + 1)))()
+    a_ring = (ctypes.c_double * (2 * max(1, navg)))()
+    eta = (ctypes.c_double * (2 * (m + 1)))()
+    res = (ctypes.c_double * 16)()
+    for a in (R, shape, uff) + ((noise,) if noise is not None else ()):
+        assert a.dtype == np.float64 and a.flags.c_contiguous
+    lib.tdfh_batch_run(_arr(p), _arr(q), 1 if is_ffc else 0, m, c1, c2, _ptr(R), _ptr(shape),
+                       _ptr(uff), _ptr(noise) if noise is not None else None, ring, a_ring, eta,
+                       n_ticks, res)
+    return res[:16]
