@@ -1,4 +1,5 @@
-"""Batched closed-loop simulation: the closed loop of ``tdfh-rt sim`` on N runs at once, with numpy.
+"""Batched closed-loop simulation: the closed loop of ``tdfh-rt sim`` on N runs at once, with numpy,
+or, with a C compiler, the same tick in C run after run (``tdfh_rt.sim.ckernel``, equal bit for bit).
 
 Each run has its own true plant, disturbance case and scale, noise seed and controller gains; they
 share the scenario, the period and the actuation set. The tick, the documented differences from the
@@ -241,39 +242,7 @@ def _run_c(lib, cfg, scenario, run, ctrl, n_ticks, sig, tail) -> dict:
     wall0 = time.perf_counter()
     v = ckernel.batch_run(lib, p, q, ctrl, R, shape, uff, noise, n_ticks, act.input_delay, navg)
     wall = time.perf_counter() - wall0
-    ticks = int(v[10])
-    diverged = bool(v[11])
-    tail_ticks = n_ticks - int(q[14])
-    d = {
-        "scenario": scenario.name,
-        "case": run.case,
-        "phi_scale": run.phi_scale,
-        "controller": _label(run.controller),
-        "seed": run.seed,
-        "ise_theta": T * v[0],
-        "ise_psi": T * v[1],
-        "ise_theta_true": T * v[2],
-        "ise_psi_true": T * v[3],
-        "saturated_fraction": v[6] / ticks if ticks else 0.0,
-        "effort": T * v[4],
-        "chatter": T * v[5],
-        "tail_max_err_theta": v[7],
-        "tail_max_err_psi": v[8],
-        "tail_saturated_fraction": v[9] / tail_ticks if tail_ticks else 0.0,
-        "sim_seconds": ticks * T,
-        "wall_seconds": wall,
-        "ticks": ticks,
-        "diverged": diverged,
-        "final_theta": None if diverged else v[12],
-        "final_psi": None if diverged else v[13],
-    }
-    for key_ in ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true", "effort", "chatter"):
-        if not math.isfinite(d[key_]):
-            d[key_] = None
-            d["diverged"] = True
-    if run.tag:
-        d["tag"] = dict(run.tag)
-    return d
+    return _summary(scenario, run, T, v, n_ticks - int(q[14]), wall)
 
 
 def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list[dict]:
@@ -584,41 +553,51 @@ def _simulate_group(cfg, scenario, runs, ctrls, key, n_ticks, sig, tail) -> list
                 j = 0
     wall = time.perf_counter() - wall0
 
-    out = []
     tail_ticks = n_ticks - tail_start
-    for i, run in enumerate(runs):
-        ticks = int(ticks_run[i])
-        d = {
-            "scenario": scenario.name,
-            "case": run.case,
-            "phi_scale": run.phi_scale,
-            "controller": _label(run.controller),
-            "seed": run.seed,
-            "ise_theta": T * float(sq_m[0, i]),
-            "ise_psi": T * float(sq_m[1, i]),
-            "ise_theta_true": T * float(sq_t[0, i]),
-            "ise_psi_true": T * float(sq_t[1, i]),
-            "saturated_fraction": float(n_sat[i]) / ticks if ticks else 0.0,
-            "effort": T * float(effort[i]),
-            "chatter": T * float(chatter[i]),
-            "tail_max_err_theta": float(tail_err[0, i]),
-            "tail_max_err_psi": float(tail_err[1, i]),
-            "tail_saturated_fraction": float(tail_sat[i]) / tail_ticks if tail_ticks else 0.0,
-            "sim_seconds": ticks * T,
-            "wall_seconds": wall / N,
-            "ticks": ticks,
-            "diverged": bool(diverged[i]),
-            "final_theta": None if diverged[i] else float(X[0, i]),
-            "final_psi": None if diverged[i] else float(X[1, i]),
-        }
-        for key_ in ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true", "effort", "chatter"):
-            if not math.isfinite(d[key_]):
-                d[key_] = None
-                d["diverged"] = True
-        if run.tag:
-            d["tag"] = dict(run.tag)
-        out.append(d)
-    return out
+    return [_summary(scenario, run, T, [float(sq_m[0, i]), float(sq_m[1, i]), float(sq_t[0, i]),
+                                        float(sq_t[1, i]), float(effort[i]), float(chatter[i]),
+                                        float(n_sat[i]), float(tail_err[0, i]), float(tail_err[1, i]),
+                                        float(tail_sat[i]), int(ticks_run[i]), bool(diverged[i]),
+                                        float(X[0, i]), float(X[1, i])], tail_ticks, wall / N)
+            for i, run in enumerate(runs)]
+
+
+def _summary(scenario, run: RunSpec, T: float, v: list, tail_ticks: int, wall: float) -> dict:
+    """A run's result from its totals ``v``: (sum e_th^2, sum e_ps^2 measured, the same true, effort,
+    chatter, saturated ticks, tail max errors theta and psi, tail saturated ticks, ticks, diverged,
+    final theta, final psi), the layout of ckernel.c's ``tdfh_batch_run``."""
+    ticks = int(v[10])
+    diverged = bool(v[11])
+    d = {
+        "scenario": scenario.name,
+        "case": run.case,
+        "phi_scale": run.phi_scale,
+        "controller": _label(run.controller),
+        "seed": run.seed,
+        "ise_theta": T * v[0],
+        "ise_psi": T * v[1],
+        "ise_theta_true": T * v[2],
+        "ise_psi_true": T * v[3],
+        "saturated_fraction": v[6] / ticks if ticks else 0.0,
+        "effort": T * v[4],
+        "chatter": T * v[5],
+        "tail_max_err_theta": v[7],
+        "tail_max_err_psi": v[8],
+        "tail_saturated_fraction": v[9] / tail_ticks if tail_ticks else 0.0,
+        "sim_seconds": ticks * T,
+        "wall_seconds": wall,
+        "ticks": ticks,
+        "diverged": diverged,
+        "final_theta": None if diverged else v[12],
+        "final_psi": None if diverged else v[13],
+    }
+    for key_ in ("ise_theta", "ise_psi", "ise_theta_true", "ise_psi_true", "effort", "chatter"):
+        if not math.isfinite(d[key_]):
+            d[key_] = None
+            d["diverged"] = True
+    if run.tag:
+        d["tag"] = dict(run.tag)
+    return d
 
 
 def _deriv(Y, Fo, t1, t2, mL2, d11, mgL, Bt, Bp, Jp) -> None:

@@ -115,6 +115,26 @@ static inline void accel(const struct plant *P, double t1, double t2, double th,
     *b = (t2 + 2.0 * msc * thd * psd - P->Bp * psd) / (P->Jp + P->mL2 * c * c);
 }
 
+/* The FFC's input inversion u = K(phi)^-1 w (phi known) or K(0)^-1 w; returns det K(phi) (1 when
+ * phi is not known). */
+static inline double invert(const double *p, int phi_known, double phi, double w1, double w2,
+                            double *u1, double *u2)
+{
+    if (phi_known) {
+        double sp = sin(phi);
+        double cp = cos(phi);
+        double q12 = p[P_F_KPP] * sp + p[P_F_KTP] * cp;
+        double q22 = p[P_F_KPP] * cp + p[P_F_KTP] * sp;
+        double det = p[P_F_KTT] * q22 - q12 * p[P_F_KPT];
+        *u1 = (q22 * w1 - q12 * w2) / det;
+        *u2 = (p[P_F_KTT] * w2 - p[P_F_KPT] * w1) / det;
+        return det;
+    }
+    *u1 = p[P_I11] * w1 + p[P_I12] * w2;
+    *u2 = p[P_I21] * w1 + p[P_I22] * w2;
+    return 1.0;
+}
+
 static inline double clamp_out(double a, double lo, double hi)
 {
     if (a - a != 0.0)   /* inf or NaN: NaN, as Controller._output */
@@ -140,8 +160,6 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
     const double ct1 = p[P_CT1], ct2 = p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
     const double al1 = p[P_AL1], al2 = p[P_AL2], Ta1 = p[P_TA1], Ta2 = p[P_TA2];
     const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
-    const double f_ktt = p[P_F_KTT], f_kpt = p[P_F_KPT], f_kpp = p[P_F_KPP], f_ktp = p[P_F_KTP];
-    const double i11 = p[P_I11], i12 = p[P_I12], i21 = p[P_I21], i22 = p[P_I22];
     const double la = p[P_LA], lb = p[P_LB];
     const double k10 = p[P_K10], k11 = p[P_K11], k12 = p[P_K12], k13 = p[P_K13], k14 = p[P_K14],
                  k15 = p[P_K15];
@@ -212,21 +230,9 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
             c = cos(th_m);
             double w1 = f_d11 * v1 + f_mgL * c;
             double w2 = (f_Jp + f_mL2 * c * c) * v2;
-            if (phi_known) {
-                double sp = sin(phi);
-                double cp = cos(phi);
-                double q12 = f_kpp * sp + f_ktp * cp;
-                double q22 = f_kpp * cp + f_ktp * sp;
-                double det = f_ktt * q22 - q12 * f_kpt;
-                if (det == 0.0) {
-                    status = -1;
-                    break;
-                }
-                u1 = (q22 * w1 - q12 * w2) / det;
-                u2 = (f_ktt * w2 - f_kpt * w1) / det;
-            } else {
-                u1 = i11 * w1 + i12 * w2;
-                u2 = i21 * w1 + i22 * w2;
+            if (invert(p, phi_known, phi, w1, w2, &u1, &u2) == 0.0) {
+                status = -1;
+                break;
             }
         } else {
             if (fresh) {
@@ -399,8 +405,6 @@ int tdfh_batch_run(const double *p, const double *q, int is_ffc, long m, const d
     const double nct1 = -p[P_CT1], nct2 = -p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
     const double al1 = p[P_AL1], al2 = p[P_AL2];
     const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
-    const double f_ktt = p[P_F_KTT], f_kpt = p[P_F_KPT], f_kpp = p[P_F_KPP], f_ktp = p[P_F_KTP];
-    const double i11 = p[P_I11], i12 = p[P_I12], i21 = p[P_I21], i22 = p[P_I22];
     const double la = p[P_LA], lb = p[P_LB], g1 = p[P_G1], g2 = p[P_G2];
     const double *K = p + P_K10;
     double *eta1 = eta, *eta2 = eta + (m + 1);
@@ -474,17 +478,7 @@ int tdfh_batch_run(const double *p, const double *q, int is_ffc, long m, const d
             double c = cos(qm1);
             double w1 = f_d11 * v1 + f_mgL * c;
             double w2 = (f_Jp + f_mL2 * c * c) * v2;
-            if (phi_known) {
-                double sp = sin(phi), cp = cos(phi);
-                double k12 = f_kpp * sp + f_ktp * cp;
-                double k22 = f_kpp * cp + f_ktp * sp;
-                double det = f_ktt * k22 - k12 * f_kpt;
-                raw1 = (k22 * w1 - k12 * w2) / det;
-                raw2 = (f_ktt * w2 - f_kpt * w1) / det;
-            } else {
-                raw1 = i11 * w1 + i12 * w2;
-                raw2 = i21 * w1 + i22 * w2;
-            }
+            invert(p, phi_known, phi, w1, w2, &raw1, &raw2);
         } else {
             if (k == 0) {
                 prev1 = qm1;
