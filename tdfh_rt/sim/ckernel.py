@@ -1,5 +1,6 @@
 """The fused kernel compiled: ``ckernel.c`` built on first use with the system C compiler, loaded with
-``ctypes``, equal bit for bit to ``tdfh_rt.sim.kernel`` on the ideal bench (FFC and LQR, with a trace).
+``ctypes``: ``run`` is equal bit for bit to ``tdfh_rt.sim.kernel`` on the ideal bench (FFC and LQR,
+with a trace), ``batch_run`` to one run of ``tdfh_rt.sim.batch``'s numpy tick.
 
 Build: ``$CC`` (else ``cc``, else ``gcc``) with ``FLAGS`` into a per-user cache
 (``$XDG_CACHE_HOME/tdfh-rt/``, else ``~/.cache/tdfh-rt/``), named by a hash of the source, the
