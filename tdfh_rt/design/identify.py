@@ -2,7 +2,7 @@
 numpy/scipy).
 
 Takes logged runs, the measured m and L and the actuator model; gives the eight constants
-[J_t, J_p, B_t, B_p, k_tt, k_pt, k_pp, k_tp] with cluster-robust 95 % intervals, the held-out
+[J_t, J_p, B_t, B_p, k_tt, k_pt, k_pp, k_tp] with 95 % intervals (jackknife over windows), the held-out
 validation and the warnings (``fit``: least squares, the start and the hard refusals; ``oe_fit``:
 output error over 2 s windows; ``identify``: both and the checks). See docs/identification.md.
 """
@@ -43,26 +43,36 @@ class Fit:
     segments: int
 
 
-def _segments(ticks: list[dict], min_len: int):
-    """Contiguous ACTIVE stretches as column arrays."""
-    seg: list[dict] = []
-    prev = None
-    for d in ticks:
-        ok = (d["state"] == 2 and d["theta"] is not None and d["psi"] is not None
-              and d["u_theta"] is not None and d["u_psi"] is not None and d["phi"] is not None)
-        if ok and (prev is None or d["seq"] == prev + 1) and seg:
-            seg.append(d)
-        elif ok:
-            if len(seg) >= min_len:
-                yield seg
-            seg = [d]
-        else:
-            if len(seg) >= min_len:
-                yield seg
-            seg = []
-        prev = d["seq"]
-    if len(seg) >= min_len:
-        yield seg
+COLUMNS = ("theta", "psi", "u_theta", "u_psi", "phi")
+#: the stretches of the last few tick lists split (identify splits each log for three fits)
+_SPLIT: list[tuple[list, list]] = []
+
+
+def _segments(ticks: list[dict], min_len: int) -> list[dict[str, np.ndarray]]:
+    """Contiguous ACTIVE stretches (consecutive seq, every column present) of at least ``min_len``
+    ticks, each as column arrays."""
+    return [c for c in _stretches(ticks) if len(c["theta"]) >= min_len]
+
+
+def _stretches(ticks: list[dict]) -> list[dict[str, np.ndarray]]:
+    for t, out in _SPLIT:
+        if t is ticks:
+            return out
+    n = len(ticks)
+    col = {k: np.array([d[k] for d in ticks], dtype=float) for k in COLUMNS}   # None -> nan
+    seq = np.array([d["seq"] for d in ticks], dtype=np.int64)
+    ok = np.array([d["state"] == 2 for d in ticks], dtype=bool)
+    for v in col.values():
+        ok &= ~np.isnan(v)
+    cont = np.zeros(n, dtype=bool)
+    cont[1:] = ok[1:] & ok[:-1] & (seq[1:] == seq[:-1] + 1)
+    starts = np.flatnonzero(ok & ~cont)
+    last = np.flatnonzero(~np.append(cont[1:], False))      # i: tick i + 1 does not continue i
+    ends = last[np.searchsorted(last, starts)] + 1
+    out = [{k: v[a:b] for k, v in col.items()} for a, b in zip(starts, ends)]
+    _SPLIT.insert(0, (ticks, out))
+    del _SPLIT[4:]
+    return out
 
 
 def _half_back(x: np.ndarray) -> np.ndarray:
@@ -80,13 +90,8 @@ def actuator(u: np.ndarray, T: float, delay: int = 0, hold: int = 0, lag: float 
     if delay:
         x = np.concatenate([np.zeros(delay), x[:-delay]])
     if hold:
-        held = np.empty_like(x)
-        v = 0.0
-        for k in range(len(x)):
-            if k % hold == 0:
-                v = pulse_to_u(pulse_us(x[k]))
-            held[k] = v
-        x = held
+        latched = np.array([pulse_to_u(pulse_us(v)) for v in x[::hold].tolist()])
+        x = np.repeat(latched, hold)[:len(x)]
     if lag > 0:
         from scipy.signal import lfilter  # lazy: scipy, kept off --help and the run start-up
         beta = 1.0 - math.exp(-T / lag)
@@ -114,9 +119,9 @@ def regressors(ticks: list[dict], m: float, L: float, g: float, T: float, cutoff
     rows_t, rhs_t, rows_p, rhs_p = [], [], [], []
     nseg = 0
     mL2 = m * L * L
-    for seg in _segments(ticks, 2 * trim + 10 * decimate):
+    for col in _segments(ticks, 2 * trim + 10 * decimate):
         nseg += 1
-        col = {k: np.array([d[k] for d in seg], dtype=float) for k in ("theta", "psi", "u_theta", "u_psi", "phi")}
+        seg = col["theta"]
         th_raw, ps_raw = col["theta"], col["psi"]
         # U and phi are held over [t_k, t_k+1): as samples they sit half a period after the angles,
         # so the value that belongs to t_k is the mean of the two held values around it
@@ -250,9 +255,8 @@ def windows(logs, *, delay: int = 0, hold: int = 0, lag: float = 0.0, window_s: 
         hi = float(plant.get("theta_max", 0.9)) - STOP_MARGIN
         W = int(round(window_s / T))
         sos = butter(4, 4.0, fs=1.0 / T, output="sos")
-        for seg in _segments(log.ticks, W):
-            col = {k: np.array([d[k] for d in seg], dtype=float)
-                   for k in ("theta", "psi", "u_theta", "u_psi", "phi")}
+        for col in _segments(log.ticks, W):
+            seg = col["theta"]
             r1 = actuator(col["u_theta"], T, delay, hold, lag)
             r2 = actuator(col["u_psi"], T, delay, hold, lag)
             thf = sosfiltfilt(sos, col["theta"]) if len(seg) > 30 else col["theta"]
@@ -358,7 +362,7 @@ def _simulate(P, X0, w, rep, m, L, g, T, exact):
 @dataclass
 class OEFit:
     values: np.ndarray       # (8,)
-    ci95: np.ndarray         # (8,) half-widths, cluster-robust over windows
+    ci95: np.ndarray         # (8,) half-widths, jackknife over windows
     x0: np.ndarray           # (4, n) fitted start states
     sigma: tuple[float, float]
     windows: int
@@ -373,25 +377,27 @@ class OEFit:
         H = self.Hw[idx].sum(axis=0)
         g = self.sw[idx].sum(axis=0)
         v = self.values + np.linalg.lstsq(H, g, rcond=None)[0]
-        return v, sandwich_ci(self.Hw[idx], self.sw[idx])
+        return v, jackknife_ci(self.Hw[idx], self.sw[idx])
 
 
 def _jac_sim(p, X, w, m, L, g, T, free_p: bool):
-    """Outputs and forward-difference Jacobians: (y (2W, n), Jp (2W, n, 8) or None, Jx (2W, n, 4))."""
+    """Outputs and forward-difference Jacobians: (y (2W, n), Jp (2W, n, 8) or None, Jx (2W, n, 4)).
+    The outputs come from the RK4 step, the Jacobians from the semi-implicit Euler copy."""
     n = len(w)
     dp = 1e-6 * np.maximum(np.abs(p), 1e-3)
     dx = np.array([1e-6, 1e-6, 1e-5, 1e-5])
     cols = []
-    P = [np.repeat(p[:, None], n, axis=1)]
+    Pn = np.broadcast_to(p if p.ndim == 2 else p[:, None], (8, n))   # p: (8,) or one column per window
+    P = [Pn]
     Xs = [X]
     if free_p:
         for i in range(8):
-            q = np.repeat(p[:, None], n, axis=1)
+            q = Pn.copy()
             q[i] += dp[i]
             P.append(q)
             Xs.append(X)
     for i in range(4):
-        P.append(np.repeat(p[:, None], n, axis=1))
+        P.append(Pn)
         Xi = X.copy()
         Xi[i] += dx[i]
         Xs.append(Xi)
@@ -428,41 +434,57 @@ def _blocks(r, Jp, Jx, sig):
     return Hw, sw
 
 
-def sandwich_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
-    """95 % half-widths from the cluster-robust covariance H^-1 (sum s_w s_w^T) H^-1 n/(n-1), with
-    a Student t quantile on n - 1 degrees of freedom (n windows)."""
+def jackknife_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
+    """95 % half-widths from the delete-one-window jackknife: each window's deletion moves the
+    estimate by (H - H_w)^-1 (g - s_w) (one Gauss-Newton step from the solution on the other
+    windows' information H - H_w and score g - s_w), the variance is (n-1)/n times the spread of
+    those moves, with a Student t quantile on n - 1 degrees of freedom (n windows). Unlike the plain
+    sandwich it is not biased low where a few windows carry most of a parameter's information.
+    Design side."""
     from scipy.special import stdtrit  # lazy: scipy, kept off --help and the run start-up
     n = len(sw)
-    Hinv = np.linalg.pinv(Hw.sum(axis=0))
-    s = sw - sw.mean(axis=0)
-    cov = Hinv @ (s.T @ s) @ Hinv * (n / max(n - 1, 1))
-    return float(stdtrit(max(n - 1, 1), 0.975)) * np.sqrt(np.clip(np.diag(cov), 0, None))
+    H = Hw.sum(axis=0)
+    d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    A = (H[None] - Hw) / np.outer(d, d)                  # scaled: the constants differ by decades
+    b = (sw.sum(axis=0)[None] - sw) / d
+    moves = np.einsum("nij,nj->ni", np.linalg.pinv(A), b) / d
+    dev = moves - moves.mean(axis=0)
+    var = (n - 1) / max(n, 1) * np.sum(dev * dev, axis=0)
+    return float(stdtrit(max(n - 1, 1), 0.975)) * np.sqrt(var)
 
 
 def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bool = True,
-           max_iter: int = 20, tol: float = 0.02) -> OEFit:
+           max_iter: int = 20, tol: float = 0.02, groups=None) -> OEFit:
     """Output error: simulate every window from its own start state through the model and fit the
     eight constants and the start states to the measured angles (Gauss-Newton, Levenberg damping).
 
-    The constants' covariance is the sandwich H^-1 (sum over windows of s_w s_w^T) H^-1, with s_w the
-    window's score after the start states are profiled out: correlation inside a window is allowed,
-    windows are taken as independent. Design side."""
+    The constants' intervals are the delete-one-window jackknife (``jackknife_ci``) on each window's
+    information H_w and score s_w after the start states are profiled out: correlation inside a
+    window is allowed, windows are taken as independent. ``p0`` is (8,) or, with ``free_p=False``,
+    one column per window (8, n); ``groups`` (n,) weights each group of windows by its own residual
+    spread. Design side."""
     p = np.array(p0, dtype=float)
     X = w.x0.copy()
     Y = np.concatenate([w.th.T, w.ps.T])                  # (2W, n)
     nW = w.th.shape[1]
     n = len(w)
-    wt = np.ones(2)
     lam = 1e-3
     it = 0
     converged = False
     y, Jp, Jx = _jac_sim(p, X, w, m, L, g, T, free_p)
     for it in range(1, max_iter + 1):
         r = Y - y
-        sig = np.array([np.sqrt(np.mean(r[:nW] ** 2)), np.sqrt(np.mean(r[nW:] ** 2))])
-        sig = np.where(sig > 0, sig, 1.0)
-        wt = 1.0 / sig
-        Wv = np.concatenate([np.full(nW, wt[0]), np.full(nW, wt[1])])[:, None]
+        if groups is None:
+            sig = np.array([np.sqrt(np.mean(r[:nW] ** 2)), np.sqrt(np.mean(r[nW:] ** 2))])
+            sig = np.where(sig > 0, sig, 1.0)
+            Wv = np.concatenate([np.full(nW, 1.0 / sig[0]), np.full(nW, 1.0 / sig[1])])[:, None]
+        else:       # each group of windows weighted by its own residual spread per axis
+            Wv = np.empty_like(r)
+            for gi in np.unique(groups):
+                sel = groups == gi
+                for ax in (slice(0, nW), slice(nW, 2 * nW)):
+                    sg = np.sqrt(np.mean(r[ax][:, sel] ** 2))
+                    Wv[ax, sel] = 1.0 / sg if sg > 0 else 1.0
         cost = float(np.sum((r * Wv) ** 2))
         rw = r * Wv
         Jxw = Jx * Wv[:, :, None]
@@ -484,7 +506,7 @@ def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bo
                 dp = np.linalg.solve(H + lam * D, gsum)
                 dX = np.einsum("nij,nj->ni", Hxx_inv, gx - np.einsum("nij,j->ni", Hxp, dp))
             else:
-                dp = np.zeros(8)
+                dp = 0.0
                 dX = np.einsum("nij,nj->ni", Hxx_inv, gx)
             p_new = p + dp
             X_new = X + dX.T
@@ -518,7 +540,7 @@ def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bo
     Hw = sw = None
     if free_p:
         Hw, sw = _blocks(r, Jp, Jx, sig)
-        ci = sandwich_ci(Hw, sw)
+        ci = jackknife_ci(Hw, sw)
     return OEFit(p, ci, X, sig, n, it, converged, Hw, sw)
 
 
@@ -605,12 +627,18 @@ def identify(logs, m: float, L: float, g: float = 9.81, *, delay: int = 0, hold:
         compare = logs[0].config["config"].get("plant", {})
     pc = np.array([float(compare.get(k, float("nan"))) for k in PARAMS])
     validation = {}
-    for label, p in (("identified", cv_values), ("config", pc)):
-        if not np.all(np.isfinite(p)):
-            continue
-        st = oe_fit(wh, p, m, L, g, T, free_p=False, max_iter=4)
-        th, ps = simulate(np.repeat(p[:, None], len(wh), axis=1), st.x0, wh, 1, m, L, g, T)
-        validation[label] = fit_per_axis(wh, th, ps)
+    # the start states of the held-out windows under each model, fitted in one batch (each model's
+    # windows weighted by their own residual spread): the simulations cost per tick, not per window
+    models = [(label, p) for label, p in (("identified", cv_values), ("config", pc)) if np.all(np.isfinite(p))]
+    nh = len(wh)
+    if models:
+        both = wh.take(np.tile(np.arange(nh), len(models)))
+        P = np.hstack([np.repeat(p[:, None], nh, axis=1) for _, p in models])
+        st = oe_fit(both, P, m, L, g, T, free_p=False, max_iter=4, groups=np.repeat(np.arange(len(models)), nh))
+        th, ps = simulate(P, st.x0, both, 1, m, L, g, T)
+        for i, (label, _) in enumerate(models):
+            sl = slice(i * nh, (i + 1) * nh)
+            validation[label] = fit_per_axis(wh, th[:, sl], ps[:, sl])
     for ax, v in zip(("pitch", "yaw"), validation.get("identified", (float("nan"),) * 2)):
         if not v >= FIT_WARN:
             warnings.append(f"poor fit: the identified model explains only {v:.1f} % of the held-out "
@@ -661,7 +689,7 @@ def plant_toml(r: Identified, m: float, L: float, g: float) -> str:
     v = r.validation
     lines = ["# identified by tdfh-rt identify (output error on eq. 10, least-squares start); "
              "m and L measured",
-             f"# {r.windows} windows of {WINDOW_S:g} s; 95 % intervals are cluster-robust over windows"]
+             f"# {r.windows} windows of {WINDOW_S:g} s; 95 % intervals: jackknife over the windows"]
     for label in ("identified", "config"):
         if label in v:
             lines.append(f"# validation on {r.held_out} held-out windows, fit % pitch / yaw: "
