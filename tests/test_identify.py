@@ -232,6 +232,71 @@ def test_bad_inputs_exit_2_with_a_message(plant, tmp_path):
     assert r.returncode == 2 and "given twice" in r.stderr
 
 
+def test_jackknife_is_the_refit_without_each_window():
+    """On a linear model one Gauss-Newton step is the exact refit: the jackknife's delete-one-window
+    moves are the least-squares fits without that window, the interval is their spread, and the t
+    quantile is on the effective number of windows."""
+    import numpy as np
+    from scipy.special import stdtrit
+    from tdfh_rt.design.identify import jackknife_ci
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal((12, 30, 3)) * np.array([1.0, 1e-3, 50.0])   # constants decades apart
+    y = X @ np.array([1.0, 400.0, -0.02]) + rng.standard_normal((12, 30))
+    est = np.linalg.lstsq(X.reshape(-1, 3), y.reshape(-1), rcond=None)[0]
+    r = y - X @ est
+    Hw = np.einsum("nki,nkj->nij", X, X)
+    sw = np.einsum("nki,nk->ni", X, r)
+    refits = np.array([np.linalg.lstsq(np.delete(X, g, 0).reshape(-1, 3), np.delete(y, g, 0).reshape(-1),
+                                       rcond=None)[0] for g in range(12)])
+    dev2 = (refits - refits.mean(0)) ** 2
+    dof = dev2.sum(0) ** 2 / (dev2 ** 2).sum(0)           # the effective number of windows
+    assert np.all((dof > 1) & (dof < 12))
+    want = stdtrit(dof, 0.975) * np.sqrt(11 / 12 * dev2.sum(0))
+    assert np.allclose(jackknife_ci(Hw, sw), want, rtol=1e-6)
+
+
+def test_jackknife_covers_a_constant_few_windows_carry():
+    """Seeded: 40 windows of correlated residuals, the third constant carried by 5 of them (as phi's
+    moves carry k_tp). Over 400 replicates the 95 % intervals cover every constant in at least 90 %
+    (the plain cluster sandwich covered the third in 89 %, docs/identification.md)."""
+    import numpy as np
+    from tdfh_rt.design.identify import jackknife_ci
+    rng = np.random.default_rng(17)
+    truth = np.array([1.0, -2.0, 0.5])
+    covered = np.zeros(3)
+    for _ in range(400):
+        X = rng.standard_normal((40, 50, 3))
+        X[5:, :, 2] *= 0.05
+        e = np.empty((40, 50))
+        e[:, 0] = rng.standard_normal(40)
+        for i in range(1, 50):
+            e[:, i] = 0.8 * e[:, i - 1] + 0.6 * rng.standard_normal(40)
+        y = X @ truth + e
+        est = np.linalg.lstsq(X.reshape(-1, 3), y.reshape(-1), rcond=None)[0]
+        r = y - X @ est
+        ci = jackknife_ci(np.einsum("nki,nkj->nij", X, X), np.einsum("nki,nk->ni", X, r))
+        covered += np.abs(est - truth) <= ci
+    assert np.all(covered >= 0.90 * 400), covered / 400
+
+
+def test_active_stretches_split_at_gaps_states_and_missing_values():
+    """The stretches the fits use: consecutive seq, ACTIVE, every column present; a dropped tick, a
+    non-ACTIVE tick or a missing value ends one."""
+    import numpy as np
+    from tdfh_rt.design.identify import COLUMNS, _segments
+    ticks, seq = [], 0
+    for i in range(40):
+        seq += 3 if i == 10 else 1                       # ticks lost between i = 9 and 10
+        d = {"seq": seq, "state": 1 if i in (20, 21) else 2, **{k: float(i) for k in COLUMNS}}
+        if i == 30:
+            d["phi"] = None
+        ticks.append(d)
+    got = [(int(c["theta"][0]), len(c["theta"])) for c in _segments(ticks, 1)]
+    assert got == [(0, 10), (10, 10), (22, 8), (31, 9)]
+    assert [len(c["psi"]) for c in _segments(ticks, 9)] == [10, 10, 9]
+    assert np.array_equal(_segments(ticks, 1)[3]["u_psi"], np.arange(31.0, 40.0))
+
+
 def test_study_one_case_covers_and_is_accurate(tmp_path):
     """The fast path of the coverage claim: one perturbed plant, one seed, both runs recorded through
     tdfh-rt run. Every estimate within 3 %, no parameter undetermined, and 7 of 8 intervals cover."""

@@ -436,10 +436,12 @@ def _blocks(r, Jp, Jx, sig):
 
 def jackknife_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
     """95 % half-widths from the delete-one-window jackknife: each window's deletion moves the
-    estimate by (H - H_w)^-1 (g - s_w) (one Gauss-Newton step from the solution on the other
-    windows' information H - H_w and score g - s_w), the variance is (n-1)/n times the spread of
-    those moves, with a Student t quantile on n - 1 degrees of freedom (n windows). Unlike the plain
-    sandwich it is not biased low where a few windows carry most of a parameter's information.
+    estimate by d_w = (H - H_w)^-1 (g - s_w) (one Gauss-Newton step from the solution on the other
+    windows' information H - H_w and score g - s_w); the variance is (n-1)/n times the spread of
+    those moves. Unlike the plain sandwich it is not biased low where a few windows carry most of a
+    parameter's information. The quantile is Student's t on the effective number of windows of each
+    parameter, (sum d_w^2)^2 / sum d_w^4 (Satterthwaite): when a few windows make the variance, its
+    estimate is itself uncertain, and n - 1 degrees of freedom would overstate what is known.
     Design side."""
     from scipy.special import stdtrit  # lazy: scipy, kept off --help and the run start-up
     n = len(sw)
@@ -448,9 +450,11 @@ def jackknife_ci(Hw: np.ndarray, sw: np.ndarray) -> np.ndarray:
     A = (H[None] - Hw) / np.outer(d, d)                  # scaled: the constants differ by decades
     b = (sw.sum(axis=0)[None] - sw) / d
     moves = np.einsum("nij,nj->ni", np.linalg.pinv(A), b) / d
-    dev = moves - moves.mean(axis=0)
-    var = (n - 1) / max(n, 1) * np.sum(dev * dev, axis=0)
-    return float(stdtrit(max(n - 1, 1), 0.975)) * np.sqrt(var)
+    dev2 = (moves - moves.mean(axis=0)) ** 2
+    ss = np.sum(dev2, axis=0)
+    q4 = np.sum(dev2 * dev2, axis=0)
+    dof = np.where(q4 > 0, ss * ss / np.where(q4 > 0, q4, 1.0), max(n - 1, 1))
+    return stdtrit(np.maximum(dof, 1.0), 0.975) * np.sqrt((n - 1) / max(n, 1) * ss)
 
 
 def oe_fit(w: Windows, p0, m: float, L: float, g: float, T: float, *, free_p: bool = True,
