@@ -321,6 +321,20 @@ def test_study_small_coverage_claim(tmp_path):
     assert s["verdict"]["one_run_never_confident_wrong"], identify_study.format_tables(res)
 
 
+def test_study_tables_of_a_study_cut_short():
+    """The kept results of a study stopped before its first case of a plant still tabulate: that
+    plant's cells read "-", and the verdicts are over the cases there are."""
+    case = {"plant": "table1", "seed": 1, "identify_seconds": 1.0,
+            "error_percent": {k: 0.1 for k in PARAMS}, "covered": {k: True for k in PARAMS}}
+    plants = list(identify_study.PLANTS)
+    res = {"plants": plants, "seeds": 1, "duration": 60.0, "cases": [case],
+           "summary": identify_study.summarize([case], plants)}
+    table = identify_study.format_tables(res)
+    assert "| J_theta | 1/1 (100 %) | - | - | 1/1 (100 %) |" in table
+    assert "| k_tp | 0.100 / 0.100 | - | - |" in table
+    assert res["summary"]["verdict"]["coverage_each_plant"] and res["summary"]["verdict"]["accuracy"]
+
+
 def test_study_command_rejects_bad_arguments():
     r = tdfh("study", "identify", "--plants", "table1,nope")
     assert r.returncode == 2 and "--plants: nope" in r.stderr

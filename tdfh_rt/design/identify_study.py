@@ -184,9 +184,9 @@ def summarize(cases: list[dict], plants: list[str]) -> dict:
     verdict = {
         "coverage": all(cov[k]["all"][0] >= COVERAGE_MIN * cov[k]["all"][1] for k in PARAMS),
         "coverage_each_plant": all(cov[k][p][0] >= COVERAGE_MIN * cov[k][p][1]
-                                   for k in PARAMS for p in plants),
+                                   for k in PARAMS for p in plants if p in cov[k]),
         "accuracy": all(acc[k][p]["median"] <= MEDIAN_MAX and acc[k][p]["worst"] <= WORST_MAX
-                        for k in PARAMS for p in plants),
+                        for k in PARAMS for p in plants if p in acc[k]),
         "one_run_never_confident_wrong": all(o["confident_wrong"] == 0 for o in one.values()),
     }
     return {"coverage": cov, "accuracy": acc, "one_run": one, "verdict": verdict,
@@ -205,14 +205,15 @@ def format_tables(res: dict) -> str:
     for k in PARAMS:
         cells = []
         for p in cols:
-            a, n = s["coverage"][k][p]
-            cells.append(f"{a}/{n} ({100 * a / n:.0f} %)")
+            a, n = s["coverage"][k].get(p, (0, 0))
+            cells.append(f"{a}/{n} ({100 * a / n:.0f} %)" if n else "-")
         out.append(f"| {k} | " + " | ".join(cells) + " |")
     out += ["", "error of the estimate, |%|, median / worst:",
             "| parameter | " + " | ".join(plants) + " |", "|---" * (len(plants) + 1) + "|"]
     for k in PARAMS:
         out.append(f"| {k} | " + " | ".join(f"{s['accuracy'][k][p]['median']:.3f} / "
-                                           f"{s['accuracy'][k][p]['worst']:.3f}" for p in plants) + " |")
+                                           f"{s['accuracy'][k][p]['worst']:.3f}" if p in s["accuracy"][k]
+                                           else "-" for p in plants) + " |")
     if s["one_run"]:
         out += ["", "chirp run alone (case 3):",
                 "| plant | all determined | named undetermined | confident and wrong | most often named |",
