@@ -51,10 +51,12 @@ def record(kind: str, plant: str, seed: int, duration: float, folder: Path) -> P
         return log
     cfg = folder / f"plant-{plant}.toml"
     if not cfg.exists():
-        cfg.write_text("[plant]\n" + "".join(f"{k} = {v!r}\n" for k, v in true_plant(plant).items()))
+        write_atomic(cfg, "[plant]\n" + "".join(f"{k} = {v!r}\n" for k, v in true_plant(plant).items()))
     case = "3" if kind == "chirp" else "1"
     noise_seed = seed if kind == "chirp" else seed + 10000
-    part = log.with_name(log.stem + ".part.mcap")
+    # a name of this process's own: two studies recording into one folder never share (or delete)
+    # each other's unfinished file; the last to finish replaces the log with an equal one
+    part = log.with_name(f"{log.stem}.{os.getpid()}.part.mcap")
     with tempfile.TemporaryDirectory(prefix="tdfh-study-") as sock_dir:
         env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
         r = subprocess.run([sys.executable, "-m", "tdfh_rt", "run", "--lockstep", "--config", str(cfg),
