@@ -135,7 +135,11 @@ def load(log=None):
         path = ensure_built("libmcu", LIBRARY, [FW_DIR / n for n in (*CORE_SOURCES, "host/tdfh_layout.c")],
                             "the MCU core library", log=log)
         try:
-            lib = ctypes.CDLL(str(path))
+            # PyDLL: a call keeps the GIL. Each call is a few microseconds; CDLL would release and
+            # retake the GIL around each one, and on CAN the daemon's loop thread shares this
+            # process, so each retake could wait for the loop to let go of it (up to the switch
+            # interval, 5 ms): the emulator fell behind the 1 kHz tick
+            lib = ctypes.PyDLL(str(path))
         except OSError as e:
             raise FirmwareBuildError(f"cannot load {path}: {e} (build it again with: {BUILD_COMMAND})") from None
         lib.tdfh_layout_sizeof.argtypes = [c_char_p]

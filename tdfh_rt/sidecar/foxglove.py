@@ -370,6 +370,8 @@ class VizTopics:
 #: the extra to install for --foxglove
 EXTRA_HINT = "pip install -e '.[foxglove]'"
 _LOOPBACK = ("127.0.0.1", "localhost", "::1")
+#: how long the server stays up after the run's last record, when a client is connected (s)
+LINGER_S = 0.2
 
 
 def parse_endpoint(value: str) -> tuple[str, int]:
@@ -475,6 +477,10 @@ class FoxgloveLive:
     def close(self) -> dict:
         try:
             self.viz.finish()
+            if self.clients:
+                # the SDK sends from its own queue and has no flush: stopping at once could close a
+                # client's connection before the run's last record left (seen once in a full run)
+                time.sleep(LINGER_S)
         finally:
             self.server.stop()
         return {"url": self.url, "port": self.port, "messages": dict(self.viz.counts),
