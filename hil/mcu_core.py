@@ -252,10 +252,6 @@ class McuCore:
             return self._payload(self._reply)
         return None
 
-    def status_due(self) -> bool:
-        p = self._status_period
-        return bool(p) and self.s.now_ms % p == 0
-
     # ------------------------------------------------------------------ state the emulator reads
     def __getattr__(self, name):
         # the C state's other fields by name (rx_ok, now_ms, last_cmd_ms, rng, ...)
