@@ -95,7 +95,8 @@ def test_log_info(run20):
 
 
 def _reencode_ticks(src, dst, encode):
-    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes``."""
+    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes`` (None: the
+    tick is left out, a lost record)."""
     from mcap.writer import Writer
     with open(src, "rb") as fin, open(dst, "wb") as fout:
         reader = make_reader(fin)
@@ -109,6 +110,8 @@ def _reencode_ticks(src, dst, encode):
             data = m.data
             if channel.topic == "/tdfh/tick":
                 data = encode(json.loads(data))
+                if data is None:
+                    continue
             w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
                           sequence=m.sequence, data=data)
         for meta in reader.iter_metadata():
@@ -146,6 +149,77 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     assert f"{path}: OK" in r.stdout and "1 of 2 file(s)" in r.stdout
     r = tdfh("replay", str(path), str(path), "--controller", "lqr")
     assert r.returncode == 2 and "only --verify takes several" in r.stderr
+
+
+def test_verify_in_two_processes_gives_the_one_process_answer(run20, tmp_path, monkeypatch):
+    """replay --verify checks a long log in two processes (the child takes up in the middle from
+    the logged states): its answer must be the one-process check's, on a clean log, on changed
+    commands in either half and in the overlap, and with lost records near and far from the middle
+    (where the split cannot prove the answer, the one-process check gives it)."""
+    from tdfh_rt.logs import reader as replay
+    path, _ = run20
+    one = replay.verify(path, jobs=1)
+    assert one["ok"] and one["ticks"] == 20000
+    halves = replay._verify_halves(*replay._scan(path))
+    assert halves == one                       # the split proved it: the child's state matched
+    assert replay.verify(path, jobs=2) == one
+    mid = 22001 // 2
+    for name, change, drop in (("first", {5000}, ()), ("overlap", {mid + 3}, ()),
+                               ("second", {20000}, ()), ("gap-far", (), {4000, 19000}),
+                               ("gap-middle", (), {mid + 2})):
+        bad = tmp_path / f"{name}.mcap"
+
+        def encode(d, change=change, drop=drop):
+            if d["seq"] in drop:
+                return None
+            if d["seq"] in change:
+                d["u_psi"] = d["u_psi"] * (1 + 2 ** -52)
+            return json.dumps(d).encode()
+        _reencode_ticks(path, bad, encode)
+        one = replay.verify(bad, jobs=1)
+        proved = replay._verify_halves(*replay._scan(bad))
+        # where the split cannot prove the answer (None), verify gives the one-process check's
+        assert (proved is not None) == (name == "gap-far"), name
+        if proved is not None:
+            assert proved == one == replay.verify(bad, jobs=2)
+        if change:
+            assert not one["ok"] and one["first_difference"]["seq"] == min(change), name
+        else:
+            assert one["ok"] and [g["after_seq"] for g in one["gaps"]] == [s - 1 for s in sorted(drop)]
+    # a log whose middle tick is not ACTIVE (the child starts fresh: the next arm resets)
+    short = tmp_path / "short.mcap"
+    lockstep_log(short, duration="1")
+    monkeypatch.setattr(replay, "HALVES_MIN_TICKS", 100)
+    ticks = replay.load(short).ticks
+    assert ticks[len(ticks) // 2]["state"] != 2
+    assert replay._verify_halves(*replay._scan(short)) == replay.verify(short, jobs=1)
+
+
+def test_the_controller_snapshot_that_proves_the_split():
+    """Two controllers with equal snapshots step alike; one ulp in a state or another phase of the
+    output average makes the snapshots differ."""
+    from tdfh_rt import config
+    from tdfh_rt.controllers import make_controller
+    from tdfh_rt.logs.reader import _snapshot
+    cfg, _ = config.load(None, "paper")
+    for name in ("ffc-tuned", "lqr-tuned"):
+        a, b = make_controller(name, cfg), make_controller(name, cfg)
+        for c in (a, b):
+            c.reset()
+            for k in range(37):
+                c.step(-0.5 + 1e-3 * k, 0.01 * k, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0)
+        assert _snapshot(a) == _snapshot(b)
+        b.step(-0.4, 0.3, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0)
+        assert _snapshot(a) != _snapshot(b)        # one more step: another phase and states
+        c = make_controller(name, cfg)
+        c.reset()
+        for k in range(37):
+            c.step(-0.5 + 1e-3 * k, 0.01 * k, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0)
+        if name.startswith("ffc"):
+            c.pitch.eta[0] = math.nextafter(c.pitch.eta[0], math.inf)
+        else:
+            c.z_th = math.nextafter(c.z_th, math.inf)
+        assert _snapshot(a) != _snapshot(c)
 
 
 def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):

@@ -6,10 +6,13 @@ command line). The commands are ``tdfh_rt.cli.logs``; docs/logging.md."""
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import os
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -373,6 +376,11 @@ def load(path) -> RunLog:
     """Read a whole run log (ticks in sequence order). Every chunk is decompressed and its CRC
     checked (``tdfh_rt.logs.scan``): an unfinished, cut or damaged file raises LogError with the
     ``log recover`` hint instead of yielding wrong data."""
+    return _decode(*_scan(path))
+
+
+def _scan(path):
+    """(path, the file's scan, channel id -> topic) of a whole, undamaged log, or LogError."""
     p = _open(path)
     s = mcapscan.read(p)
     if s.damage:
@@ -384,26 +392,48 @@ def load(path) -> RunLog:
         raise LogError(f"{p}: no summary section (unfinished file); {recover_hint(p)}")
     channels = dict(s.summary_channels)
     channels.update(s.channels)
-    topics = {cid: ch[0] for cid, ch in channels.items()}
-    ticks: list[dict] = []
+    return p, s, {cid: ch[0] for cid, ch in channels.items()}
+
+
+def _decode(p, s, topics, ticks=None) -> RunLog:
+    """The ``RunLog`` of a scan; ``ticks=()`` skips decoding the ticks (the config and metadata
+    only, for ``_verify_halves``)."""
+    out: list[dict] = []
     events: list[dict] = []
     config = None
     loads = orjson.loads
     try:
-        for cid, _, _, _, data in s.messages:
-            topic = topics.get(cid)
-            if topic == TICK_TOPIC:
-                ticks.append(loads(data))
-            elif topic == EVENT_TOPIC:
-                events.append(loads(data))
-            elif topic == CONFIG_TOPIC and config is None:
-                config = loads(data)
-        if config is None or not ticks:
+        with _collector_off():
+            for cid, _, _, _, data in s.messages:
+                topic = topics.get(cid)
+                if topic == TICK_TOPIC:
+                    if ticks is None:
+                        out.append(loads(data))
+                elif topic == EVENT_TOPIC:
+                    events.append(loads(data))
+                elif topic == CONFIG_TOPIC and config is None:
+                    config = loads(data)
+        if config is None or not (out or ticks is not None):
             raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
-        ticks.sort(key=lambda d: d["seq"])
+        seqs = [d["seq"] for d in out]
+        if seqs != sorted(seqs):       # the writer's order is the sequence's: sort only if not
+            out.sort(key=lambda d: d["seq"])
     except (ValueError, KeyError, TypeError) as e:    # JSON that does not decode, a tick without seq
         raise LogError(f"{p}: a message does not decode ({type(e).__name__}); {recover_hint(p)}") from None
-    return RunLog(p, config, ticks, events, dict(s.metadata))
+    return RunLog(p, config, out, events, dict(s.metadata))
+
+
+@contextlib.contextmanager
+def _collector_off():
+    """The cyclic garbage collector paused while ticks are decoded: they hold no cycles, and the
+    collector would walk the growing list of dicts again and again (about 0.1 s of a 150 s log)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def _config_of(log: RunLog):
@@ -531,52 +561,235 @@ def _resume(seg, make):
     return (idx[cands[0]] + 1, resumed(cands[0])) if cands else None
 
 
-def verify(path) -> dict:
+def verify(path, jobs: int | None = None) -> dict:
     """Bit-for-bit check of every logged ACTIVE command against a re-run of the logged controller.
 
     A lost record (a gap in the tick sequence: a full ring, or a chunk that ``log recover`` could not
     save) ends the controller's known history; the check takes up again from the states logged after
     the gap (``_resume``), and the result says how many ticks were lost and how many could not be
     checked for it.
+
+    With ``jobs`` 2 (the default where the machine has two cores and this process one thread) a long
+    log is checked in two processes, one half each (``_verify_halves``); the answer is the same as
+    the one-process check, which runs whenever the halves cannot prove it (docs/logging.md).
     """
-    log = load(path)
+    if jobs is None:
+        jobs = 2 if (os.cpu_count() or 1) >= 2 else 1
+    if jobs >= 2 and hasattr(os, "fork") and threading.active_count() == 1:
+        p, s, topics = _scan(path)
+        out = _verify_halves(p, s, topics)
+        if out is not None:
+            return out
+        log = _decode(p, s, topics)
+        del s
+    else:
+        log = load(path)
     cfg, _ = _config_of(log)
     name = log.config["controller"]
+    out, _ = _check(log.ticks, lambda: make_controller(name, cfg), _lost_note(log.meta))
+    if out["ok"]:
+        out.update(controller=name, clean_end=clean_end(log.meta))
+    return out
+
+
+def _lost_note(meta) -> str:
+    return " (ticks log recover could not save)" if "tdfh-rt-recovered" in meta else ""
+
+
+def _check(t, make, lost: str, first=None):
+    """The check of the ticks ``t`` (in sequence order): (result, controller after the last tick).
+
+    ``first`` is how the first stretch begins: None at the start of a log (a new controller), or
+    (index of the first tick to check, the controller, the state before it) for a check that takes
+    up in the middle of a log (``_verify_halves``)."""
     # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
     # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
     # record.
-    t = log.ticks
-    cuts = [i + 1 for i, (a, b) in enumerate(zip(t, t[1:]))
-            if b["seq"] != a["seq"] + 1 and not (b["seq"] > a["seq"] and (b.get("flags") or 0) & FLAG_OVERRUN)]
+    seqs = [d["seq"] for d in t]
+    cuts = [i for i, (a, b) in enumerate(zip(seqs, seqs[1:]), 1)
+            if b != a + 1 and not (b > a and (t[i].get("flags") or 0) & FLAG_OVERRUN)]
     segments = [t[i:j] for i, j in zip([0] + cuts, cuts + [len(t)])]
-    ctrl = make_controller(name, cfg)
+    ctrl = first[1] if first else make()
     checked = 0
     gaps = []
     for k, seg in enumerate(segments):
-        start, prev_state = 0, None
+        start, prev_state = (first[0], first[2]) if (first and not k) else (0, None)
         if k:
             before = segments[k - 1][-1]
             gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
                    "unchecked": 0}
             gaps.append(gap)
             if seg[0]["state"] == 2:          # ACTIVE across the gap: resume from the logged states
-                got = _resume(seg, lambda: make_controller(name, cfg))
+                got = _resume(seg, make)
                 if got is None:
-                    lost = " (ticks log recover could not save)" if "tdfh-rt-recovered" in log.meta else ""
                     return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
                             "error": f"after the gap after tick {gap['after_seq']} ({gap['missing']} "
                                      f"missing{lost}) the controller could not be taken up from the "
                                      f"logged states; the {checked} ACTIVE ticks before it reproduced "
-                                     "bit for bit"}
+                                     "bit for bit"}, ctrl
                 start, ctrl = got
                 prev_state = 2
                 gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
         n, diff = _first_difference(seg[start:], ctrl, prev_state)
         if diff is not None:
-            return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}
+            return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
         checked += n
-    return {"ok": True, "ticks": checked, "controller": name, "first_difference": None,
-            "clean_end": clean_end(log.meta), "gaps": gaps}
+    return {"ok": True, "ticks": checked, "first_difference": None, "gaps": gaps}, ctrl
+
+
+#: ``replay --verify`` splits a log in two processes from this many ticks on (below, a fork and a
+#: second decode cost more than they save)
+HALVES_MIN_TICKS = 20_000
+
+
+def _verify_halves(p, s, topics) -> dict | None:
+    """``verify`` in two processes: this one checks the first half of the ticks, a forked child the
+    second; None when the split cannot prove the one-process answer (then ``verify`` runs that).
+
+    The child takes up at the middle tick as the check does after a gap (``_resume``: the logged
+    controller states, and the output average's phase found by reproducing the next ticks). This
+    process checks on past the middle into the child's first ticks (the overlap), so every
+    tick is checked, and the child's resumed controller must equal, bit for bit in every number it
+    holds, this process's controller after the same tick: then the two halves are the one-process
+    check. A difference, an error, a lost record near the middle or ticks out of order are left to
+    the one-process check, which gives its own answer (lifecycle side)."""
+    raw = [data for cid, _, _, _, data in s.messages if topics.get(cid) == TICK_TOPIC]
+    n = len(raw)
+    if n < HALVES_MIN_TICKS:
+        return None
+    log = _decode(p, s, topics, ticks=())            # the config and the metadata
+    cfg, _ = _config_of(log)
+    name = log.config["controller"]
+    make = lambda: make_controller(name, cfg)          # noqa: E731
+    lost = _lost_note(log.meta)
+    mid = n // 2
+    overlap = 4 * make().output_average + _HALVES_OVERLAP
+    rfd, wfd = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                       # the child: the second half
+        status = 1
+        try:
+            os.close(rfd)
+            reply = json.dumps(_second_half(_loads(raw, mid - 1, n), make, lost, overlap)).encode()
+            view = memoryview(reply)
+            while view:
+                view = view[os.write(wfd, view):]
+            status = 0
+        except BaseException:     # noqa: BLE001  (any failure: the parent checks in one process)
+            pass
+        finally:
+            os._exit(status)
+    os.close(wfd)
+    try:
+        head = _loads(raw, 0, mid + overlap)
+        first = _first_half(head, mid, make, lost)
+        with os.fdopen(rfd, "rb") as f:
+            reply = f.read()
+    except BaseException:
+        os.kill(pid, 9)
+        raise
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if first is None or status != 0 or not reply:
+        return None
+    second = json.loads(reply)
+    if second is None:
+        return None
+    res1, counts, snaps = first
+    r = second["from"]
+    if r:                      # the child took up after tick mid + r - 1: the same controller?
+        if snaps[r - 1] != second["state"]:
+            return None
+        total = res1["ticks"] + counts[r - 1] + second["ticks"]
+    else:
+        total = res1["ticks"] + second["ticks"]
+    return {"ok": True, "ticks": total, "controller": name, "first_difference": None,
+            "clean_end": clean_end(log.meta), "gaps": res1["gaps"] + second["gaps"]}
+
+
+#: ticks past the middle that the first half checks too, besides 4 x the output average: room for
+#: ``_resume`` to find the tick it takes up from
+_HALVES_OVERLAP = 64
+
+
+def _loads(raw, lo: int, hi: int) -> list:
+    """Decode the tick messages ``raw[lo:hi]``; None when they are not in sequence order."""
+    loads = orjson.loads
+    with _collector_off():
+        t = [loads(x) for x in raw[lo:hi]]
+    seqs = [d["seq"] for d in t]
+    return t if seqs == sorted(seqs) else None
+
+
+def _contiguous(t) -> bool:
+    return all(b["seq"] == a["seq"] + 1 for a, b in zip(t, t[1:]))
+
+
+def _first_half(t, mid: int, make, lost: str):
+    """This process's half of ``_verify_halves``: (result of ticks ``t[:mid]``, ACTIVE ticks checked
+    after the middle up to each tick of the overlap, the controller after each of them), or None."""
+    if t is None or not _contiguous(t[mid - 1:]):
+        return None
+    res, ctrl = _check(t[:mid], make, lost)
+    if not res["ok"]:
+        return None
+    prev = t[mid - 1]["state"]
+    counts, snaps, c = [], [], 0
+    for d in t[mid:]:
+        k, diff = _first_difference((d,), ctrl, prev)
+        if diff is not None:
+            return None
+        prev = d["state"]
+        c += k
+        counts.append(c)
+        snaps.append(_snapshot(ctrl))
+    return res, counts, snaps
+
+
+def _second_half(t, make, lost: str, overlap: int):
+    """The child's half of ``_verify_halves`` over ``t`` = the ticks from the one before the middle:
+    {"from": index after the middle where its check begins, "state": its controller there, "ticks",
+    "gaps"}, or None."""
+    if t is None or not _contiguous(t[:overlap + 1]):
+        return None
+    before, t = t[0], t[1:]
+    if t[0]["state"] == 2 and before["state"] == 2:    # the middle of an ACTIVE stretch
+        got = _resume(t, make)
+        if got is None or not 1 <= got[0] <= overlap or got[0] >= len(t):
+            return None
+        r, ctrl = got
+        state = _snapshot(ctrl)
+        res, _ = _check(t, make, lost, first=(r, ctrl, 2))
+    else:                      # the next ACTIVE tick resets the controller: nothing to take up
+        r, state = 0, None
+        res, _ = _check(t, make, lost, first=(0, make(), before["state"]))
+    if not res["ok"]:
+        return None
+    return {"from": r, "state": state, "ticks": res["ticks"], "gaps": res["gaps"]}
+
+
+def _snapshot(obj, depth: int = 0) -> list:
+    """Every number a controller holds, bit for bit (floats as ``float.hex``), in attribute order,
+    as JSON values: two controllers with equal snapshots step alike."""
+    names = list(getattr(obj, "__dict__", ()))
+    for cls in type(obj).__mro__:
+        slots = getattr(cls, "__slots__", ())
+        names += [slots] if isinstance(slots, str) else list(slots)
+    return [[name, _value(getattr(obj, name, None), depth)] for name in names]
+
+
+def _value(v, depth: int):
+    if isinstance(v, float):
+        return v.hex()
+    if isinstance(v, complex):
+        return [v.real.hex(), v.imag.hex()]
+    if v is None or isinstance(v, (bool, int, str)):
+        return v
+    if isinstance(v, (list, tuple)):
+        return [_value(x, depth) for x in v]
+    if depth < 3 and (hasattr(v, "__dict__") or hasattr(type(v), "__slots__")):
+        return _snapshot(v, depth + 1)
+    return type(v).__name__
 
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
