@@ -17,8 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
-from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
 
 from tdfh_rt.config import ConfigError, ScenarioConfig, deep_merge, read_toml, validate_config
 from tdfh_rt.controllers import make_controller
@@ -27,7 +25,6 @@ from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
 from tdfh_rt.logs import scan as mcapscan
 from tdfh_rt.logs.scan import MAGIC, footer_of
 from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
-from tdfh_rt.sim.scalar import simulate
 
 
 class LogError(SetupError):
@@ -62,6 +59,7 @@ def recover_hint(p: Path) -> str:
 
 
 def _summary_or_hint(p: Path):
+    from mcap.reader import make_reader   # lazy: the mcap library is kept off load and verify
     with open(p, "rb") as f:
         if footer_of(f) is None:
             raise LogError(f"{p}: unfinished or cut MCAP (no footer at its end); {recover_hint(p)}")
@@ -104,6 +102,7 @@ def info(path, *, check: bool = False) -> dict:
         sch = summary.schemas.get(ch.schema_id)
         channels[ch.topic] = {"messages": st.channel_message_counts.get(cid, 0) if st else None,
                               "encoding": ch.message_encoding, "schema": sch.name if sch else None}
+    from mcap.reader import make_reader   # lazy: the mcap library is kept off load and verify
     with open(p, "rb") as f:
         try:
             meta = _metadata(make_reader(f))
@@ -294,6 +293,7 @@ def recover(src, dst) -> dict:
     """Copy every message of the intact chunks of ``src`` into a new, finished file ``dst``; a
     damaged chunk is skipped, and the result says how many ticks were lost and where. Nothing is
     written when no tick and no config survive (LogError)."""
+    from mcap.writer import CompressionType, Writer   # lazy: kept off load and verify
     p = _open_for_recovery(src)
     out = Path(dst)
     if out.resolve() == p.resolve():
@@ -794,6 +794,7 @@ def _value(v, depth: int):
 
 def what_if(path, controller: str | None = None, config_file: str | None = None) -> dict:
     """Open-loop command differences with other gains, and the closed-loop ISE change."""
+    from tdfh_rt.sim.scalar import simulate   # lazy: the simulator is kept off load and verify
     log = load(path)
     cfg, scen = _config_of(log)
     base_name = log.config["controller"]
