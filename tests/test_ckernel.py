@@ -225,6 +225,31 @@ def test_a_corrupted_cache_file_is_rebuilt_and_json_names_the_kernel(tmp_path):
 
 
 @needs_cc
+def test_old_builds_do_not_pile_up_in_the_cache(tmp_path):
+    """A build removes the kernels beyond the four used last (their digests with them); a load
+    counts as a use."""
+    folder = tmp_path / "tdfh-rt"
+    folder.mkdir()
+    old = []
+    for i in range(6):
+        so = folder / f"ckernel-{i:020d}.so"
+        so.write_bytes(b"an old build")
+        so.with_suffix(".sha256").write_text("0\n")
+        os.utime(so, (1000.0 + i, 1000.0 + i))
+        old.append(so)
+    env = dict(ENV, XDG_CACHE_HOME=str(tmp_path))
+    r = _py(PROBE, env)
+    assert r.returncode == 0 and r.stdout.startswith("c "), r.stdout + r.stderr
+    lib = folder / ckernel.library_path(ckernel.compiler()).name
+    kept = [lib] + old[-3:]                      # the new build and the three used last
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        [p.name for p in kept] + [p.with_suffix(".sha256").name for p in kept])
+    os.utime(lib, (500.0, 500.0))
+    r = _py(PROBE, env)                          # a load (no build) marks it used again
+    assert r.returncode == 0 and lib.stat().st_mtime > 10_000
+
+
+@needs_cc
 def test_two_processes_building_at_once_both_load_a_whole_file(tmp_path):
     env = dict(ENV, XDG_CACHE_HOME=str(tmp_path))
     procs = [subprocess.Popen([sys.executable, "-c", PROBE], stdout=subprocess.PIPE,

@@ -7,7 +7,8 @@ Build: ``$CC`` (else ``cc``, else ``gcc``) with ``FLAGS`` into a per-user cache
 compiler and the flags; compiled into a temporary file of that folder and renamed into place, so two
 processes building at once never load a half-written file; its SHA-256 is written beside it and a
 file that does not match (truncated or damaged: mapping one can crash the process), does not load
-or has another layout is rebuilt. No compiler or a failed build: the Python kernel runs
+or has another layout is rebuilt. The cache keeps the ``KEEP_BUILDS`` kernels used last (older ones
+are removed after a build). No compiler or a failed build: the Python kernel runs
 and ``status()`` says why. ``TDFH_SIM_KERNEL=python|c`` forces one (``c`` then fails with the
 reason instead of falling back). Why ctypes and not numba: the standard library, no new dependency.
 
@@ -124,6 +125,29 @@ def _build(cc: str, target: Path) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    _prune(target.parent)
+
+
+#: built kernels kept in the cache: the newest by last use (each load touches its file), so the
+#: builds of a few checkouts or versions in use stay and older ones do not pile up
+KEEP_BUILDS = 4
+
+
+def _prune(folder: Path) -> None:
+    """Remove the kernels beyond the ``KEEP_BUILDS`` most recently used, with their digests. A
+    process that still maps a removed file keeps its mapping; one about to load it rebuilds."""
+    builds = []
+    for so in folder.glob("ckernel-*.so"):
+        try:
+            builds.append((so.stat().st_mtime, so))
+        except OSError:
+            pass
+    for _, so in sorted(builds, reverse=True)[KEEP_BUILDS:]:
+        for f in (so, _digest_path(so)):
+            try:
+                f.unlink()
+            except OSError:
+                pass
 
 
 def _open(path: Path):
@@ -154,7 +178,9 @@ def _load():
         path = library_path(cc)
         if _whole(path):
             try:
-                return _open(path), None
+                lib = _open(path)
+                os.utime(path)                   # its last use, for _prune
+                return lib, None
             except (OSError, AttributeError):
                 pass                             # stale: build it again
         _build(cc, path)
