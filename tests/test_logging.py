@@ -186,6 +186,12 @@ def test_verify_in_two_processes_gives_the_one_process_answer(run20, tmp_path, m
             assert not one["ok"] and one["first_difference"]["seq"] == min(change), name
         else:
             assert one["ok"] and [g["after_seq"] for g in one["gaps"]] == [s - 1 for s in sorted(drop)]
+    # a tick that does not decode, in the child's half: the same message as in one process
+    broken = tmp_path / "broken.mcap"
+    _reencode_ticks(path, broken, lambda d: b"{not json" if d["seq"] == 15000 else orjson.dumps(d))
+    for jobs in (1, 2):
+        with pytest.raises(replay.LogError, match="a message does not decode"):
+            replay.verify(broken, jobs=jobs)
     # a log whose middle tick is not ACTIVE (the child starts fresh: the next arm resets)
     short = tmp_path / "short.mcap"
     lockstep_log(short, duration="1")

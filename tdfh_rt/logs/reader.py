@@ -11,6 +11,7 @@ import gc
 import json
 import math
 import os
+import signal
 import sys
 import threading
 from dataclasses import dataclass
@@ -680,15 +681,21 @@ def _verify_halves(p, s, topics) -> dict | None:
         finally:
             os._exit(status)
     os.close(wfd)
+    first, reply, status = None, b"", 1
     try:
-        head = _loads(raw, 0, mid + overlap)
-        first = _first_half(head, mid, make, lost)
-        with os.fdopen(rfd, "rb") as f:
-            reply = f.read()
-    except BaseException:
-        os.kill(pid, 9)
-        raise
+        try:
+            first = _first_half(_loads(raw, 0, mid + overlap), mid, make, lost)
+        except Exception:        # noqa: BLE001  (a tick that does not decode or lacks a field:
+            first = None         # the one-process check gives its own message)
+        if first is not None:
+            with os.fdopen(rfd, "rb") as f:
+                rfd = None
+                reply = f.read()
     finally:
+        if first is None or not reply:
+            os.kill(pid, signal.SIGKILL)      # its answer is not needed (or this one was stopped)
+        if rfd is not None:
+            os.close(rfd)
         _, status = os.waitpid(pid, 0)
     if first is None or status != 0 or not reply:
         return None
