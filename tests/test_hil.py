@@ -116,7 +116,7 @@ def test_hil_case3_tracks_like_the_lockstep_sim_and_replay_verifies(tmp_path, to
     for key in ("ise_theta", "ise_psi"):
         assert out[key] == pytest.approx(ref[key], rel=0.20), (key, out[key], ref[key])
     h = out["backend_health"]
-    # the 16-bit sequence wrapped 5 times and the 32-bit MCU clock once: nothing lost or doubled but
+    # the 16-bit sequence (from 60000) and the 32-bit MCU clock each wrapped once: nothing lost or doubled but
     # ticks an emulator woken more than 100 ms late skipped in the run (its sequence skips with its
     # clock; those before the run start are flushed, not lost).
     # (A queue overflow is the loop dropping samples that the pty delivered in a late burst.)
