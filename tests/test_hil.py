@@ -116,9 +116,9 @@ def test_hil_case3_tracks_like_the_lockstep_sim_and_replay_verifies(tmp_path, to
     for key in ("ise_theta", "ise_psi"):
         assert out[key] == pytest.approx(ref[key], rel=0.20), (key, out[key], ref[key])
     h = out["backend_health"]
-    # the 16-bit sequence (from 60000) and the 32-bit MCU clock each wrapped once: nothing lost or doubled but
-    # ticks an emulator woken more than 100 ms late skipped in the run (its sequence skips with its
-    # clock; those before the run start are flushed, not lost).
+    # the 16-bit sequence (from 60000) and the 32-bit MCU clock each wrapped once: nothing lost or
+    # doubled but ticks an emulator woken more than 100 ms late skipped in the run (its sequence
+    # skips with its clock; those before the run start are flushed, not lost).
     # (A queue overflow is the loop dropping samples that the pty delivered in a late burst.)
     assert h["lost"] <= summary["skipped_ticks"] and h["duplicates"] == 0
     assert h["overflow"] <= 0.005 * h["samples"] and h["mcu_resets"] == 0
