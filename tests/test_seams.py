@@ -297,6 +297,41 @@ def test_run_then_ctl_arm_with_no_flags(shared_tmp, xdg):
     assert not (folder / "ctl.sock").exists()
 
 
+def test_ctl_answers_at_once_when_no_run_would_serve_its_socket(tmp_path):
+    """With no daemon for its socket, ctl says so at once instead of waiting its --timeout for one
+    that is starting; a run on another socket does not make it wait (the README line, where ctl
+    waits for the run that is starting, is test_the_readme_line_runs_as_written)."""
+    missing = tmp_path / "none.sock"
+    # a wait would take the whole --timeout and end in TimeoutExpired here
+    r = tdfh("ctl", "--socket", str(missing), "--timeout", "600", "status", timeout=60)
+    assert r.returncode == 2 and "the socket does not exist and no tdfh-rt run" in r.stderr, r.stderr
+    other = tmp_path / "other.sock"
+    p = start("run", "--no-auto-arm", "--duration", "0", "--no-log", "--quiet", "--json",
+              "--ctl-socket", str(other))
+    try:
+        wait_for(lambda: p.poll() is None and status(other), timeout=60, what="the daemon")
+        r = tdfh("ctl", "--socket", str(missing), "--timeout", "600", "status", timeout=60)
+        assert r.returncode == 2 and "no tdfh-rt run" in r.stderr, r.stderr
+        assert tdfh("ctl", "--socket", str(other), "stop").returncode == 0
+        finish(p)
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_which_processes_count_as_a_run_for_ctl():
+    from tdfh_rt.cli.ctl import run_socket_arg
+    assert run_socket_arg(["/v/bin/tdfh-rt", "run", "--ctl-socket", "a.sock"]) == "a.sock"
+    assert run_socket_arg(["tdfh-rt", "run", "--ctl-socket=/s/c.sock"]) == "/s/c.sock"
+    assert run_socket_arg(["python3", "-m", "tdfh_rt", "run", "--lockstep"]) is None   # default rule
+    assert run_socket_arg(["python3", "-m", "hil", "can", "--", "--arm"]) is None      # in-process
+    assert run_socket_arg(["tdfh-rt", "hil", "can", "--", "--ctl-socket", "h.sock"]) == "h.sock"
+    for argv in (["python3", "-m", "tdfh_rt", "ctl", "status"], ["tdfh-rt", "sim"],
+                 ["python3", "-c", "import tdfh_rt"], ["bash", "-c", "tdfh-rt run"], [""],
+                 ["python3", "-m", "hil", "serial", "--link", "/tmp/l"]):
+        assert run_socket_arg(argv) is False, argv
+
+
 def test_help_of_run_and_ctl_state_the_same_default():
     from tdfh_rt.sidecar.process import SOCKET_RULE
     for args in (["run", "--help"], ["ctl", "--help"]):

@@ -1,12 +1,14 @@
 """``tdfh-rt ctl arm|disarm|stop|status|mode ...``: one request to a running daemon over its control
 socket (one JSON object per line each way, ``tdfh_rt.sidecar.process``), at ``--socket`` or the one
-default rule ``default_socket``; it waits ``--timeout`` for a daemon that is starting. Exit codes: 0
+default rule ``default_socket``; it waits ``--timeout`` for a daemon that is starting, and answers at
+once when no ``tdfh-rt run`` is running. Exit codes: 0
 accepted, 4 refused by the daemon (the reason on stderr), 2 bad input or no daemon (docs/daemon.md)."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import sys
 import time
@@ -15,8 +17,9 @@ from tdfh_rt.errors import EXIT_OK, EXIT_REFUSED, SetupError, UsageError
 from tdfh_rt.sidecar.process import ENV_SOCKET, SOCKET_RULE, SocketPathError, default_socket
 
 ACTIONS = ("arm", "disarm", "stop", "status", "mode")
-#: default --timeout: how long ctl waits for a daemon that is starting (its socket does not exist
-#: yet), so that ``tdfh-rt run ... & tdfh-rt ctl arm`` works on a loaded machine, and for a reply
+#: default --timeout: how long ctl waits for a daemon that is starting (a ``tdfh-rt run`` process
+#: whose socket does not exist yet), so that ``tdfh-rt run ... & tdfh-rt ctl arm`` works on a
+#: loaded machine, and for a reply
 TIMEOUT_S = 15.0
 MODES = ("scenario", "hold", "setpoint")
 
@@ -28,10 +31,12 @@ class CtlError(SetupError):
 def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0) -> dict:
     """Send one request object and return the reply object. Raises CtlError.
 
-    ``wait_start``: while the socket does not exist, retry for this long (a daemon starting)."""
+    ``wait_start``: while the socket does not exist and a ``tdfh-rt run`` process is there (a
+    daemon starting: ``daemon_starting``), retry for this long; with none running, fail at once."""
     give_up = time.monotonic() + wait_start
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
+    starting = None
     try:
         try:
             while True:
@@ -39,12 +44,14 @@ def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0)
                     s.connect(path)
                     break
                 except FileNotFoundError:
-                    if time.monotonic() >= give_up:
+                    if time.monotonic() >= give_up or not (starting := daemon_starting(path)):
                         raise
                     time.sleep(0.05)
         except FileNotFoundError:
-            raise CtlError(f"no daemon at '{path}': the socket does not exist "
-                           f"(is tdfh-rt running? see --socket or ${ENV_SOCKET})") from None
+            why = ("no tdfh-rt run that would serve it is running" if starting is False else
+                   f"a tdfh-rt run did not create it within {wait_start:g} s")
+            raise CtlError(f"no daemon at '{path}': the socket does not exist and {why} "
+                           f"(see --socket or ${ENV_SOCKET})") from None
         except ConnectionRefusedError:
             raise CtlError(f"no daemon at '{path}': connection refused (a stale socket?)") from None
         except PermissionError:
@@ -153,6 +160,50 @@ def format_status(st: dict) -> str:
     return "\n".join(lines)
 
 
+def daemon_starting(path: str) -> bool:
+    """Whether a ``tdfh-rt run`` process that may serve ``path`` exists on this machine (``/proc``):
+    one that is starting has no socket yet, so ``ctl`` waits for it; with none, there is nothing to
+    wait for. A run given another ``--ctl-socket`` does not count; one without it follows the
+    default rule and does. True when the processes cannot be listed (``ctl`` then waits as asked)."""
+    try:
+        pids = [d for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return True
+    want = os.path.abspath(path)
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = [a.decode(errors="replace") for a in f.read().split(b"\0")]
+            sock = run_socket_arg(argv)
+            if sock is False:
+                continue
+            if sock is None or os.path.join(os.readlink(f"/proc/{pid}/cwd"), sock) == want \
+                    or os.path.abspath(sock) == want:
+                return True
+        except OSError:
+            continue              # gone, or not ours to read
+    return False
+
+
+def run_socket_arg(argv: list[str]):
+    """From a process's argv: False if it runs no daemon, else its ``--ctl-socket`` value, or None
+    without one. A daemon runs in ``tdfh-rt run`` (or ``python -m tdfh_rt run``) and in the one
+    process of ``tdfh-rt hil can -- ...`` (or ``python -m hil can -- ...``)."""
+    for i, a in enumerate(argv):
+        module = i and argv[i - 1] == "-m"
+        if a == "tdfh-rt" or a.endswith("/tdfh-rt") or (module and a in ("tdfh_rt", "hil")):
+            rest = argv[i + 1:]
+            if "run" not in rest and "can" not in rest[:2]:
+                return False
+            for k, b in enumerate(rest):
+                if b == "--ctl-socket" and k + 1 < len(rest):
+                    return rest[k + 1]
+                if b.startswith("--ctl-socket="):
+                    return b.split("=", 1)[1]
+            return None
+    return False
+
+
 def socket_path(arg: str | None) -> str:
     """``--socket``, else the daemon's own default (one rule, ``sidecar.default_socket``)."""
     if arg:
@@ -196,7 +247,7 @@ def register(subparsers) -> None:
     p.add_argument("--socket", metavar="PATH", default=None,
                    help=f"control socket (default: {SOCKET_RULE}; as tdfh-rt run)")
     p.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
-                   help="seconds to wait for a daemon that is starting (its socket does not exist "
-                   f"yet), and for its reply (default {TIMEOUT_S:g})")
+                   help="seconds to wait for a daemon that is starting (a tdfh-rt run whose socket "
+                   f"does not exist yet), and for its reply (default {TIMEOUT_S:g})")
     p.add_argument("--json", action="store_true", help="status: the status as one JSON line")
     p.set_defaults(func=cmd_ctl)
