@@ -102,7 +102,7 @@ def cmd_identify(args) -> int:
 def register_identify_study(ss) -> None:
     """``study identify`` under the ``study`` command (called by ``tdfh_rt.cli.design``)."""
     p = ss.add_parser("identify", help="coverage and accuracy of identify over seeded runs on several plants")
-    p.add_argument("--seeds", type=int, default=20, help="noise seeds per plant (default 20)")
+    p.add_argument("--seeds", type=int, default=20, help="seeds per plant (default 20; each case has its own noise)")
     p.add_argument("--first-seed", type=int, default=1, help="the first seed (default 1)")
     p.add_argument("--plants", default=",".join(identify_study.PLANTS), metavar="NAME[,NAME...]",
                    help=f"plants (default {','.join(identify_study.PLANTS)})")

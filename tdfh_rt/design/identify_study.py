@@ -44,16 +44,29 @@ def true_plant(name: str) -> dict[str, float]:
     return {k: getattr(base, k) * f.get(k, 1.0) for k in PARAMS}
 
 
+#: the noise seed of plant i is the case's seed plus NOISE_STRIDE * i (table1, i = 0, keeps the seed):
+#: every case has its own noise sequence, so the cases of a study are independent samples
+NOISE_STRIDE = 10_000_000
+#: the steps run's noise seed is the chirp run's plus this
+STEPS_OFFSET = 10_000
+
+
+def noise_seed(kind: str, plant: str, seed: int) -> int:
+    """The bench's noise seed for one run of one case (``sim://?...&seed=N``)."""
+    return seed + NOISE_STRIDE * list(PLANTS).index(plant) + (0 if kind == "chirp" else STEPS_OFFSET)
+
+
 def record(kind: str, plant: str, seed: int, duration: float, folder: Path) -> Path:
-    """One logged run through ``tdfh-rt run``, as the operator records it (kept if already there)."""
-    log = folder / f"{plant}-s{seed}-{kind}-{duration:g}s.mcap"
+    """One logged run through ``tdfh-rt run``, as the operator records it (kept if already there; the
+    name carries the noise seed, so a folder from a study of another design is never reused)."""
+    noise = noise_seed(kind, plant, seed)
+    log = folder / f"{plant}-s{seed}-{kind}-{duration:g}s-n{noise}.mcap"
     if log.exists():
         return log
     cfg = folder / f"plant-{plant}.toml"
     if not cfg.exists():
         write_atomic(cfg, "[plant]\n" + "".join(f"{k} = {v!r}\n" for k, v in true_plant(plant).items()))
     case = "3" if kind == "chirp" else "1"
-    noise_seed = seed if kind == "chirp" else seed + 10000
     # a name of this process's own: two studies recording into one folder never share (or delete)
     # each other's unfinished file; the last to finish replaces the log with an equal one
     part = log.with_name(f"{log.stem}.{os.getpid()}.part.mcap")
@@ -61,7 +74,7 @@ def record(kind: str, plant: str, seed: int, duration: float, folder: Path) -> P
         env = {k: v for k, v in os.environ.items() if k not in ("INVOCATION_ID", "NOTIFY_SOCKET")}
         r = subprocess.run([sys.executable, "-m", "tdfh_rt", "run", "--lockstep", "--config", str(cfg),
                             "--excitation", kind, "--case", case, "--duration", f"{duration:g}",
-                            "--backend", f"sim://?actuation=realistic&seed={noise_seed}",
+                            "--backend", f"sim://?actuation=realistic&seed={noise}",
                             "--log", str(part), "--json", "--ctl-socket", str(Path(sock_dir) / "ctl.sock")],
                            capture_output=True, text=True, timeout=30 * duration + 120, env=env)
     if r.returncode != 0:
@@ -126,9 +139,28 @@ def _method_tag() -> str:
 METHOD_TAG = _method_tag()
 
 
+def _logs_tag(paths) -> str:
+    """A short hash of the logs' contents: a kept result is reused only for the logs it came from."""
+    h = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:10]
+
+
+def result_path(plant: str, seed: int, duration: float, folder: str, one_run: bool) -> Path:
+    """Where the case's result is kept: named by ``identify.py`` and by the logs (recorded if missing),
+    so a result is reused only by the same code on the same logs."""
+    logs = [record(kind, plant, seed, duration, Path(folder)) for kind in ("chirp", "steps")]
+    return Path(folder) / (f"{plant}-s{seed}-{duration:g}s-{'one' if one_run else 'two'}-{METHOD_TAG}-"
+                           f"{_logs_tag(logs)}.json")
+
+
 def cached_case(plant: str, seed: int, duration: float, folder: str, one_run: bool) -> dict:
-    """``one_case``, its result kept as JSON beside the logs (reused by the next study)."""
-    f = Path(folder) / f"{plant}-s{seed}-{duration:g}s-{'one' if one_run else 'two'}-{METHOD_TAG}.json"
+    """``one_case``, its result kept as JSON beside the logs (``result_path``: reused by the next study
+    with the same ``identify.py`` on the same logs)."""
+    f = result_path(plant, seed, duration, folder, one_run)
     if f.exists():
         return json.loads(f.read_text())
     c = one_case(plant, seed, duration, folder, one_run)
