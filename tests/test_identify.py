@@ -297,28 +297,36 @@ def test_active_stretches_split_at_gaps_states_and_missing_values():
     assert np.array_equal(_segments(ticks, 1)[3]["u_psi"], np.arange(31.0, 40.0))
 
 
-def test_study_one_case_covers_and_is_accurate(tmp_path):
-    """The fast path of the coverage claim: one perturbed plant, one seed, both runs recorded through
-    tdfh-rt run. Every estimate within 3 %, no parameter undetermined, and 7 of 8 intervals cover."""
-    c = identify_study.one_case("minus", 1, 40.0, str(tmp_path), one_run=False)
-    assert c["undetermined"] == []
-    for k in PARAMS:
-        assert abs(c["error_percent"][k]) < 3.0, (k, c["error_percent"])
-    assert sum(c["covered"].values()) >= 7, c
-
-
-@pytest.mark.study  # minutes of both cores: outside the default run (README, docs/identification.md)
 def test_study_small_coverage_claim(tmp_path):
-    """A small seeded study (3 plants x 2 seeds, 40 s runs): the intervals cover the truth in at
-    least 90 % of the parameter-cases, the accuracy bounds hold, and the chirp alone is never
-    confident and wrong."""
-    res = identify_study.study(2, list(identify_study.PLANTS), 40.0, str(tmp_path), jobs=1, one_run=2, first_seed=101)
-    s = res["summary"]
+    """The coverage claim on a small seeded study, both runs of each case recorded through tdfh-rt run
+    (3 plants x 1 seed, 40 s runs, 2 cases at a time): the 95 % intervals cover the truth in at least
+    90 % of the parameter-cases and in at least 7 of 8 on each plant, every estimate is within 3 %,
+    nothing is undetermined, and the chirp alone is never confident and wrong. The full study is
+    `tdfh-rt study identify` (docs/identification.md)."""
+    plants = list(identify_study.PLANTS)
+    res = identify_study.study(1, plants, 40.0, str(tmp_path), jobs=2, one_run=1, first_seed=101)
+    s, table = res["summary"], identify_study.format_tables(res)
+    assert sorted(c["plant"] for c in res["cases"]) == sorted(plants)
     covered = sum(s["coverage"][k]["all"][0] for k in PARAMS)
-    total = sum(s["coverage"][k]["all"][1] for k in PARAMS)
-    assert covered >= 0.9 * total, identify_study.format_tables(res)
-    assert s["verdict"]["accuracy"], identify_study.format_tables(res)
-    assert s["verdict"]["one_run_never_confident_wrong"], identify_study.format_tables(res)
+    assert covered >= 0.9 * 8 * 3, table
+    for c in res["cases"]:
+        assert sum(c["covered"].values()) >= 7, (c["plant"], c["covered"], table)
+        assert c["undetermined"] == [], (c["plant"], c["warnings"])
+        assert all(abs(e) < identify_study.MEDIAN_MAX for e in c["error_percent"].values()), (c["plant"], table)
+    assert s["verdict"]["accuracy"], table
+    assert s["verdict"]["one_run_never_confident_wrong"], table
+    # each case has its own noise: no two runs of the study share a noise seed
+    seeds = {identify_study.noise_seed(k, c["plant"], c["seed"]) for c in res["cases"] for k in ("chirp", "steps")}
+    assert len(seeds) == 6
+    # a kept result is reused for the same code and logs; a log that changed is identified again
+    first = identify_study.result_path(plants[0], 101, 40.0, str(tmp_path), True)
+    assert first.exists()
+    again = identify_study.study(1, plants[:1], 40.0, str(tmp_path), jobs=1, one_run=1, first_seed=101)
+    assert again["cases"][0] == next(c for c in res["cases"] if c["plant"] == plants[0])
+    log = next(tmp_path.glob(f"{plants[0]}-s101-steps-40s-n*.mcap"))
+    log.write_bytes(log.read_bytes() + b"\0")
+    changed = identify_study.result_path(plants[0], 101, 40.0, str(tmp_path), True)
+    assert changed != first and not changed.exists()
 
 
 def test_study_tables_of_a_study_cut_short():
