@@ -1,5 +1,5 @@
 """The output-error intervals of ``identify`` on the fast path: their coverage over many encoder-noise
-draws on fixed inputs (docs/identification.md, "Why the study's misses are not the intervals").
+draws on fixed inputs (docs/identification.md, "Why the first study missed: measured").
 
 In process and seeded, seconds: synthetic 1 s windows through the realistic actuator model and eq. (10),
 measured as the simulated bench measures (4096 counts per turn, one count of dither). The end-to-end
