@@ -134,6 +134,29 @@ def _scenario_signals(cfg: Config, scenario: ScenarioConfig, n: int, cases) -> d
     return {"R": R, "shapes": shapes, "case_index": {c: j for j, c in enumerate(cases)}, "uff": uff}
 
 
+#: the last few ``_scenario_signals`` results, by everything they depend on: ``tune`` calls
+#: ``simulate_batch`` some 16 times a generation on one scenario, and the signals (a Python loop over
+#: the ticks) cost more than the runs in C (docs/tuning.md, "Budget and time")
+_SIGNALS: dict = {}
+
+
+def _signals(cfg: Config, scenario: ScenarioConfig, n: int, cases) -> dict:
+    """``_scenario_signals``, cached per process (read-only arrays; the same values)."""
+    dump = getattr(scenario, "model_dump_json", None)
+    if dump is None:
+        return _scenario_signals(cfg, scenario, n, cases)
+    key = (cfg.loop.period, cfg.plant.model_dump_json(), dump(), n, tuple(sorted(set(cases))))
+    sig = _SIGNALS.get(key)
+    if sig is None:
+        sig = _scenario_signals(cfg, scenario, n, cases)
+        for k in ("R", "shapes", "uff"):
+            sig[k].setflags(write=False)
+        if len(_SIGNALS) >= 4:
+            _SIGNALS.pop(next(iter(_SIGNALS)))
+        _SIGNALS[key] = sig
+    return sig
+
+
 def _noise_block(rngs, nb: int) -> np.ndarray:
     """(2 nb, N): column i is the next 2 nb standard normals of run i's generator."""
     out = np.empty((2 * nb, len(rngs)))
@@ -188,7 +211,7 @@ def simulate_batch(cfg: Config, scenario: ScenarioConfig, runs: list[RunSpec], *
         if key not in cache:
             cache[key] = build_controller(key, cfg)
         ctrls.append(cache[key])
-    sig = _scenario_signals(cfg, scenario, n, [r.case for r in runs])
+    sig = _signals(cfg, scenario, n, [r.case for r in runs])
     groups: dict[tuple, list[int]] = {}
     for i, c in enumerate(ctrls):
         groups.setdefault(_group_key(c), []).append(i)
