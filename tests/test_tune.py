@@ -128,6 +128,31 @@ def test_upper_gain_margin_is_where_the_simulated_loop_starts_to_oscillate(monke
         assert (spectral_radius(tm.monodromy())[0] < 1) == stable
 
 
+@pytest.mark.parametrize("name", ["ffc-tuned", "lqr-tuned", "lqr-paper"])
+def test_phase_margin_is_the_same_bits_with_the_reduced_response(monkeypatch, name):
+    """phase_margin takes the sign of log |L| from the loop reduced to the states the frame keeps
+    where it is clear of 0, and from the full loop_response elsewhere: the margins are unchanged to
+    the bit, and the two responses agree far inside SIGN_TOL."""
+    from tdfh_rt.design import margins as mg
+    ctrl = make_controller(name, REAL)
+    loops = []
+    for th in (-0.8, 0.2):
+        tm = tick_model(ctrl, P, TIMING, th)
+        loops += [[a[0] for a in tm.broken(ch)] for ch in (0, 1)]
+    w = np.geomspace(1e-2, 150.0, 200)
+    fast = []
+    for Phi, Gam, Cm in loops:
+        red = mg._log_gain_reduced(Phi, Gam, Cm, TIMING.frame)
+        assert red is not None        # the 20-tick average and the hold leave zero columns
+        full = np.log(np.abs(mg.loop_response(Phi, Gam, Cm, w, TIMING.frame)))
+        assert np.abs(red(w) - full).max() < 1e-3 * mg.SIGN_TOL
+        fast.append(phase_margin(Phi, Gam, Cm, TIMING.frame, n_w=300))
+    monkeypatch.setattr(mg, "_log_gain_reduced", lambda *a: None)
+    exact = [phase_margin(Phi, Gam, Cm, TIMING.frame, n_w=300) for Phi, Gam, Cm in loops]
+    assert repr(fast) == repr(exact)
+    assert all(math.isfinite(pm) and wc > 0 for pm, wc in fast)
+
+
 def test_the_hold_lag_and_delay_cost_margin():
     ctrl = make_controller("lqr", REAL)
     ideal = loop_margins(ctrl, P, Timing(T=T))
@@ -209,6 +234,27 @@ def test_tune_is_deterministic_across_executors_and_writes_a_valid_config(tmp_pa
     path = tmp_path / "t.toml"
     path.write_text(text)
     assert config.check_file(path) == []
+
+
+def test_scoring_is_the_same_bits_without_the_reduced_response_and_the_signal_cache(monkeypatch):
+    """tune's speed-ups change no score: with the reduced loop response in the phase margin and the
+    per-process cache of the scenario signals, a task scores a feasible and an infeasible design to
+    the bit as with the full response and the signals computed anew for every batch."""
+    from tdfh_rt.design import margins as mg
+    from tdfh_rt.sim import batch
+    cfg, scen = config.load(None, "paper", {"actuation": config.REALISTIC, "plant": {"stops": True}})
+    fast = [math.log10(200), math.log10(100), math.log10(60), 0.5] * 2    # misses the margins
+    slow = [math.log10(20), math.log10(0.8), math.log10(2.0), 0.7] * 2
+    task = (cfg, scen, FFCSpace(), np.array([fast, slow]), Objective(), Constraints(), 0.3)
+    monkeypatch.setattr(batch, "_SIGNALS", {})
+    quick = evaluate_candidates(task)
+    (sig,) = batch._SIGNALS.values()                    # kept for the next batch, read-only
+    assert not sig["R"].flags.writeable and not sig["shapes"].flags.writeable
+    monkeypatch.setattr(mg, "_log_gain_reduced", lambda *a: None)
+    monkeypatch.setattr(batch, "_signals", lambda c, sc, n, cases: batch._scenario_signals(c, sc, n, cases))
+    plain = evaluate_candidates(task)
+    assert json.dumps(quick) == json.dumps(plain)
+    assert [e["feasible"] for e in plain] == [False, True] and "cases" in plain[1]
 
 
 # ------------------------------------------------------------------------------- presets

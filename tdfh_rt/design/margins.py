@@ -380,28 +380,96 @@ def loop_response(Phi, Gam, C, w, Tf) -> np.ndarray:
     return -(C[None] @ X)[:, 0, 0]
 
 
+#: |log |L|| above which the reduced loop response decides the sign of log |L| alone (see
+#: ``_log_gain_reduced``); the two evaluations agree to about 1e-10 on the shipped designs
+SIGN_TOL = 1e-6
+
+
+def _log_gain_reduced(Phi, Gam, C, Tf):
+    """log |L(e^{j w Tf})| on the states the frame map keeps, or None when it keeps them all.
+
+    The columns of Phi that are exactly zero (states the frame overwrites: the ESC value, the delay
+    line, the output average) split (zI - Phi) x = Gam into (zI - Phi_kk) x_k = Gam_k and
+    x_z = (Gam_z + Phi_zk x_k) / z: the same L, algebraically, from a system of about a fifth of the
+    size (11 of 52 states for the FFC with the 20-tick average). Its rounding differs from
+    ``loop_response``'s, so ``phase_margin`` uses it only for the sign of log |L| where |log |L||
+    exceeds ``SIGN_TOL``, and ``loop_response`` everywhere else: the margins are the same bits.
+    """
+    zero = ~np.any(Phi != 0.0, axis=0)
+    if not zero.any():
+        return None
+    keep = ~zero
+    Pkk = Phi[np.ix_(keep, keep)]
+    Pzk = Phi[np.ix_(zero, keep)]
+    Gk = Gam[keep].astype(complex)
+    Gz = Gam[zero]
+    Ck, Cz = C[:, keep], C[:, zero]
+    eye = np.eye(Pkk.shape[0])
+
+    def log_gain(w) -> np.ndarray:
+        z = np.exp(1j * np.asarray(w, dtype=float) * Tf)[:, None, None]
+        xk = np.linalg.solve(z * eye - Pkk, np.broadcast_to(Gk, (z.shape[0],) + Gk.shape))
+        xz = (Gz + Pzk @ xk) / z
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.log(np.abs((Ck @ xk + Cz @ xz)[:, 0, 0]))
+
+    return log_gain
+
+
 def phase_margin(Phi, Gam, C, Tf, w_min: float = 1e-2, n_w: int = 800) -> tuple[float, float | None]:
     """(phase margin in degrees, crossover frequency in rad/s) of L = -C (zI - Phi)^-1 Gam.
 
     Smallest pi - |arg L| over the frequencies up to pi/Tf where |L| crosses 1; (inf, None) without a
-    crossover.
+    crossover. The sweep and the bisection need only the sign of log |L|; where the reduced response
+    (``_log_gain_reduced``) is clear of 0 by ``SIGN_TOL`` it gives that sign, elsewhere and at the
+    crossover ``loop_response`` does, so the result is the one of ``loop_response`` alone.
     """
     w_max = math.pi / Tf * (1.0 - 1e-6)
     w = np.geomspace(w_min, w_max, n_w)
-    L = loop_response(Phi, Gam, C, w, Tf)
-    g = np.log(np.abs(L))
+
+    def exact_sweep() -> np.ndarray:
+        return np.log(np.abs(loop_response(Phi, Gam, C, w, Tf)))
+
+    def exact_at(x: float) -> float:
+        return math.log(abs(loop_response(Phi, Gam, C, [math.exp(x)], Tf)[0]))
+
+    fast = _log_gain_reduced(Phi, Gam, C, Tf)
+    g = None
+    if fast is not None:
+        try:
+            g = fast(w)
+        except np.linalg.LinAlgError:
+            fast = None
+    if g is None:
+        g = exact_sweep()
+    else:
+        unsure = ~(np.abs(g) > SIGN_TOL)
+        if unsure.any():
+            g[unsure] = exact_sweep()[unsure]
+
+    def sign_at(x: float) -> bool:
+        """log |L| > 0 at w = exp(x), as ``exact_at`` says it."""
+        if fast is not None:
+            try:
+                v = float(fast([math.exp(x)])[0])
+            except np.linalg.LinAlgError:
+                v = math.nan
+            if abs(v) > SIGN_TOL:
+                return v > 0
+        return exact_at(x) > 0
+
     idx = np.nonzero(np.sign(g[:-1]) != np.sign(g[1:]))[0]
     best = (math.inf, None)
     for i in idx:
         a, b = math.log(w[i]), math.log(w[i + 1])
-        ga, gb = g[i], g[i + 1]
+        pa = bool(g[i] > 0)
         for _ in range(30):
             mid = 0.5 * (a + b)
-            gm = math.log(abs(loop_response(Phi, Gam, C, [math.exp(mid)], Tf)[0]))
-            if (gm > 0) == (ga > 0):
-                a, ga = mid, gm
+            pm_ = sign_at(mid)
+            if pm_ == pa:
+                a = mid
             else:
-                b, gb = mid, gm
+                b = mid
         wc = math.exp(0.5 * (a + b))
         Lc = loop_response(Phi, Gam, C, [wc], Tf)[0]
         pm = math.degrees(math.pi - abs(math.atan2(Lc.imag, Lc.real)))
