@@ -300,11 +300,20 @@ def test_sim_runs_the_tuned_presets():
 
 def test_tune_command_writes_a_config_and_reports(tmp_path):
     out = tmp_path / "tuned.toml"
+    rep = tmp_path / "tune.json"
     r = tdfh("tune", "--budget", "8", "--popsize", "4", "--duration", "0.3", "--no-progress",
-             "--jobs", "1", "--out", str(out), "--json")
+             "--jobs", "1", "--out", str(out), "--report", str(rep), "--json")
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["meta"]["evaluations"] == {"ffc": 8, "lqr": 8}
+    # the report keeps every design scored, with its point and, if simulated, its cases: what a
+    # smaller budget (a prefix of the generations) would have chosen can be read back from it
+    hist = json.loads(rep.read_text())["history"]
+    for kind, dim in (("ffc", 8), ("lqr", 8)):
+        entries = [e for gen in hist[kind] for e in gen]
+        assert len(hist[kind]) == 2 and len(entries) == 8
+        assert all(len(e["x"]) == dim and "f" in e for e in entries)
+        assert all(set(e["cases"]) == {"1", "2", "3", "4", "5"} for e in entries if e["feasible"])
     assert config.check_file(out) == []
     r2 = tdfh("check-config", str(out))
     assert r2.returncode == 0 and r2.stdout.strip() == "OK"

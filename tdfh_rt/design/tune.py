@@ -323,6 +323,39 @@ class DifferentialEvolution:
         return self.pop[i].copy(), float(self.fit[i])
 
 
+def _record(e: dict) -> dict:
+    """What the report keeps of a scored design: its score, the point and, if simulated, its cases
+    (so that the design a smaller budget would have chosen can be read back from a larger run)."""
+    out = {"f": e["f"], "feasible": e["feasible"], "alt": e["alt"], "x": e["x"]}
+    for k in ("J", "ise", "effort", "chatter", "reason", "cases"):
+        if k in e:
+            out[k] = e[k]
+    return out
+
+
+def choose(cfg, space, entries, constraints: Constraints, check=None) -> dict | None:
+    """The chosen design: of the 10 best feasible entries by score, the first that also passes the
+    full check (``check_constraints(..., full=True)``), with that check; None if none does.
+
+    ``check(entry)`` may stand for the full check's verdict (a dict with ``ok``), for instance from a
+    cache when the same entries are ranked again (``benchmarks/bench_tune.py --budgets``).
+    """
+    timing = Timing.from_config(cfg)
+    nominal = cfg.plant.params()
+    ranked = sorted((e for e in entries if e["feasible"]), key=lambda e: e["f"])
+    for e in ranked[:10]:
+        if check is not None:
+            chk = check(e)
+        else:
+            spec, _ = space.decode(e["x"], nominal)
+            chk = check_constraints(spec.build(cfg), nominal, timing, constraints, full=True)
+        if chk["ok"]:
+            chosen = dict(e)
+            chosen["check"] = _finite({kk: vv for kk, vv in chk.items()})
+            return chosen
+    return None
+
+
 def _to_unit(bounds: np.ndarray, u: np.ndarray) -> np.ndarray:
     return bounds[:, 0] + u * (bounds[:, 1] - bounds[:, 0])
 
@@ -334,7 +367,7 @@ class TuneResult:
     meta: dict = field(default_factory=dict)
 
 
-def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int = 32, seed: int = 0,
+def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 640, popsize: int = 32, seed: int = 0,
          alternatives: int = 6,
          executor=None, objective: Objective | None = None, constraints: Constraints | None = None,
          spaces: dict | None = None, duration: float | None = None, progress: bool = True) -> TuneResult:
@@ -376,24 +409,11 @@ def tune(cfg, scenario, *, kinds=("ffc", "lqr"), budget: int = 320, popsize: int
                 for e in entries:
                     e["generation"] = g
                 opts[k].tell([e["f"] for e in entries], [e["alt"] for e in entries])
-                result.history[k].append([{"f": e["f"], "feasible": e["feasible"], "alt": e["alt"]}
-                                          for e in entries])
+                result.history[k].append([_record(e) for e in entries])
                 everything[k].extend(entries)
             bar.set_postfix({k: f"{opts[k].best[1]:.4g}" for k in kinds})
-        # the chosen design: the best by score that also passes the full robustness check
-        timing = Timing.from_config(cfg)
-        nominal = cfg.plant.params()
         for k in kinds:
-            ranked = sorted((e for e in everything[k] if e["feasible"]), key=lambda e: e["f"])
-            chosen = None
-            for e in ranked[:10]:
-                spec, _ = spaces[k].decode(e["x"], nominal)
-                chk = check_constraints(spec.build(cfg), nominal, timing, constraints, full=True)
-                if chk["ok"]:
-                    chosen = dict(e)
-                    chosen["check"] = _finite({kk: vv for kk, vv in chk.items()})
-                    break
-            result.best[k] = chosen
+            result.best[k] = choose(cfg, spaces[k], everything[k], constraints)
     finally:
         bar.close()
         if own:
