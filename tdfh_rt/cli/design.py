@@ -15,7 +15,10 @@ from tdfh_rt.cli.identify import register_identify_study
 from tdfh_rt.errors import EXIT_OK, UsageError
 from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
 
-DEFAULT_BUDGET = 320
+#: tune's default: the smallest budget whose designs reach every target the shipped presets reach
+#: (docs/tuning.md, "Budget and time"); study effort keeps 320 per weight
+DEFAULT_BUDGET = 640
+STUDY_EFFORT_BUDGET = 320
 DEFAULT_POPSIZE = 32
 STUDY_CONTROLLERS = "ffc-paper,lqr-paper,ffc-tuned,lqr-tuned"
 
@@ -318,8 +321,8 @@ def register(sub) -> None:
     e.add_argument("--weights", default="0.0005,0.002,0.008,0.032", metavar="W,W,...",
                    help="effort weights, one tuning of each controller per weight "
                         "(default 0.0005,0.002,0.008,0.032)")
-    e.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
-                   help=f"designs per controller and weight (default {DEFAULT_BUDGET})")
+    e.add_argument("--budget", type=int, default=STUDY_EFFORT_BUDGET,
+                   help=f"designs per controller and weight (default {STUDY_EFFORT_BUDGET})")
     e.add_argument("--popsize", type=int, default=DEFAULT_POPSIZE, help=f"(default {DEFAULT_POPSIZE})")
     e.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
     e.add_argument("--output-average", type=int, default=None, metavar="N",
