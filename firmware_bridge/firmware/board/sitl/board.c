@@ -77,33 +77,18 @@ static void die(const char *what)
     exit(2);
 }
 
-static unsigned long env_num(const char *name, unsigned long lo, unsigned long hi, unsigned long dflt)
+/* a whole number from the environment within [lo, hi], dflt when unset or empty; else exit 2 */
+static long long env_num(const char *name, long long lo, long long hi, long long dflt)
 {
     const char *s = getenv(name);
     char *end;
-    unsigned long v;
+    long long v;
     if (!s || !*s)
         return dflt;
     errno = 0;
-    v = strtoul(s, &end, 10);
+    v = strtoll(s, &end, 10);
     if (errno || *end || v < lo || v > hi) {
-        fprintf(stderr, "sitl: %s=%s (allowed: %lu to %lu)\n", name, s, lo, hi);
-        exit(2);
-    }
-    return v;
-}
-
-static long env_signed(const char *name, long lo, long hi)
-{
-    const char *s = getenv(name);
-    char *end;
-    long v;
-    if (!s || !*s)
-        return 0;
-    errno = 0;
-    v = strtol(s, &end, 10);
-    if (errno || *end || v < lo || v > hi) {
-        fprintf(stderr, "sitl: %s=%s (allowed: %ld to %ld)\n", name, s, lo, hi);
+        fprintf(stderr, "sitl: %s=%s (allowed: %lld to %lld)\n", name, s, lo, hi);
         exit(2);
     }
     return v;
@@ -125,8 +110,8 @@ void board_config(tdfh_mcu_config_t *cfg)
     cfg->enc_stuck_ms = (uint16_t)env_num("TDFH_SITL_ENC_STUCK_MS", 0, 60000, cfg->enc_stuck_ms);
     cfg->pitch_cpr = cfg->yaw_cpr = (uint32_t)env_num("TDFH_SITL_CPR", 16, 16777215, cfg->pitch_cpr);
     cfg->seq0 = (uint16_t)env_num("TDFH_SITL_SEQ0", 0, 65535, cfg->seq0);
-    t0_us = (uint32_t)env_num("TDFH_SITL_T0_US", 0, 4294967295ul, 0);
-    drift_den = PPB + env_signed("TDFH_SITL_DRIFT_PPB", -DRIFT_PPB_MAX, DRIFT_PPB_MAX);
+    t0_us = (uint32_t)env_num("TDFH_SITL_T0_US", 0, 4294967295ll, 0);
+    drift_den = PPB + env_num("TDFH_SITL_DRIFT_PPB", -DRIFT_PPB_MAX, DRIFT_PPB_MAX, 0);
 }
 
 static void set_raw(int fd)
@@ -223,10 +208,10 @@ static void world_wait(void)
 
 void board_init(uint16_t servo_center_us)
 {
-    unsigned long fd = env_num("TDFH_SITL_WORLD", 0, 1 << 20, (unsigned long)-1 >> 1);
+    long long fd = env_num("TDFH_SITL_WORLD", 0, 1 << 20, -1);
     (void)servo_center_us;
     open_serial();
-    if (fd != (unsigned long)-1 >> 1) {
+    if (fd >= 0) {
         struct pollfd p;
         world_fd = (int)fd;
         p.fd = world_fd;
