@@ -175,10 +175,13 @@ def daemon_starting(path: str) -> bool:
             with open(f"/proc/{pid}/cmdline", "rb") as f:
                 argv = [a.decode(errors="replace") for a in f.read().split(b"\0")]
             sock = run_socket_arg(argv)
+            if sock is None:
+                return True       # the default rule: it may be this socket
             if sock is False:
                 continue
-            if sock is None or os.path.join(os.readlink(f"/proc/{pid}/cwd"), sock) == want \
-                    or os.path.abspath(sock) == want:
+            if not os.path.isabs(sock):   # relative to that process's folder
+                sock = os.path.join(os.readlink(f"/proc/{pid}/cwd"), sock)
+            if os.path.normpath(sock) == want:
                 return True
         except OSError:
             continue              # gone, or not ours to read
