@@ -351,7 +351,7 @@ def choose(cfg, space, entries, constraints: Constraints, check=None) -> dict | 
             chk = check_constraints(spec.build(cfg), nominal, timing, constraints, full=True)
         if chk["ok"]:
             chosen = dict(e)
-            chosen["check"] = _finite({kk: vv for kk, vv in chk.items()})
+            chosen["check"] = _finite(chk)
             return chosen
     return None
 
