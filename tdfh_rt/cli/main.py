@@ -160,14 +160,14 @@ def build_parser(command: str | None = None) -> Parser:
     return p
 
 
-#: the modules of ``tdfh_rt.cli`` that add subcommands, each with ``register(subparsers)``, in
-#: the order of ``--help``; heavy imports stay in their handlers so that ``--help`` imports no
-#: numpy or pydantic
-MODULE_ORDER = ("run", "ctl", "logs", "service", "identify", "design", "telemetry", "bench")
-#: command -> the module that registers it (``build_parser`` imports only that one)
+#: command -> the module of ``tdfh_rt.cli`` that registers it (``register(subparsers)``;
+#: ``build_parser`` imports only that one), in the order of ``--help``
 COMMAND_MODULES = {"run": "run", "ctl": "ctl", "log": "logs", "replay": "logs", "report": "logs",
                    "service": "service", "identify": "identify", "tune": "design", "study": "design",
                    "keygen": "telemetry", "calibrate": "bench", "check": "bench"}
+#: the command modules, each once, in that order; heavy imports stay in their handlers so that
+#: ``--help`` imports no numpy or pydantic
+MODULE_ORDER = tuple(dict.fromkeys(COMMAND_MODULES.values()))
 #: the entry-point group through which another installed package adds a command (``register(sub)``)
 ENTRY_POINT_GROUP = "tdfh_rt.commands"
 
