@@ -11,6 +11,13 @@ from pathlib import Path
 from tdfh_rt.errors import UsageError
 
 
+def cache_dir() -> Path:
+    """The per-user cache folder (``$XDG_CACHE_HOME/tdfh-rt/``, else ``~/.cache/tdfh-rt/``) of the
+    built simulation kernels and the FFC designs of past runs; only a speed-up, never needed."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "tdfh-rt"
+
+
 def _temp_beside(p: Path, mode: int | None) -> tuple[int, Path, int | None]:
     """Create the temporary file beside ``p``; returns (fd, its path, the mode to set). The mode is
     ``mode`` if given, else that of the file being replaced, else the default (0666 less the

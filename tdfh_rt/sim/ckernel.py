@@ -28,6 +28,7 @@ from pathlib import Path
 
 from tdfh_rt.control import disturbance
 from tdfh_rt.control.ffc import FFC
+from tdfh_rt.fileio import cache_dir
 from tdfh_rt.errors import SetupError
 
 SOURCE = Path(__file__).with_name("ckernel.c")
@@ -56,12 +57,6 @@ class KernelError(SetupError):
     """The C kernel was asked for (``TDFH_SIM_KERNEL=c``) and cannot be built or loaded."""
 
     where = ENV
-
-
-def cache_dir() -> Path:
-    """The per-user folder of built kernels. Lifecycle side."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "tdfh-rt"
 
 
 def compiler() -> str | None:
