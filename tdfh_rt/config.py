@@ -21,8 +21,6 @@ import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import numpy as np
-
 # pydantic reads the entry points of every installed distribution for plugins when it builds the
 # first model, at each start of the daemon (docs/daemon.md, "Start-up"); these models use none
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
@@ -109,6 +107,7 @@ class AxisDesignConfig(_Model):
         else:
             if len(self.k) < 4:
                 raise ValueError(f"need at least 4 gains k0..k_(m+2) (m >= 1), got {len(self.k)}")
+            import numpy as np  # lazy: only a design given by its gains needs it (start-up)
             roots = np.roots(np.concatenate(([1.0], np.asarray(self.k[::-1], dtype=float))))
             if not np.all(roots.real < 0.0):
                 raise ValueError("gains k do not give a Hurwitz polynomial s^(m+3) + k_(m+2) s^(m+2) + "
@@ -118,6 +117,7 @@ class AxisDesignConfig(_Model):
     def pole_list(self) -> list[complex]:
         if self.poles is not None:
             return [complex(re, im) for re, im in self.poles]
+        import numpy as np  # lazy: only a design given by its gains needs it (start-up)
         return list(np.roots(np.concatenate(([1.0], np.asarray(self.k[::-1], dtype=float)))))
 
     @property

@@ -9,11 +9,17 @@ presets are in README.md ("Controllers") and docs/control.md; the tuned ones in 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
+import json
+import os
 from pathlib import Path
 
 from tdfh_rt.config import PITCH_POLES, YAW_POLES, Config, read_toml, validate_config
+from tdfh_rt.control import ffc as _ffc
 from tdfh_rt.control.base import Controller
 from tdfh_rt.control.ffc import FFC, AxisDesign
+from tdfh_rt.fileio import cache_dir, write_atomic
 from tdfh_rt.control.lqr import LQR, PAPER_K, design_lqr
 from tdfh_rt.rt.loop import LoopSettings
 
@@ -34,6 +40,69 @@ def tuned_preset() -> Config:
     return validate_config(read_toml(TUNED_FILE), source=str(TUNED_FILE.name))
 
 
+#: the FFC designs of past runs, in ``fileio.cache_dir()``; at most ``DESIGN_CACHE_MAX`` of them
+DESIGN_CACHE = "ffc-designs.json"
+DESIGN_CACHE_MAX = 64
+_designs: dict[str, AxisDesign] = {}
+
+
+def _design_stamp() -> str:
+    """What a design depends on besides its poles and period: the design code (``control/ffc.py``)
+    and the installed numpy (its package file's size and time, found without importing it)."""
+    h = hashlib.sha256(Path(_ffc.__file__).read_bytes())
+    spec = importlib.util.find_spec("numpy")
+    if spec is not None and spec.origin:
+        st = os.stat(spec.origin)
+        h.update(f"{spec.origin} {st.st_size} {st.st_mtime_ns}".encode())
+    return h.hexdigest()[:20]
+
+
+def _digest(stamp: str, entries: dict) -> str:
+    """The check of a cache file's designs: a damaged digit fails it."""
+    return hashlib.sha256((stamp + json.dumps(entries, sort_keys=True)).encode()).hexdigest()
+
+
+def axis_design(poles, T: float) -> AxisDesign:
+    """``AxisDesign.from_poles(poles, T)``, the same numbers, through a per-user cache of past runs'
+    designs: the design needs numpy, whose import is a quarter of the daemon's start-up, and a run's
+    config seldom changes (docs/daemon.md, "Start-up"). A missing, unreadable or damaged cache, or
+    one made by other design code or another numpy, is recomputed; a cache that cannot be written
+    is only slower. Lifecycle side."""
+    poles = tuple(complex(p) for p in poles)
+    key = f"{T!r}:" + ";".join(f"{p.real!r},{p.imag!r}" for p in poles)
+    d = _designs.get(key)
+    if d is not None:
+        return d
+    path = cache_dir() / DESIGN_CACHE
+    stamp = _design_stamp()
+    entries: dict = {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if data["stamp"] == stamp and data["sha"] == _digest(stamp, data["designs"]):
+            entries = data["designs"]
+            e = entries.get(key)
+            if e is not None:
+                d = AxisDesign(m=len(poles) - 3, poles=poles, k=tuple(float(x) for x in e["k"]),
+                               c=tuple(float(x) for x in e["c"]), alpha=float(e["alpha"]), T=T)
+                if len(d.k) != len(poles) or len(d.c) != len(poles) - 1:
+                    d = None
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        entries, d = {}, None
+    if d is None:
+        d = AxisDesign.from_poles(poles, T)
+        entries = {k: v for k, v in entries.items() if k != key}
+        entries[key] = {"k": list(d.k), "c": list(d.c), "alpha": d.alpha}
+        entries = dict(list(entries.items())[-DESIGN_CACHE_MAX:])     # the newest last
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(path, json.dumps({"stamp": stamp, "sha": _digest(stamp, entries),
+                                           "designs": entries}))
+        except OSError:
+            pass
+    _designs[key] = d
+    return d
+
+
 def _poles(pairs) -> list[complex]:
     return [complex(re, im) for re, im in pairs]
 
@@ -44,19 +113,19 @@ def make_controller(name: str, cfg: Config) -> Controller:
     sat = cfg.saturation
     if name in ("ffc", "ffc-paper"):
         if name == "ffc":
-            pitch = AxisDesign.from_poles(cfg.ffc.pitch.pole_list(), T)
-            yaw = AxisDesign.from_poles(cfg.ffc.yaw.pole_list(), T)
+            pitch = axis_design(cfg.ffc.pitch.pole_list(), T)
+            yaw = axis_design(cfg.ffc.yaw.pole_list(), T)
         else:
-            pitch = AxisDesign.from_poles(_poles(PITCH_POLES), T)
-            yaw = AxisDesign.from_poles(_poles(YAW_POLES), T)
+            pitch = axis_design(_poles(PITCH_POLES), T)
+            yaw = axis_design(_poles(YAW_POLES), T)
         ctrl = FFC(plant, pitch, yaw, u_min=sat.u_min, u_max=sat.u_max,
                    phi_known=cfg.ffc.phi_known, output_average=cfg.ffc.output_average)
         ctrl.name = name
         return ctrl
     if name == "ffc-tuned":
         pre = tuned_preset().ffc
-        ctrl = FFC(plant, AxisDesign.from_poles(pre.pitch.pole_list(), T),
-                   AxisDesign.from_poles(pre.yaw.pole_list(), T), u_min=sat.u_min, u_max=sat.u_max,
+        ctrl = FFC(plant, axis_design(pre.pitch.pole_list(), T),
+                   axis_design(pre.yaw.pole_list(), T), u_min=sat.u_min, u_max=sat.u_max,
                    phi_known=cfg.ffc.phi_known, output_average=pre.output_average)
         ctrl.name = name
         return ctrl

@@ -90,6 +90,11 @@ def run(plan: RunPlan) -> dict:
     side."""
     parts = _Parts()
     controller = make_controller(plan.controller, plan.cfg)
+    if plan.telemetry is not None:
+        # a MAVLink PARAM_SET may change an FFC gain while DISARMED, and the redesign needs numpy,
+        # which an FFC run with a cached design has not imported: it is imported now, before the
+        # first tick, not in that tick (over 0.1 s; docs/daemon.md, "Start-up")
+        import numpy  # noqa: F401  # lazy: only for the redesign of a PARAM_SET
     stop = StopFlag()
     refused = started = False
     summary = None

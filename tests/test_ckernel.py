@@ -158,6 +158,12 @@ PROBE = ("from tdfh_rt import config; from tdfh_rt.sim.scalar import simulate; f
          "print(r['kernel'], repr(r['ise_theta']), ckernel.status())")
 
 
+def _kernel_files(folder) -> list[str]:
+    """The kernel builds and their digests in the cache folder (the FFC designs of runs, which share
+    it, are not the kernel's: tdfh_rt.controllers.axis_design), temporary files included."""
+    return sorted(p.name for p in folder.iterdir() if "ckernel" in p.name) if folder.exists() else []
+
+
 def test_without_a_compiler_the_python_kernel_runs_and_says_why(tmp_path):
     env = dict(ENV, XDG_CACHE_HOME=str(tmp_path), CC="no-such-compiler-here")
     r = _py(PROBE, env)
@@ -166,7 +172,7 @@ def test_without_a_compiler_the_python_kernel_runs_and_says_why(tmp_path):
     assert kernel == "python" and status.strip() == "python: no C compiler found (cc, gcc or $CC)"
     cfg, scen = config.load(None, "paper")
     assert float(ise) == simulate(cfg, scen, 5, "ffc", duration=1.0, kernel="python")["ise_theta"]
-    assert not (tmp_path / "tdfh-rt").exists() or not list((tmp_path / "tdfh-rt").iterdir())
+    assert _kernel_files(tmp_path / "tdfh-rt") == []       # no kernel built
     # asked for C: refused with the reason, exit 2, no traceback
     r = subprocess.run([sys.executable, "-m", "tdfh_rt", "sim", "--duration", "1"], capture_output=True,
                        text=True, env=dict(env, TDFH_SIM_KERNEL="c"), cwd=ROOT, timeout=120)
@@ -190,7 +196,7 @@ def test_a_failed_build_falls_back_and_leaves_no_file(tmp_path):
     kernel, _, status = r.stdout.split(" ", 2)
     assert kernel == "python" and status.startswith(f"python: the C kernel could not be built: {false} "
                                                     "failed (1)"), status
-    assert list((tmp_path / "tdfh-rt").iterdir()) == []
+    assert _kernel_files(tmp_path / "tdfh-rt") == []
 
 
 def test_a_kernel_name_that_is_not_one_is_refused(tmp_path):
@@ -214,7 +220,7 @@ def test_a_corrupted_cache_file_is_rebuilt_and_json_names_the_kernel(tmp_path):
     r2 = _py(PROBE, env)
     assert r2.returncode == 0 and r2.stdout == r.stdout, r2.stderr
     assert ckernel._whole(built[0]) and len(built[0].read_bytes()) > len(good) // 3   # rebuilt
-    assert sorted(p.name for p in (tmp_path / "tdfh-rt").iterdir()) == [
+    assert _kernel_files(tmp_path / "tdfh-rt") == [
         built[0].with_suffix(".sha256").name, built[0].name]                      # no temp left
     for forced, want in (("", "c"), ("python", "python")):
         e = dict(env, TDFH_SIM_KERNEL=forced) if forced else env
@@ -242,7 +248,7 @@ def test_old_builds_do_not_pile_up_in_the_cache(tmp_path):
     assert r.returncode == 0 and r.stdout.startswith("c "), r.stdout + r.stderr
     lib = folder / ckernel.library_path(ckernel.compiler()).name
     kept = [lib] + old[-3:]                      # the new build and the three used last
-    assert sorted(p.name for p in folder.iterdir()) == sorted(
+    assert _kernel_files(folder) == sorted(
         [p.name for p in kept] + [p.with_suffix(".sha256").name for p in kept])
     os.utime(lib, (500.0, 500.0))
     r = _py(PROBE, env)                          # a load (no build) marks it used again
@@ -262,7 +268,7 @@ def test_two_processes_building_at_once_both_load_a_whole_file(tmp_path):
     assert [p.returncode for p in procs] == [0, 0], outs
     assert outs[0][0] == outs[1][0] and outs[0][0].startswith("c ")
     lib = ckernel.library_path(ckernel.compiler())
-    assert sorted(p.name for p in (tmp_path / "tdfh-rt").iterdir()) == [
+    assert _kernel_files(tmp_path / "tdfh-rt") == [
         lib.with_suffix(".sha256").name, lib.name]
 
 

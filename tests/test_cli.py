@@ -166,8 +166,9 @@ def test_help_imports_no_heavy_library():
 
 
 def test_the_run_path_of_an_ffc_run_imports_neither_scipy_nor_matplotlib():
-    """What ``run`` builds before its first tick (config, FFC design, loop, backend): numpy and
-    pydantic are used, scipy and matplotlib are not (lqr imports scipy only to design an LQR)."""
+    """What ``run`` builds before its first tick (config, FFC design, loop, backend): pydantic is
+    used, numpy only to make an FFC design not made before (tests/test_startup.py), scipy and
+    matplotlib are not (lqr imports scipy only to design an LQR)."""
     code = ("from tdfh_rt import config as C\nfrom tdfh_rt.controllers import make_controller\n"
             "from tdfh_rt import daemon\nfrom tdfh_rt.rt import loop, supervisor\nfrom tdfh_rt.sidecar import process\nfrom tdfh_rt.ipc import layout, mailbox, ring\n"
             "from tdfh_rt.backends import open_backend\n"

@@ -12,8 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from tdfh_rt.control.base import Controller
 from tdfh_rt.control.model import K_matrix, PlantParams
 
@@ -24,6 +22,7 @@ from tdfh_rt.control.model import K_matrix, PlantParams
 
 def gains_from_poles(poles) -> np.ndarray:
     """k = [k0, ..., k_{n-1}] of the monic polynomial prod(s - p_i) = s^n + k_{n-1} s^{n-1} + ... + k0."""
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     poles = np.asarray(poles, dtype=complex)
     c = np.poly(poles)  # highest power first, c[0] == 1
     if np.max(np.abs(c.imag)) > 1e-9 * max(1.0, np.max(np.abs(c.real))):
@@ -33,12 +32,13 @@ def gains_from_poles(poles) -> np.ndarray:
 
 def poles_from_gains(k) -> np.ndarray:
     """Roots of s^n + k_{n-1} s^{n-1} + ... + k0."""
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     k = np.asarray(k, dtype=float)
     return np.roots(np.concatenate(([1.0], k[::-1])))
 
 
 def is_hurwitz(k) -> bool:
-    return bool(np.all(poles_from_gains(k).real < 0.0))
+    return all(r.real < 0.0 for r in poles_from_gains(k))
 
 
 def continuous_ss(k, m: int, sign_37: float = 1.0):
@@ -46,6 +46,7 @@ def continuous_ss(k, m: int, sign_37: float = 1.0):
 
     ``sign_37 = -1`` reproduces the sign printed in eq. (37), which is unstable (SPEC erratum).
     """
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     k = np.asarray(k, dtype=float)
     if k.shape != (m + 3,):
         raise ValueError(f"need m+3 = {m + 3} gains k0..k{m + 2}, got {k.shape[0]}")
@@ -72,6 +73,7 @@ def discrete_coefficients(poles, T: float) -> tuple[np.ndarray, float]:
     Matching it to prod(delta - (exp(s_i T) - 1)/T) coefficient by coefficient is a forward
     substitution.
     """
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     poles = np.asarray(poles, dtype=complex)
     n = poles.shape[0]          # m + 3
     m = n - 3
@@ -89,6 +91,7 @@ def discrete_coefficients(poles, T: float) -> tuple[np.ndarray, float]:
 
 def discrete_ss(c, alpha: float, T: float):
     """(Phi, Gamma, H, J) of the discrete compensator: eta[k+1] = Phi eta + Gamma e, e_v = H eta + J e."""
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     c = np.asarray(c, dtype=float)
     m = c.shape[0] - 2
     n = m + 1
@@ -111,6 +114,7 @@ def nominal_closed_loop(c, alpha: float, T: float) -> tuple[np.ndarray, np.ndarr
 
     State [e, e', eta_1..eta_{m+1}]; input xi (held like e_v); output e. Returns (Acl, Bcl, Ccl).
     """
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     Phi, Gamma, H, J = discrete_ss(c, alpha, T)
     n = Phi.shape[0]
     Ap = np.array([[1.0, T], [0.0, 1.0]])
@@ -130,6 +134,7 @@ def nominal_closed_loop(c, alpha: float, T: float) -> tuple[np.ndarray, np.ndarr
 
 def attenuation(k, m: int, w, eps: float = 1.0) -> np.ndarray:
     """|e/xi|(jw) of (38); with eps != 1 the high-gain form (39): every k divided by eps."""
+    import numpy as np  # lazy: design only (a run's design comes from the cache: cached_design)
     k = np.asarray(k, dtype=float) / eps
     s = 1j * np.asarray(w, dtype=float)
     num = s ** m * (s + k[m + 2])

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from tdfh_rt.control.base import Controller
 from tdfh_rt.control.model import PlantParams, K_matrix, linearize
 
@@ -25,6 +23,7 @@ PAPER_K_AS_PRINTED = ((0.95, 0.219, 0.62, 0.025, 0.9, 0.0),
 
 def augmented_linearization(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
     """(A, B) at theta = 0 for x = [e_th, e_ps, e_th', e_ps', int e_th, int e_ps]. Design side."""
+    import numpy as np  # lazy: design only; the run path imports no numpy (start-up)
     A4, B4 = linearize(p, 0.0)
     A = np.zeros((6, 6))
     A[:4, :4] = A4
@@ -37,6 +36,7 @@ def augmented_linearization(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
 
 def design_lqr(p: PlantParams, Q_diag, R_diag) -> np.ndarray:
     """Continuous LQR gain K (2x6) from the ARE on the linearization at theta = 0. Design side."""
+    import numpy as np  # lazy: design only; the run path imports no numpy (start-up)
     A, B = augmented_linearization(p)
     Q = np.diag(np.asarray(Q_diag, dtype=float))
     R = np.diag(np.asarray(R_diag, dtype=float))
@@ -47,6 +47,7 @@ def design_lqr(p: PlantParams, Q_diag, R_diag) -> np.ndarray:
 
 def closed_loop_eigs(p: PlantParams, K) -> np.ndarray:
     """Eigenvalues of A - B K on the linearization (continuous, full state). Design side."""
+    import numpy as np  # lazy: design only; the run path imports no numpy (start-up)
     A, B = augmented_linearization(p)
     return np.linalg.eigvals(A - B @ np.asarray(K, dtype=float))
 
@@ -57,6 +58,7 @@ def discrete_closed_loop(p: PlantParams, K, T: float, deriv_cutoff: float) -> np
     State [x_plant(4), int(2), q_prev(2), qd_filt(2)] with references at zero. Returns the matrix.
     Design side.
     """
+    import numpy as np  # lazy: design only; the run path imports no numpy (start-up)
     A4, B4 = linearize(p, 0.0)
     import scipy.linalg  # lazy: scipy, kept off the run path (an FFC run never imports it)
     Ad = scipy.linalg.expm(A4 * T)
@@ -96,11 +98,14 @@ class LQR(Controller):
     def __init__(self, plant: PlantParams, K, T: float, deriv_cutoff: float = 100.0,
                  u_min: float = 0.0, u_max: float = 6.0, name: str = "lqr",
                  gravity_ff: str = "measured", output_average: int = 1) -> None:
-        K = np.asarray(K, dtype=float)
-        if K.shape != (2, 6):
+        try:
+            K = [[float(x) for x in row] for row in K]
+        except TypeError:          # a row that is a number, not a sequence
+            K = []
+        if len(K) != 2 or len(K[0]) != 6 or len(K[1]) != 6:
             raise ValueError("LQR gain must be 2x6")
         self.name = name
-        self.K = tuple(tuple(float(x) for x in row) for row in K)
+        self.K = tuple(tuple(row) for row in K)
         (self._k10, self._k11, self._k12, self._k13, self._k14, self._k15) = self.K[0]
         (self._k20, self._k21, self._k22, self._k23, self._k24, self._k25) = self.K[1]
         self.T = T

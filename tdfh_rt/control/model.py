@@ -7,15 +7,13 @@ Everything here is pure: no I/O, no clock, no config reads. ``PlantParams`` is b
 the caller.
 
 The scalar functions (``accel``, ``Plant.step``) are used on the real-time side of the in-process
-simulated plant; the numpy functions (``linearize``, ``admissible_phi``) are for design and analysis.
+simulated plant; ``linearize`` (numpy, imported when called) is for design and analysis.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-import numpy as np
 
 GRAVITY = 9.81
 
@@ -222,6 +220,7 @@ def linearize(p: PlantParams, theta0: float = 0.0, phi0: float = 0.0,
 
     State x = [theta, psi, theta', psi'], input u = [U_theta, U_psi]. Returns (A, B). Design side.
     """
+    import numpy as np  # lazy: design only; the run path imports no numpy (start-up)
     if u0 is None:
         u0 = steady_input(p, theta0, phi0)
     mL2 = p.mL2

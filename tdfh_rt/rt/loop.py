@@ -575,7 +575,8 @@ class Loop:
 
     def _set_gain(self, index: int, value: float) -> int:
         """SET_GAIN: one controller gain (``tdfh_rt.control.gains``), only while DISARMED. Rare path: the
-        FFC redesign runs numpy here, once, on a tick with nothing to control."""
+        FFC redesign runs numpy here, once, on a tick with nothing to control (numpy is imported
+        before the first tick of a run with telemetry, the sender of SET_GAIN: daemon.run)."""
         if self.sup.state != DISARMED:
             return REFUSED_ARMED
         return 0 if set_gain(self.ctrl, index, value) else REFUSED_BAD_GAIN

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_to_u, pulse_us
 from tdfh_rt.control.model import Plant, PlantParams
 
@@ -54,7 +52,11 @@ class SimBench:
         """Back to the initial state at rest, tick counter 0 (lifecycle side)."""
         self.plant.reset(self.theta0, self.psi0)
         self.k = 0
-        self._rng = np.random.default_rng(self.seed)
+        if self.noise > 0.0:
+            import numpy as np  # lazy: only encoder noise needs it; imported here, before any tick
+            self._rng = np.random.default_rng(self.seed)
+        else:
+            self._rng = None
         self._noise_buf: list[float] = []
         self._noise_i = 0
         self._queue1 = [0.0] * (self.delay + 1)
