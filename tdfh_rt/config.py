@@ -678,7 +678,22 @@ def load(config_file: str | None = None, scenario: str = "paper",
     if cli_overrides:
         data = deep_merge(data, cli_overrides)
     cfg = validate_config(data, source=" + ".join(sources + [f"scenario {scen.name}"]))
+    errors = reference_range_errors(scen, cfg)
+    if errors:
+        raise ConfigError([f"scenario {scen.name}: {line}" for line in errors])
     return cfg, scen
+
+
+def reference_range_errors(scen: ScenarioConfig, cfg: Config) -> list[str]:
+    """The pitch references of ``scen`` (its initial value and every move's target) outside the
+    range a setpoint may ask for, ``plant.theta_min <= theta <= plant.theta_max`` (the stops): a
+    reference beyond a stop drives the body into it at full thrust for as long as it lasts. A move
+    between two values stays between them, so the ends are enough."""
+    lo, hi = cfg.plant.theta_min, cfg.plant.theta_max
+    refs = [("theta.initial", scen.theta.initial)]
+    refs += [(f"theta.moves[{i}].to", mv.to) for i, mv in enumerate(scen.theta.moves)]
+    return [f"{name} = {v} rad is outside the pitch range (allowed: {lo} <= theta <= {hi}, "
+            "the stops: plant.theta_min, plant.theta_max)" for name, v in refs if not lo <= v <= hi]
 
 
 def check_file(path: str | Path) -> list[str]:
@@ -688,16 +703,22 @@ def check_file(path: str | Path) -> list[str]:
     except ConfigError as e:
         return e.errors
     errors: list[str] = []
+    scen = None
     if "scenario" in data:
         try:
-            ScenarioFile.model_validate(data)
+            scen = ScenarioFile.model_validate(data).scenario
         except ValidationError as e:
             errors.extend(format_errors(e))
         data = {k: v for k, v in data.items() if k in SECTIONS}
     try:
-        Config.model_validate(data)
+        cfg = Config.model_validate(data)
     except ValidationError as e:
         errors.extend(line for line in format_errors(e) if line not in errors)
+    else:
+        if scen is not None:
+            # against the file's own [plant], else the defaults; a run's config may narrow the range,
+            # which ``load`` checks again
+            errors.extend(f"scenario: {line}" for line in reference_range_errors(scen, cfg))
     return [f"{path}: {line}" for line in errors]
 
 

@@ -129,6 +129,43 @@ def test_check_file_lists_every_error(tmp_path):
     assert any("scenario.psi.moves[0]" in e and "t_f" in e for e in errs)
 
 
+def _scenario(path, theta: str, extra: str = "") -> str:
+    path.write_text(f'[scenario]\nname = "x"\nduration = 20.0\n[scenario.theta]\n{theta}\n'
+                    f'[scenario.psi]\ninitial = 0.0\n{extra}')
+    return str(path)
+
+
+def test_a_pitch_reference_beyond_the_stops_is_refused_by_check_config_and_run(tmp_path):
+    """A scenario's pitch references (the initial value, every move's target) must stay inside
+    plant.theta_min..theta_max, the range a setpoint may ask for: a reference beyond a stop would
+    drive the body into it at full thrust. check-config and run refuse it, exit 2, naming the
+    value; the scenario's own [plant] or the run's config sets the range."""
+    far = _scenario(tmp_path / "far.toml", "initial = -0.8\nmoves = [{t_i = 2.0, t_f = 5.0, to = 3.0}]")
+    high = _scenario(tmp_path / "high.toml", "initial = 1.5")
+    for path, name in ((far, "theta.moves[0].to = 3.0 rad"), (high, "theta.initial = 1.5 rad")):
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "check-config", path], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and name in r.stderr and "-0.9 <= theta <= 0.9" in r.stderr, r.stderr
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "run", "--lockstep", "--scenario", path,
+                            "--log", str(tmp_path / "run.mcap"), "--ctl-socket", str(tmp_path / "c.sock")],
+                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert r.stderr.startswith("tdfh-rt: error: scenario x: " + name), r.stderr
+        assert "Traceback" not in r.stderr and not (tmp_path / "run.mcap").exists()
+    # the range is the plant's: a scenario that widens it may go further, a config that narrows it
+    # refuses what the defaults allow
+    wide = _scenario(tmp_path / "wide.toml", "initial = -0.8\nmoves = [{t_i = 2.0, t_f = 5.0, to = 1.2}]",
+                     "[plant]\ntheta_max = 1.3\n")
+    assert config.check_file(wide) == []
+    assert config.load(None, wide)[0].plant.theta_max == 1.3
+    narrow = tmp_path / "narrow.toml"
+    narrow.write_text("[plant]\ntheta_max = 0.1\n")
+    with pytest.raises(config.ConfigError, match=r"scenario paper: theta.moves\[0\].to = 0.2 rad .* 0.1"):
+        config.load(str(narrow), "paper")
+    for name in ("paper", "paper-yaw-move"):       # the built-in scenarios are inside the stops
+        config.load(None, name)
+
+
 def test_config_roundtrips_through_toml(tmp_path):
     cfg = config.validate_config({"plant": {"m": 1.1}, "ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
     path = tmp_path / "out.toml"
