@@ -35,7 +35,9 @@ def test_sim_table_and_plots(tmp_path):
     r = tdfh("sim", "--case", "2", "--controller", "all", "--duration", "3", "--actuation", "realistic",
              "--plot", str(tmp_path / "png"), "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert "ours | paper Table 4" in r.stdout and "actuation realistic" in r.stdout
+    # 3 s runs are not Table 4's 150 s: no paper column (tests/test_sim.py has the full-length table)
+    assert "not compared with Table 4, whose runs are 150 s long" in r.stdout, r.stdout
+    assert " | " not in r.stdout and "actuation realistic" in r.stdout
     pngs = sorted(p.name for p in (tmp_path / "png").iterdir())
     assert pngs == ["paper_case2_ffc.png", "paper_case2_lqr-paper.png", "paper_case2_lqr.png",
                     "paper_case2_overlay.png"]      # several controllers: one overlay per case

@@ -196,3 +196,20 @@ def test_fused_kernel_falls_back_where_it_does_not_reproduce(paper):
     assert a == b
     with pytest.raises(ValueError, match="kernel"):
         simulate(cfg, scen, 3, "ffc", duration=0.01, kernel="numba")
+
+
+def test_the_table_compares_with_table_4_only_over_its_150_s():
+    """``sim``'s table puts the paper's Table 4 beside our ISE only for full-length runs of the
+    paper scenario: an ISE over 10 s next to one over 150 s would read as a 20x better controller."""
+    from tdfh_rt.sim.table import format_table
+
+    def runs(seconds):
+        return [{"case": 1, "controller": c, "ise_theta": 0.01, "ise_psi": 0.1, "sim_seconds": seconds,
+                 "wall_seconds": 0.1, "kernel": "c"} for c in ("ffc", "lqr-paper")]
+    full = format_table(runs(150.0), "paper", "ideal", 0)
+    assert "(ours | paper Table 4)" in full and "0.01 | 0.004" in full and "0.01 | 0.14" in full
+    short = format_table(runs(10.0), "paper", "ideal", 0)
+    assert "not compared with Table 4, whose runs are 150 s long" in short and " | " not in short
+    other = format_table(runs(150.0), "paper-yaw-move", "ideal", 0)
+    assert " | " not in other and "Table 4" not in other
+    assert full.startswith("ISE of the measured angles")

@@ -121,7 +121,7 @@ def build_parser(command: str | None = None) -> Parser:
                    help="built-in scenario (paper, paper-yaw-move) or a TOML file (default: paper)")
     s.add_argument("--case", default="1", metavar="N|all", help="disturbance case 1-5, list or all")
     s.add_argument("--controller", default="ffc", metavar="NAME[,NAME...]|all",
-                   help="ffc (ffc-paper), lqr-paper, lqr, ffc-tuned, lqr-tuned, or all "
+                   help="ffc, ffc-paper, lqr-paper, lqr, ffc-tuned, lqr-tuned, or all "
                    "(= ffc,lqr-paper,lqr)")
     s.add_argument("--actuation", choices=("ideal", "realistic"), default=None,
                    help="actuation/sensing effects (default: as the scenario says)")

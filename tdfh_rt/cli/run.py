@@ -25,7 +25,7 @@ def register(sub) -> None:
                    help="built-in scenario (paper, paper-yaw-move) or a TOML file (default: paper)")
     r.add_argument("--case", default="1", metavar="N", help="disturbance case 1-5 (phi schedule)")
     r.add_argument("--controller", default="ffc", metavar="NAME",
-                   help="ffc (ffc-paper), lqr-paper, lqr, ffc-tuned or lqr-tuned (default: ffc)")
+                   help="ffc, ffc-paper, lqr-paper, lqr, ffc-tuned or lqr-tuned (default: ffc)")
     r.add_argument("--duration", type=float, default=None, metavar="S",
                    help="ACTIVE time of the run (default: the scenario length; 0 = until stopped)")
     r.add_argument("--mode", choices=("scenario", "hold", "setpoint"), default="scenario",

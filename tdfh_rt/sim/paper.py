@@ -1,5 +1,8 @@
 """The paper's published figures, for comparison only (SPEC §7). Nothing is tuned to them."""
 
+#: the length of the runs of Table 4 (the paper scenario's 150 s): a shorter run is not comparable
+TABLE4_SECONDS = 150.0
+
 #: Table 4, simulated ISE: case -> controller -> (theta, psi)
 TABLE4 = {
     1: {"ffc": (0.004, 0.036), "lqr-paper": (0.14, 0.045)},

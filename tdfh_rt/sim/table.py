@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from tdfh_rt.sim import ckernel
 from tdfh_rt.sim.logged import simulate_logged
-from tdfh_rt.sim.paper import paper_ise
+from tdfh_rt.sim.paper import TABLE4_SECONDS, paper_ise
 from tdfh_rt.sim.scalar import simulate
 
 
@@ -63,10 +63,13 @@ def format_table(runs: list[dict], scenario: str, actuation: str, seed: int) -> 
     controllers = list(dict.fromkeys(r["controller"] for r in runs))
     cases = sorted({r["case"] for r in runs})
     by = {(r["case"], r["controller"]): r for r in runs}
-    compare = scenario == "paper"  # Table 4 belongs to the paper scenario only
-    head = f"ISE, scenario {scenario}, actuation {actuation}, seed {seed}"
+    # Table 4 belongs to the paper scenario only, over its whole length
+    compare = scenario == "paper" and all(r["sim_seconds"] == TABLE4_SECONDS for r in runs)
+    head = f"ISE of the measured angles, scenario {scenario}, actuation {actuation}, seed {seed}"
     if compare:
         head += "   (ours | paper Table 4)"
+    elif scenario == "paper":
+        head += f"   (not compared with Table 4, whose runs are {TABLE4_SECONDS:g} s long)"
     cols = []
     for c in controllers:
         cols += [f"{c} theta", f"{c} psi"]
