@@ -151,6 +151,7 @@ def test_missing_device_exits_2_from_the_cli(tmp_path):
                         str(tmp_path / "c.sock")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert f"{tmp_path}/ttyNONE" in r.stderr and "does not exist" in r.stderr
+    assert "not printed its 'hil: PTY' line yet" in r.stderr     # the two usual causes, named
     assert "Traceback" not in r.stderr
 
 

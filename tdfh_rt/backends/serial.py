@@ -73,7 +73,9 @@ class SerialBackend(BridgeBackend):
             port = serial.Serial(self.path, self.baud, timeout=0, write_timeout=0, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             if not os.path.exists(self.path):
-                raise BackendError(f"serial device '{self.path}' does not exist") from None
+                raise BackendError(f"serial device '{self.path}' does not exist (the board not "
+                                   "plugged in, or an HIL emulator that has not printed its "
+                                   "'hil: PTY' line yet)") from None
             msg = str(e)
             if "Errno 13" in msg or "ermission" in msg:
                 raise BackendError(f"serial device '{self.path}': permission denied (is the user in "
