@@ -19,7 +19,7 @@ from pathlib import Path
 from firmware_bridge import codec
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.errors import UsageError
-from tdfh_rt.fileio import write_atomic
+from tdfh_rt.fileio import keep_previous, write_atomic
 
 KEEPALIVE_S = 0.010          # well inside the MCU's 50 ms watchdogs
 CAL_RESULTS = {codec.CAL_OK: "ok", codec.CAL_REFUSED_ARMED: "refused: the MCU is armed",
@@ -237,7 +237,8 @@ def _deg(rad: float) -> str:
 def write_servo_section(path: str, values: dict) -> str:
     """Set ``[servo] center_us`` and ``us_per_rad`` in the TOML file at ``path``, keeping every other
     line as it was (comments too). The new text is validated as a config before it replaces the old
-    file atomically; the old one is kept as ``PATH.bak``. Returns a one-line description."""
+    file atomically; the old one is kept as ``PATH.bak`` (``PATH.bak.1``, ... when that exists:
+``fileio.keep_previous``). Returns a one-line description."""
     from tdfh_rt import config  # lazy: pydantic and numpy, kept off tdfh-rt --help
     old = Path(path).read_text(encoding="utf-8") if os.path.exists(path) else ""
     if old:
@@ -270,11 +271,10 @@ def write_servo_section(path: str, values: dict) -> str:
     got = data.get("servo", {})
     if any(abs(float(got.get(k, math.nan)) - float(v)) > 1e-9 for k, v in values.items()):
         raise UsageError(f"{path}: the edit did not take (the file sets [servo] twice?); nothing was changed")
-    if old:
-        write_atomic(path + ".bak", old)
+    bak = keep_previous(path) if old else None
     write_atomic(path, new)
     return f"wrote [servo] {', '.join(f'{k} = {v}' for k, v in values.items())} into {path}" + \
-        (f" (the previous file is {path}.bak)" if old else "")
+        (f" (the previous file is {bak})" if bak else "")
 
 
 def judge_direction(before: float, after: float, axis: str, min_move: float = math.radians(5.0)) -> tuple[bool, str]:

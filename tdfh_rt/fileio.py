@@ -73,6 +73,36 @@ def write_atomic(path, text: str, *, mode: int | None = None) -> None:
             os.fsync(f.fileno())
 
 
+def backup_name(path) -> Path:
+    """The first free backup name of ``path``: ``PATH.bak``, then ``PATH.bak.1``, ``PATH.bak.2``..."""
+    p = Path(path)
+    cand = p.with_name(p.name + ".bak")
+    k = 0
+    while os.path.lexists(cand):
+        k += 1
+        cand = p.with_name(f"{p.name}.bak.{k}")
+    return cand
+
+
+def keep_previous(path) -> Path | None:
+    """Before ``path`` is replaced: copy the file there, byte for byte and with its permissions, to
+    its first free backup name (``backup_name``; an earlier backup is never overwritten), written
+    atomically as ``write_atomic``. Returns the backup's path, or None when there is no file."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+        mode = p.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        return None
+    bak = backup_name(p)
+    with _replacing(bak, mode) as (fd, _):
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    return bak
+
+
 @contextlib.contextmanager
 def atomic_path(path, *, mode: int | None = None):
     """For writers that want a file name (matplotlib's ``savefig``): yields a temporary path beside

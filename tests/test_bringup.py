@@ -160,6 +160,13 @@ def test_write_servo_section_edits_in_place_and_keeps_the_rest(tmp_path):
     assert "center_us = 1471.25  # factory" in text and "us_per_rad = -612.5" in text
     assert "# my bench" in text and "m = 1.1  # weighed" in text
     assert (tmp_path / "bench.toml.bak").read_text() == original and ".bak" in msg
+    edited = p.read_text()
+    msg2 = bringup.write_servo_section(str(p), {"center_us": 1480.0, "us_per_rad": -600.0})
+    # a second calibration keeps both earlier versions: the first backup is never overwritten
+    assert (tmp_path / "bench.toml.bak").read_text() == original
+    assert (tmp_path / "bench.toml.bak.1").read_text() == edited
+    assert msg2.endswith(f"(the previous file is {tmp_path / 'bench.toml.bak.1'})")
+    p.write_text(edited)    # the checks below are about the first edit
     cfg = bringup.load_config(str(p))
     assert (cfg.servo.center_us, cfg.servo.us_per_rad, cfg.servo.slew) == (1471.25, -612.5, 6.0)
     assert cfg.plant.m == 1.1 and cfg.esc.arm_time == 1.0

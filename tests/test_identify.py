@@ -91,6 +91,14 @@ def test_out_writes_a_plant_section_check_config_accepts(plant, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "J_theta" in r.stdout and out.exists()
     assert tdfh("check-config", str(out)).stdout.strip() == "OK"
+    # every earlier version is kept, each under the first free backup name, and named
+    first = out.read_bytes()
+    (tmp_path / "plant.toml.bak").write_bytes(b"# an older plant\n")
+    r = tdfh("identify", str(path), "--mass", "1.03", "--length", "0.164", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert f"(the previous file is {tmp_path / 'plant.toml.bak.1'})" in r.stdout
+    assert (tmp_path / "plant.toml.bak").read_bytes() == b"# an older plant\n"
+    assert (tmp_path / "plant.toml.bak.1").read_bytes() == first
 
 
 @pytest.mark.parametrize("args,needle", [(["--mass", "-1", "--length", "0.1"], "--mass"),

@@ -8,14 +8,13 @@ no numpy. See docs/identification.md.
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import tempfile
 
 from tdfh_rt.errors import UsageError
 from tdfh_rt.fileio import writable_dir, writable_file
 from tdfh_rt.design import identify_study
-from tdfh_rt.fileio import write_atomic
+from tdfh_rt.fileio import keep_previous, write_atomic
 
 
 def register(sub) -> None:
@@ -74,10 +73,9 @@ def cmd_identify(args) -> int:
                      hold=args.esc_hold_ticks, lag=args.lag, compare=compare, names=list(args.files))
     except IdentifyError as e:
         raise UsageError(f"identify: {e}") from None
-    wrote = None
+    wrote = bak = None
     if out is not None and not (args.strict and r.warnings):
-        if out.exists():
-            shutil.copy2(out, out.with_name(out.name + ".bak"))
+        bak = keep_previous(out)
         write_atomic(out, plant_toml(r, args.mass, args.length, args.g))
         wrote = out
     code = 1 if (args.strict and r.warnings) else 0
@@ -92,8 +90,7 @@ def cmd_identify(args) -> int:
         return code
     print(format_report(r, len(logs), args.mass, args.length))
     if wrote is not None:
-        print(f"wrote {wrote}" + (f" (the previous file is {wrote.name}.bak)"
-                                  if wrote.with_name(wrote.name + ".bak").exists() else ""))
+        print(f"wrote {wrote}" + (f" (the previous file is {bak})" if bak else ""))
     elif out is not None:
         print(f"not written: {out} (--strict and warnings)")
     return code
