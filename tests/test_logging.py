@@ -297,6 +297,26 @@ def test_sim_log_dir_writes_one_file_per_run(tmp_path):
         assert v.returncode == 0, v.stdout
 
 
+def test_sim_log_dir_never_overwrites_an_earlier_run_without_force(tmp_path):
+    """As run --log FILE: a file of an earlier run at one of the names is refused before any run
+    (exit 2, the file named, nothing written), and replaced with --force."""
+    old = tmp_path / "paper_case1_ffc_ideal_seed0.mcap"
+    old.write_bytes(b"an earlier run")
+    args = ("sim", "--case", "1,2", "--controller", "ffc", "--duration", "1", "--log", str(tmp_path),
+            "--no-progress")
+    r = tdfh(*args)
+    assert r.returncode == 2, r.stderr
+    assert str(old) in r.stderr and "--force" in r.stderr and "Traceback" not in r.stderr
+    assert old.read_bytes() == b"an earlier run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [old.name]    # case 2 did not run either
+    r = tdfh(*args, "--force")
+    assert r.returncode == 0, r.stderr
+    assert old.read_bytes()[:8] == b"\x89MCAP0\r\n"
+    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == [old.name, "paper_case2_ffc_ideal_seed0.mcap"]
+    r = tdfh("sim", "--case", "1", "--duration", "1", "--force", "--no-progress")
+    assert r.returncode == 2 and "--force applies to --log DIR" in r.stderr
+
+
 def test_crash_loses_at_most_about_a_second_and_recover(tmp_path):
     path = tmp_path / "crash.mcap"
     sock = tmp_path / "c.sock"

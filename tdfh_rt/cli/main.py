@@ -44,20 +44,32 @@ def cmd_sim(args) -> int:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
     if args.duration is not None and not (0 < args.duration <= 86400):
         raise UsageError(f"--duration: {args.duration} (allowed: 0 < S <= 86400)")
-    plot_dir = writable_dir(args.plot, "--plot") if args.plot else None
-    log_dir = writable_dir(args.log, "--log") if args.log else None
-    if plot_dir and log_dir:
+    if args.force and not args.log:
+        raise UsageError("--force applies to --log DIR (it lets the runs replace their files there)")
+    if args.plot and args.log:
         raise UsageError("--plot and --log: give one of them per run (--log runs the daemon's loop, "
                          "--plot the plain simulation)")
+    plot_dir = writable_dir(args.plot, "--plot") if args.plot else None
     cfg, scen = config.load(args.config, args.scenario, actuation_overrides(args.actuation))
     label = actuation_label(cfg)
     jobs = args.jobs if args.jobs else (os.cpu_count() or 1)
     if jobs < 1:
         raise UsageError(f"--jobs: {jobs} (allowed: >= 1)")
     specs = [(case, ctrl) for case in cases for ctrl in controllers]
+    log_dir = writable_dir(args.log, "--log") if args.log else None
+    if log_dir and not args.force:
+        from tdfh_rt.sim.logged import log_name
+        taken = [str(log_dir / n) for n in (log_name(scen.name, case, ctrl, label, args.seed)
+                                            for case, ctrl in specs) if os.path.lexists(log_dir / n)]
+        if taken:
+            what = "exists (the log of an earlier run)" if len(taken) == 1 else \
+                "exist (the logs of earlier runs)"
+            raise UsageError(f"{', '.join(taken)} {what}; choose another folder, or add --force "
+                             f"to overwrite {'it' if len(taken) == 1 else 'them'}", where="--log")
     runs = run_many(cfg, scen, specs, seed=args.seed, actuation=label, duration=args.duration,
                     jobs=jobs, trace_every=10 if plot_dir else 0,
-                    progress=not args.no_progress, log_dir=str(log_dir) if log_dir else None)
+                    progress=not args.no_progress, log_dir=str(log_dir) if log_dir else None,
+                    replace=bool(args.force))
     if plot_dir:
         from tdfh_rt.logs.plots import overlay_figure, run_figure   # lazy: matplotlib
         for r in runs:
@@ -131,7 +143,9 @@ def build_parser(command: str | None = None) -> Parser:
     s.add_argument("--plot", metavar="DIR", help="write a PNG per run and, with several controllers, "
                    "an overlay PNG per case")
     s.add_argument("--log", metavar="DIR", help="write one MCAP file per run (through the daemon's "
-                   "lockstep loop: the same ISE)")
+                   "lockstep loop: the same ISE); a file that exists is refused unless --force")
+    s.add_argument("--force", action="store_true", help="--log DIR may overwrite the files of "
+                   "earlier runs")
     s.add_argument("--jobs", type=int, default=0, help="parallel processes (default: all cores)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)

@@ -48,15 +48,21 @@ class DirectSink:
             self._buf = []
 
 
+def log_name(scenario: str, case: int, controller: str, actuation: str, seed: int) -> str:
+    """The file name of one ``sim --log DIR`` run (``cmd_sim`` checks these before any run)."""
+    return f"{scenario}_case{case}_{controller}_{actuation}_seed{seed}.mcap"
+
+
 def simulate_logged(cfg, scen, case: int, controller: str, *, seed: int, actuation: str,
-                    duration: float | None, log_dir: str) -> dict:
-    """One run through the lockstep loop, logged to ``log_dir``; returns the ``sim --json`` run dict."""
+                    duration: float | None, log_dir: str, replace: bool = False) -> dict:
+    """One run through the lockstep loop, logged to ``log_dir``; returns the ``sim --json`` run dict.
+    An existing file is replaced only with ``replace`` (``sim --force``), else LogFileExists."""
     dur = scen.duration if duration is None else duration
-    path = Path(log_dir) / f"{scen.name}_case{case}_{controller}_{actuation}_seed{seed}.mcap"
+    path = Path(log_dir) / log_name(scen.name, case, controller, actuation, seed)
     backend = SimBackend(cfg, scen, seed=seed)
     backend.url = f"sim://?seed={seed}"
     _, kw = logger_spec(path, cfg, scen, controller=controller, case=case, backend=backend.url,
-                        seed=seed, lockstep=True)
+                        seed=seed, lockstep=True, replace=replace)
     logger = McapLogger(**kw)
     sink = DirectSink(logger)
     loop = build_loop(cfg, scen, case, make_controller(controller, cfg), backend,

@@ -14,26 +14,26 @@ from tdfh_rt.sim.scalar import simulate
 
 
 def _one(job):
-    cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir = job
+    cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir, replace = job
     if log_dir:
         return simulate_logged(cfg, scen, case, ctrl, seed=seed, actuation=actuation,
-                               duration=duration, log_dir=log_dir)
+                               duration=duration, log_dir=log_dir, replace=replace)
     return simulate(cfg, scen, case, ctrl, seed=seed, actuation=actuation, duration=duration,
                     trace_every=trace_every)
 
 
 def run_many(cfg, scen, specs, *, seed=0, actuation="custom", duration=None, jobs=1,
-             trace_every=0, progress=True, log_dir=None) -> list[dict]:
+             trace_every=0, progress=True, log_dir=None, replace=False) -> list[dict]:
     """Run every (case, controller) in ``specs``; results keep the order of ``specs``.
 
     With ``log_dir`` each run goes through the daemon's lockstep loop and writes its MCAP file there
-    (same ISE, bit for bit); plots then need a separate run without ``--log``. Without it the C
+    (same ISE, bit for bit; an existing file is replaced only with ``replace``); plots then need a separate run without ``--log``. Without it the C
     kernel is built (or found in its cache) here, once, before any worker starts; a
     ``TDFH_SIM_KERNEL`` that names no kernel, or asks for C without a compiler, fails here.
     """
     if not log_dir:
         ckernel.choose()
-    work = [(cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir)
+    work = [(cfg, scen, case, ctrl, seed, actuation, duration, trace_every, log_dir, replace)
             for case, ctrl in specs]
     bar = tqdm(total=len(work), file=sys.stderr, unit="run", desc="sim",
                disable=not progress or len(work) < 2)
