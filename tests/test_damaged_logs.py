@@ -291,6 +291,23 @@ def test_run_refuses_an_existing_log_unless_force(tmp_path):
     assert r.returncode == 2 and "--force applies to --log" in r.stderr
 
 
+def test_stats_json_is_never_overwritten_without_force(tmp_path):
+    """--stats-json FILE follows --log FILE's rule, checked before the run (never after it, which
+    would lose the run's figures): exit 2 naming the file, its bytes unchanged; --force replaces."""
+    s = tmp_path / "stats.json"
+    s.write_bytes(b"earlier figures")
+    r = tdfh("run", "--lockstep", "--duration", "0.5", "--no-log", "--quiet", "--stats-json", s,
+             "--ctl-socket", tmp_path / "c.sock")
+    assert r.returncode == 2, r.stderr
+    assert f"--stats-json: '{s}' exists" in r.stderr and "--force" in r.stderr
+    assert "final state" not in r.stderr          # refused before the run, not after it
+    assert s.read_bytes() == b"earlier figures"
+    r = tdfh("run", "--lockstep", "--duration", "0.5", "--no-log", "--quiet", "--stats-json", s,
+             "--force", "--ctl-socket", tmp_path / "c.sock")
+    assert r.returncode == 0, r.stderr
+    assert "compute_us" in json.loads(s.read_text())
+
+
 def test_auto_named_logs_never_collide(tmp_path):
     """Files already at the names of this second and the next few are left alone: the run takes
     the next free name."""

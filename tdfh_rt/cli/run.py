@@ -46,11 +46,13 @@ def register(sub) -> None:
     r.add_argument("--ctl-socket", metavar="PATH", help="control socket (default: "
                    f"{SOCKET_RULE}; a config daemon.ctl_socket comes after ${ENV_SOCKET})")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON document")
-    r.add_argument("--stats-json", metavar="FILE", help="write the loop figures as JSON")
+    r.add_argument("--stats-json", metavar="FILE", help="write the loop figures as JSON (an existing "
+                   "FILE is refused unless --force)")
     r.add_argument("--quiet", action="store_true", help="no live status line")
     r.add_argument("--log", metavar="PATH", help="MCAP file of this run (default: a timestamped file "
                    "in daemon.log_dir)")
-    r.add_argument("--force", action="store_true", help="--log FILE may overwrite an existing file")
+    r.add_argument("--force", action="store_true", help="--log FILE and --stats-json FILE may "
+                   "overwrite an existing file")
     r.add_argument("--no-log", action="store_true", help="write no MCAP file")
     r.add_argument("--mavlink", metavar="ENDPOINT", help="MAVLink 2 telemetry and signed commands, "
                    "e.g. udpout:127.0.0.1:14550 (default: the [telemetry] config; docs/telemetry.md)")
@@ -116,7 +118,10 @@ def _run(args, early) -> int:
     if service and args.arm:
         raise UsageError("--arm is refused under systemd: arm with 'tdfh-rt ctl arm' "
                          "(a restart must never clear a latched failsafe)")
-    stats_path = writable_file(args.stats_json, "--stats-json") if args.stats_json else None
+    if args.force and not (args.log or args.stats_json):
+        raise UsageError("--force applies to --log FILE and --stats-json FILE (auto-named logs "
+                         "never replace a file)")
+    stats_path = prepare_stats(args.stats_json, force=args.force) if args.stats_json else None
     backend = open_backend(args.backend, cfg, scen, seed=args.seed)
     if args.lockstep and backend.paced:
         raise UsageError(f"--lockstep needs the simulated plant (sim://), not {args.backend}")
@@ -134,8 +139,6 @@ def _run(args, early) -> int:
     except SocketPathError as e:
         raise UsageError(str(e), where="--ctl-socket") from None
     log_path = None
-    if args.force and not args.log:
-        raise UsageError("--force applies to --log FILE (auto-named logs never replace a file)")
     if not args.no_log:
         log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case),
                                force=args.force)
@@ -146,7 +149,7 @@ def _run(args, early) -> int:
         seed=args.seed, mode=args.mode, setpoint=tuple(args.setpoint) if args.setpoint else None,
         excitation=args.excitation, lockstep=args.lockstep, duration=duration, auto_arm=auto_arm,
         service=service, no_realtime=args.no_realtime, socket_path=sock, log_path=log_path,
-        log_named=bool(args.log), log_replace=bool(args.force), status_line=not quiet,
+        log_named=bool(args.log), log_replace=bool(args.force and args.log), status_line=not quiet,
         telemetry=tele, choices=selectable(args, cfg, scen) if tele is not None else None,
         foxglove=prepare_foxglove(args.foxglove),
         say=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr)),
@@ -225,6 +228,16 @@ def selectable(args, cfg, scen) -> list:
         if scen2.name != scen.name and cfg2 == cfg:
             out.append((scen2, duration(scen2)))
     return out
+
+
+def prepare_stats(path: str, *, force: bool = False):
+    """Check ``--stats-json FILE`` before the run starts (it is written when the run ends: a refusal
+    then would lose the run's figures). An existing file is refused unless ``force``."""
+    p = writable_file(path, "--stats-json")
+    if os.path.lexists(p) and not force:
+        raise UsageError(f"--stats-json: '{path}' exists; choose another name, or add --force to "
+                         "overwrite it")
+    return p
 
 
 def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int, *,
