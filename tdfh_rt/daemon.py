@@ -172,11 +172,9 @@ def _consumers(plan: RunPlan, controller) -> list:
 def _start_sidecar(plan: RunPlan, parts: _Parts, consumers: list) -> None:
     """Start the sidecar before any real-time setup (it inherits none); then rotate the log folder
     (after the start succeeded: a refused start deletes nothing; the run's own log is kept)."""
-    try:
-        Path(plan.socket_path).parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SetupError(f"cannot create the folder of '{plan.socket_path}': {e.strerror}",
-                         where="--ctl-socket") from None
+    if not Path(plan.socket_path).parent.is_dir():     # never created here (tdfh_rt.cli.run checks)
+        raise SetupError(f"folder '{Path(plan.socket_path).parent}' does not exist",
+                         where="--ctl-socket")
     parts.sidecar = Sidecar(parts.ring, parts.mailbox, socket_path=plan.socket_path,
                             consumers=consumers, cpus=None, launched=plan.sidecar_launch)
     parts.sidecar.start()

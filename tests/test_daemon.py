@@ -123,6 +123,34 @@ def test_bad_input_exits_2(args, needle):
     assert needle in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_ctl_socket_in_a_missing_folder_is_refused_and_nothing_is_created(tmp_path):
+    """As --log FILE: the folder of an explicit --ctl-socket (or $TDFH_CTL_SOCKET) must exist; the
+    start is refused (exit 2, the folder named) before the sidecar starts, and no folder appears."""
+    sock = tmp_path / "nodir" / "sub" / "ctl.sock"
+    r = tdfh("run", "--lockstep", "--duration", "1", "--quiet", "--ctl-socket", str(sock),
+             env=clean_env())
+    assert r.returncode == 2, r.stderr
+    assert f"--ctl-socket: folder '{sock.parent}' does not exist" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "nodir").exists()
+    r = tdfh("run", "--lockstep", "--duration", "1", "--quiet",
+             env=dict(clean_env(), TDFH_CTL_SOCKET=str(sock)))
+    assert r.returncode == 2 and "$TDFH_CTL_SOCKET: folder" in r.stderr, r.stderr
+    assert not (tmp_path / "nodir").exists()
+    # hil can runs the daemon in its own process through the same command: the same rule
+    r = subprocess.run([sys.executable, "-m", "hil", "can", "--channel", "nodir", "--", "--arm",
+                        "--duration", "1", "--no-log", "--ctl-socket", str(sock)],
+                       capture_output=True, text=True, timeout=180, env=clean_env())
+    assert r.returncode == 2 and f"folder '{sock.parent}' does not exist" in r.stderr, r.stderr
+    assert not (tmp_path / "nodir").exists()
+    # the default socket's private folder is still made by the daemon (tests/test_seams.py too)
+    env = dict(clean_env(), TMPDIR=str(tmp_path), XDG_RUNTIME_DIR="")
+    env.pop("TDFH_CTL_SOCKET", None)
+    r = tdfh("run", "--lockstep", "--duration", "0.5", "--quiet", env=env)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / f"tdfh-rt-{os.geteuid()}").is_dir()
+
+
+
 def test_a_refused_start_names_where_and_leaves_nothing(tmp_path):
     """Setup errors raised deep in the start-up (after the backend opened and the sidecar started)
     reach the operator as one line, ``tdfh-rt: error: WHERE: MESSAGE``, exit 2, and the log the

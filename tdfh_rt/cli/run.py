@@ -138,6 +138,7 @@ def _run(args, early) -> int:
         sock = args.ctl_socket or default_socket(cfg.daemon.ctl_socket, create=True)
     except SocketPathError as e:
         raise UsageError(str(e), where="--ctl-socket") from None
+    check_socket_folder(sock, args, cfg)
     log_path = None
     if not args.no_log:
         log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case),
@@ -228,6 +229,19 @@ def selectable(args, cfg, scen) -> list:
         if scen2.name != scen.name and cfg2 == cfg:
             out.append((scen2, duration(scen2)))
     return out
+
+
+def check_socket_folder(sock: str, args, cfg) -> None:
+    """A control socket given by the operator (``--ctl-socket``, ``$TDFH_CTL_SOCKET``,
+    ``daemon.ctl_socket``) goes into a folder that exists: none is created for it (the default's
+    private folder is, by ``default_socket``). Checked before the sidecar starts."""
+    where = ("--ctl-socket" if args.ctl_socket else f"${ENV_SOCKET}" if os.environ.get(ENV_SOCKET)
+             else "daemon.ctl_socket")
+    folder = os.path.dirname(sock) or "."
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise UsageError(f"'{folder}' is not a folder", where=where)
+    if not os.path.isdir(folder):
+        raise UsageError(f"folder '{folder}' does not exist", where=where)
 
 
 def prepare_stats(path: str, *, force: bool = False):

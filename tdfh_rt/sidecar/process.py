@@ -261,11 +261,8 @@ def bind_control_socket(path: str) -> socket.socket:
     which could lead elsewhere by then.
     """
     p = Path(path)
-    if not p.parent.is_dir():
-        try:
-            p.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
-        except OSError as e:
-            raise SidecarError(f"control socket: cannot create folder '{p.parent}': {e.strerror}") from None
+    if not p.parent.is_dir():      # the folder is the caller's (default_socket makes the default's)
+        raise SidecarError(f"control socket: folder '{p.parent}' does not exist")
     clear_stale_socket(path)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o117)  # the file is born 0660 at most ...
