@@ -150,6 +150,15 @@ def test_a_ctl_socket_in_a_missing_folder_is_refused_and_nothing_is_created(tmp_
     assert (tmp_path / f"tdfh-rt-{os.geteuid()}").is_dir()
 
 
+def test_ctl_on_a_path_that_is_not_a_socket_says_so(tmp_path):
+    r = ctl(tmp_path, "status")
+    assert r.returncode == 2 and "exists and is not a socket (a folder" in r.stderr, r.stderr
+    assert "stale" not in r.stderr
+    f = tmp_path / "plain"
+    f.write_text("")
+    r = ctl(f, "status")
+    assert r.returncode == 2 and "exists and is not a socket (a file" in r.stderr, r.stderr
+
 
 def test_a_refused_start_names_where_and_leaves_nothing(tmp_path):
     """Setup errors raised deep in the start-up (after the backend opened and the sidecar started)

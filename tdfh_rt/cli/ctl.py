@@ -10,6 +10,7 @@ import json
 import math
 import os
 import socket
+import stat
 import sys
 import time
 
@@ -53,6 +54,10 @@ def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0)
             raise CtlError(f"no daemon at '{path}': the socket does not exist and {why} "
                            f"(see --socket or ${ENV_SOCKET})") from None
         except ConnectionRefusedError:
+            kind = _not_a_socket(path)
+            if kind:
+                raise CtlError(f"no daemon at '{path}': it exists and is not a socket ({kind}; "
+                               f"see --socket or ${ENV_SOCKET})") from None
             raise CtlError(f"no daemon at '{path}': connection refused (a stale socket?)") from None
         except PermissionError:
             raise CtlError(f"cannot connect to '{path}': permission denied "
@@ -85,6 +90,18 @@ def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0)
     if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
         raise CtlError(f"the daemon at '{path}' sent an unexpected reply: {line[:200]!r}")
     return reply
+
+
+def _not_a_socket(path: str) -> str | None:
+    """What ``path`` is when it is there and not a socket (Linux refuses a connect to a folder or a
+    file as to a stale socket: ECONNREFUSED), else None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if stat.S_ISSOCK(mode):
+        return None
+    return "a folder" if stat.S_ISDIR(mode) else "a file" if stat.S_ISREG(mode) else "another kind of file"
 
 
 def _angle(text: str, name: str) -> float:
