@@ -272,6 +272,18 @@ def test_a_flipped_byte_in_a_chunk_through_the_real_commands(log, tmp_path):
     assert not (tmp_path / "none.mcap").exists()
 
 
+def test_recover_refuses_an_out_in_a_missing_folder_up_front(log, tmp_path):
+    """As every output path: the folder is named (not the internal temporary name), exit 2, and
+    nothing is created."""
+    p = tmp_path / "in.mcap"
+    p.write_bytes(log["data"][:len(log["data"]) // 2])
+    r = tdfh("log", "recover", p, tmp_path / "nodir" / "x.mcap")
+    assert r.returncode == 2, r.stderr
+    assert f"folder '{tmp_path / 'nodir'}' does not exist" in r.stderr
+    assert ".partial" not in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "nodir").exists()
+
+
 # ------------------------------------------------------------------------- runs never overwrite
 
 @pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's

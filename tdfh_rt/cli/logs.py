@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from tdfh_rt.errors import SetupError, UsageError
-from tdfh_rt.fileio import writable_dir
+from tdfh_rt.fileio import writable_dir, writable_file
 
 
 def register(sub) -> None:
@@ -86,6 +86,7 @@ def cmd_info(args) -> int:
 
 def cmd_recover(args) -> int:
     from tdfh_rt.logs import reader    # lazy: mcap and orjson kept off --help
+    writable_file(args.dst, "log recover: OUT")   # up front, as every output path
     try:
         out = reader.recover(args.src, args.dst)
     except OSError as e:
