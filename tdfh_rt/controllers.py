@@ -167,4 +167,6 @@ def expand(spec: str) -> list[str]:
         if n not in ALL_NAMES:
             raise ValueError(f"--controller: unknown controller '{n}' "
                              f"(allowed: {', '.join(ALL_NAMES)}, all)")
+        if names.count(n) > 1:
+            raise ValueError(f"--controller: '{n}' is given twice (each controller runs once)")
     return names

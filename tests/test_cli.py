@@ -57,6 +57,10 @@ def test_sim_table_and_plots(tmp_path):
     (["sim", "--scenario", "nope"], "unknown scenario 'nope'"),
     (["sim", "--config", "/nonexistent/c.toml"], "no such file"),
     (["sim", "--duration", "-1"], "--duration"),
+    (["sim", "--case", "1,1"], "--case: case 1 is given twice"),
+    (["sim", "--case", "2,3,2"], "--case: case 2 is given twice"),
+    (["sim", "--controller", "ffc,lqr,ffc"], "--controller: 'ffc' is given twice"),
+    (["sim", "--jobs", "-1"], "--jobs: -1"),
     (["frobnicate"], "invalid choice"),
     (["bode", "--plot", "/nonexistent/dir/x.png"], "does not exist"),
 ])
@@ -100,6 +104,8 @@ def test_version_and_help():
     assert tdfh("--version").stdout.startswith("tdfh-rt ")
     r = tdfh()
     assert r.returncode == 2 and "COMMAND" in r.stderr
+    # sim --jobs 0 is accepted, and means all cores: the help says so
+    assert "--jobs N parallel processes (default 0: all cores)" in " ".join(tdfh("sim", "--help").stdout.split())
 
 
 def _empty_helps(parser, path):

@@ -44,6 +44,8 @@ def cmd_sim(args) -> int:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
     if args.duration is not None and not (0 < args.duration <= 86400):
         raise UsageError(f"--duration: {args.duration} (allowed: 0 < S <= 86400)")
+    if args.jobs < 0:
+        raise UsageError(f"--jobs: {args.jobs} (allowed: >= 1, or 0 = all cores)")
     if args.force and not args.log:
         raise UsageError("--force applies to --log DIR (it lets the runs replace their files there)")
     if args.plot and args.log:
@@ -53,8 +55,6 @@ def cmd_sim(args) -> int:
     cfg, scen = config.load(args.config, args.scenario, actuation_overrides(args.actuation))
     label = actuation_label(cfg)
     jobs = args.jobs if args.jobs else (os.cpu_count() or 1)
-    if jobs < 1:
-        raise UsageError(f"--jobs: {jobs} (allowed: >= 1)")
     specs = [(case, ctrl) for case in cases for ctrl in controllers]
     log_dir = writable_dir(args.log, "--log") if args.log else None
     if log_dir and not args.force:
@@ -146,7 +146,8 @@ def build_parser(command: str | None = None) -> Parser:
                    "lockstep loop: the same ISE); a file that exists is refused unless --force")
     s.add_argument("--force", action="store_true", help="--log DIR may overwrite the files of "
                    "earlier runs")
-    s.add_argument("--jobs", type=int, default=0, help="parallel processes (default: all cores)")
+    s.add_argument("--jobs", type=int, default=0, metavar="N",
+                   help="parallel processes (default 0: all cores)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 

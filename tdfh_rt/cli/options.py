@@ -6,6 +6,7 @@ from tdfh_rt.errors import UsageError
 
 
 def parse_cases(spec: str) -> list[int]:
+    """``--case N[,N...]|all`` -> the cases in order; a bad or repeated entry is a ``UsageError``."""
     if spec == "all":
         return [1, 2, 3, 4, 5]
     out = []
@@ -13,6 +14,8 @@ def parse_cases(spec: str) -> list[int]:
         part = part.strip()
         if not part.isdigit() or int(part) not in (1, 2, 3, 4, 5):
             raise UsageError(f"--case: '{part}' is not a disturbance case (allowed: 1-5, a comma list, or all)")
+        if int(part) in out:
+            raise UsageError(f"--case: case {int(part)} is given twice (each case runs once)")
         out.append(int(part))
     return out
 
