@@ -58,7 +58,7 @@ def cmd_sim(args) -> int:
     specs = [(case, ctrl) for case in cases for ctrl in controllers]
     log_dir = writable_dir(args.log, "--log") if args.log else None
     if log_dir and not args.force:
-        from tdfh_rt.sim.logged import log_name
+        from tdfh_rt.sim.logged import log_name     # lazy: numpy kept off --help
         taken = [str(log_dir / n) for n in (log_name(scen.name, case, ctrl, label, args.seed)
                                             for case, ctrl in specs) if os.path.lexists(log_dir / n)]
         if taken:
