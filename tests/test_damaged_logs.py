@@ -272,6 +272,18 @@ def test_a_flipped_byte_in_a_chunk_through_the_real_commands(log, tmp_path):
     assert not (tmp_path / "none.mcap").exists()
 
 
+def test_recover_refuses_an_out_in_a_missing_folder_up_front(log, tmp_path):
+    """As every output path: the folder is named (not the internal temporary name), exit 2, and
+    nothing is created."""
+    p = tmp_path / "in.mcap"
+    p.write_bytes(log["data"][:len(log["data"]) // 2])
+    r = tdfh("log", "recover", p, tmp_path / "nodir" / "x.mcap")
+    assert r.returncode == 2, r.stderr
+    assert f"folder '{tmp_path / 'nodir'}' does not exist" in r.stderr
+    assert ".partial" not in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "nodir").exists()
+
+
 # ------------------------------------------------------------------------- runs never overwrite
 
 @pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
@@ -289,6 +301,23 @@ def test_run_refuses_an_existing_log_unless_force(tmp_path):
     r = tdfh("run", "--lockstep", "--duration", "0.5", "--force", "--quiet", "--ctl-socket",
              tmp_path / "c.sock")
     assert r.returncode == 2 and "--force applies to --log" in r.stderr
+
+
+def test_stats_json_is_never_overwritten_without_force(tmp_path):
+    """--stats-json FILE follows --log FILE's rule, checked before the run (never after it, which
+    would lose the run's figures): exit 2 naming the file, its bytes unchanged; --force replaces."""
+    s = tmp_path / "stats.json"
+    s.write_bytes(b"earlier figures")
+    r = tdfh("run", "--lockstep", "--duration", "0.5", "--no-log", "--quiet", "--stats-json", s,
+             "--ctl-socket", tmp_path / "c.sock")
+    assert r.returncode == 2, r.stderr
+    assert f"--stats-json: '{s}' exists" in r.stderr and "--force" in r.stderr
+    assert "final state" not in r.stderr          # refused before the run, not after it
+    assert s.read_bytes() == b"earlier figures"
+    r = tdfh("run", "--lockstep", "--duration", "0.5", "--no-log", "--quiet", "--stats-json", s,
+             "--force", "--ctl-socket", tmp_path / "c.sock")
+    assert r.returncode == 0, r.stderr
+    assert "compute_us" in json.loads(s.read_text())
 
 
 def test_auto_named_logs_never_collide(tmp_path):
