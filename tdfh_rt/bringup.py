@@ -238,7 +238,7 @@ def write_servo_section(path: str, values: dict) -> str:
     """Set ``[servo] center_us`` and ``us_per_rad`` in the TOML file at ``path``, keeping every other
     line as it was (comments too). The new text is validated as a config before it replaces the old
     file atomically; the old one is kept as ``PATH.bak`` (``PATH.bak.1``, ... when that exists:
-``fileio.keep_previous``). Returns a one-line description."""
+    ``fileio.keep_previous``). Returns a one-line description."""
     from tdfh_rt import config  # lazy: pydantic and numpy, kept off tdfh-rt --help
     old = Path(path).read_text(encoding="utf-8") if os.path.exists(path) else ""
     if old:
