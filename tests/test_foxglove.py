@@ -118,10 +118,16 @@ def read_log(path):
 
 def test_live_client_sees_the_run_as_logged(tmp_path):
     port = free_port()
-    proc = start_run(tmp_path, port)
+    # armed by hand once the client has subscribed: a run that arms itself at its first tick can
+    # publish its ARMING line before a client that connects as the server comes up is subscribed
+    proc = start_run(tmp_path, port, "--no-auto-arm")
     try:
         with connect(port) as ws:
             info, channels = handshake(ws)
+            arm = subprocess.run([sys.executable, "-m", "tdfh_rt", "ctl", "--socket",
+                                  str(tmp_path / "ctl.sock"), "arm"], capture_output=True, text=True,
+                                 timeout=60, env=clean_env())
+            assert arm.returncode == 0, arm.stdout + arm.stderr
             got = read_messages(ws, channels)
         out, err = finish(proc)
     finally:
