@@ -138,7 +138,7 @@ def _run(args, early) -> int:
         sock = args.ctl_socket or default_socket(cfg.daemon.ctl_socket, create=True)
     except SocketPathError as e:
         raise UsageError(str(e), where="--ctl-socket") from None
-    check_socket_folder(sock, args, cfg)
+    check_socket_folder(sock, args)
     log_path = None
     if not args.no_log:
         log_path = prepare_log(args.log, cfg, scen.name, args.controller, int(args.case),
@@ -231,7 +231,7 @@ def selectable(args, cfg, scen) -> list:
     return out
 
 
-def check_socket_folder(sock: str, args, cfg) -> None:
+def check_socket_folder(sock: str, args) -> None:
     """A control socket given by the operator (``--ctl-socket``, ``$TDFH_CTL_SOCKET``,
     ``daemon.ctl_socket``) goes into a folder that exists: none is created for it (the default's
     private folder is, by ``default_socket``). Checked before the sidecar starts."""
@@ -248,10 +248,16 @@ def prepare_stats(path: str, *, force: bool = False):
     """Check ``--stats-json FILE`` before the run starts (it is written when the run ends: a refusal
     then would lose the run's figures). An existing file is refused unless ``force``."""
     p = writable_file(path, "--stats-json")
-    if os.path.lexists(p) and not force:
-        raise UsageError(f"--stats-json: '{path}' exists; choose another name, or add --force to "
-                         "overwrite it")
+    _refuse_existing(p, path, "--stats-json", force)
     return p
+
+
+def _refuse_existing(p, path: str, flag: str, force: bool, what: str = "") -> None:
+    """The one rule of ``--log FILE`` and ``--stats-json FILE``: a file there is refused unless
+    ``--force`` (nothing already written is lost)."""
+    if os.path.lexists(p) and not force:
+        raise UsageError(f"{flag}: '{path}' exists{what}; choose another name, or add --force to "
+                         "overwrite it")
 
 
 def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int, *,
@@ -264,9 +270,7 @@ def prepare_log(path: str | None, cfg, scenario: str, controller: str, case: int
         p = writable_file(path, "--log")
         if p.suffix != ".mcap":
             raise UsageError(f"--log: '{path}' should end in .mcap")
-        if os.path.lexists(p) and not force:
-            raise UsageError(f"--log: '{path}' exists (the log of an earlier run); choose another "
-                             "name, or add --force to overwrite it")
+        _refuse_existing(p, path, "--log", force, " (the log of an earlier run)")
         return p
     d = writable_dir(cfg.daemon.log_dir, "daemon.log_dir")
     return default_log_path(str(d), scenario, controller, case)
