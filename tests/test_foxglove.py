@@ -179,7 +179,12 @@ def test_live_client_sees_the_run_as_logged(tmp_path):
     last_tf = got["/tdfh/tf"][-1][1]["transforms"]
     assert [(t["parent_frame_id"], t["child_frame_id"]) for t in last_tf] == \
         [("world", "yaw"), ("yaw", "pitch"), ("pitch", "tail")]
-    assert len(got["/tdfh/tf"]) == len(live)
+    # one transform per signals record, at its log time, from the later of the two subscriptions on
+    # (the server takes a subscribe message's channels one by one while the run publishes)
+    tf_times, sig_times = [ts for ts, _ in got["/tdfh/tf"]], [ts for ts, _ in live]
+    start = max(tf_times[0], sig_times[0])
+    assert [ts for ts in tf_times if ts >= start] == [ts for ts in sig_times if ts >= start]
+    assert len(tf_times) >= len(sig_times) - 5 and len(sig_times) >= len(tf_times) - 5
 
 
 def _listening_pids(port: int) -> set[int]:
