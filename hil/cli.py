@@ -18,7 +18,7 @@ from hil.faults import FaultSpecError, load_schedule, parse_flag
 from tdfh_rt.cli import main as tdfh_cli
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import UsageError
-from tdfh_rt.fileio import writable_file, write_atomic
+from tdfh_rt.fileio import previous_note, writable_file, write_output
 
 
 def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
@@ -242,7 +242,9 @@ def short_summary(s: dict) -> str:
 def _emit(args, summary: dict) -> None:
     text = json.dumps(summary, allow_nan=False, default=str)
     if args.summary_json:
-        write_atomic(args.summary_json, text + "\n")
+        bak = write_output(args.summary_json, text + "\n")
+        if bak:
+            print(f"hil: wrote {args.summary_json}{previous_note([bak])}", file=sys.stderr, flush=True)
     elif sys.stdout.isatty():
         sys.stdout.write(short_summary(summary) + "\n")
         sys.stdout.flush()

@@ -19,7 +19,7 @@ from pathlib import Path
 from firmware_bridge import codec
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.errors import UsageError
-from tdfh_rt.fileio import keep_previous, write_atomic
+from tdfh_rt.fileio import previous_note, write_output
 
 KEEPALIVE_S = 0.010          # well inside the MCU's 50 ms watchdogs
 CAL_RESULTS = {codec.CAL_OK: "ok", codec.CAL_REFUSED_ARMED: "refused: the MCU is armed",
@@ -271,10 +271,9 @@ def write_servo_section(path: str, values: dict) -> str:
     got = data.get("servo", {})
     if any(abs(float(got.get(k, math.nan)) - float(v)) > 1e-9 for k, v in values.items()):
         raise UsageError(f"{path}: the edit did not take (the file sets [servo] twice?); nothing was changed")
-    bak = keep_previous(path) if old else None
-    write_atomic(path, new)
+    bak = write_output(path, new)
     return f"wrote [servo] {', '.join(f'{k} = {v}' for k, v in values.items())} into {path}" + \
-        (f" (the previous file is {bak})" if bak else "")
+        previous_note([bak])
 
 
 def judge_direction(before: float, after: float, axis: str, min_move: float = math.radians(5.0)) -> tuple[bool, str]:

@@ -103,6 +103,32 @@ def keep_previous(path) -> Path | None:
     return bak
 
 
+def write_output(path, text: str, *, mode: int | None = None) -> Path | None:
+    """A command's output file: the file already at ``path``, if any, is kept first
+    (``keep_previous``), then ``text`` is written as ``write_atomic`` writes it. Returns the
+    backup's path, or None when there was no file. Lifecycle side."""
+    bak = keep_previous(path)
+    write_atomic(path, text, mode=mode)
+    return bak
+
+
+def backups_since(folder, before: set[str]) -> list[Path]:
+    """The backups (``NAME.bak``, ``NAME.bak.N``) made in ``folder`` since its listing ``before``
+    (``set(os.listdir(folder))`` taken before the writing). Lifecycle side."""
+    return sorted(p for p in Path(folder).iterdir() if p.name not in before and
+                  (p.name.endswith(".bak") or ".bak." in p.name))
+
+
+def previous_note(backups) -> str:
+    """`` (the previous file is X)`` for a message that names what was written; "" if none."""
+    names = [str(b) for b in backups if b]
+    if not names:
+        return ""
+    if len(names) == 1:
+        return f" (the previous file is {names[0]})"
+    return f" (the previous files are {', '.join(names)})"
+
+
 @contextlib.contextmanager
 def atomic_path(path, *, mode: int | None = None):
     """For writers that want a file name (matplotlib's ``savefig``): yields a temporary path beside

@@ -13,7 +13,7 @@ import tomllib
 from tdfh_rt.cli.options import actuation_overrides
 from tdfh_rt.cli.identify import register_identify_study
 from tdfh_rt.errors import EXIT_OK, UsageError
-from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
+from tdfh_rt.fileio import backups_since, previous_note, writable_dir, writable_file, write_output
 
 #: tune's default: the smallest budget whose designs reach every target the shipped presets reach
 #: (docs/tuning.md, "Budget and time"); study effort keeps 320 per weight
@@ -116,17 +116,20 @@ def cmd_tune(args) -> int:
     text = result_toml(res)
     from tdfh_rt import config   # lazy: pydantic kept off --help
     config.validate_config(_parse(text), source="tune output")   # the file is a valid config
-    write_atomic(out, text + "\n")
+    kept = [write_output(out, text + "\n")]
     if report:
-        write_atomic(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
-                                        indent=1, allow_nan=False) + "\n")
+        kept.append(write_output(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
+                                        indent=1, allow_nan=False) + "\n"))
     summary = {"meta": res.meta, "best": {k: _brief(v) for k, v in res.best.items()}, "out": str(out)}
+    wrote = f"wrote {out}" + (f" and {report}" if report else "") + previous_note(kept)
     if args.json:
         json.dump(summary, sys.stdout, indent=1, allow_nan=False)
         sys.stdout.write("\n")
+        if any(kept):             # stdout is the JSON document: the backups are named on stderr
+            print(wrote, file=sys.stderr)
     else:
         print(_tune_table(res))
-        print(f"wrote {out}" + (f" and {report}" if report else ""))
+        print(wrote)
     if missing:
         print(f"warning: no feasible design found for {', '.join(missing)} within the budget; "
               "raise --budget or widen the ranges", file=sys.stderr)
@@ -244,15 +247,18 @@ def cmd_study_effort(args) -> int:
 def _report(args, out_dir, res: dict, write, fmt, json_out: dict) -> int:
     """A study's ending: its files into ``out_dir`` (if given), then ``json_out`` (--json) or the
     table ``fmt(res)`` on stdout."""
+    kept = []
     if out_dir:
+        before = set(os.listdir(out_dir))
         write(res, out_dir)
+        kept = backups_since(out_dir, before)
     if args.json:
         json.dump(json_out, sys.stdout, indent=1, allow_nan=False)
         sys.stdout.write("\n")
     else:
         print(fmt(res))
-        if out_dir:
-            print(f"wrote {out_dir}/", file=sys.stderr)
+    if out_dir:
+        print(f"wrote {out_dir}/{previous_note(kept)}", file=sys.stderr)
     return EXIT_OK
 
 

@@ -8,13 +8,13 @@ no numpy. See docs/identification.md.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 
 from tdfh_rt.errors import UsageError
-from tdfh_rt.fileio import writable_dir, writable_file
+from tdfh_rt.fileio import backups_since, previous_note, writable_dir, writable_file, write_output
 from tdfh_rt.design import identify_study
-from tdfh_rt.fileio import keep_previous, write_atomic
 
 
 def register(sub) -> None:
@@ -75,8 +75,7 @@ def cmd_identify(args) -> int:
         raise UsageError(f"identify: {e}") from None
     wrote = bak = None
     if out is not None and not (args.strict and r.warnings):
-        bak = keep_previous(out)
-        write_atomic(out, plant_toml(r, args.mass, args.length, args.g))
+        bak = write_output(out, plant_toml(r, args.mass, args.length, args.g))
         wrote = out
     code = 1 if (args.strict and r.warnings) else 0
     if args.json:
@@ -86,11 +85,12 @@ def cmd_identify(args) -> int:
                                                      for k, (a, b) in r.validation.items()},
                           "undetermined": r.undetermined, "per_log": r.per_log,
                           "warnings": r.warnings, "residual_rms": r.residual_rms,
-                          "out": str(wrote) if wrote else None}))
+                          "out": str(wrote) if wrote else None,
+                          "previous": str(bak) if bak else None}))
         return code
     print(format_report(r, len(logs), args.mass, args.length))
     if wrote is not None:
-        print(f"wrote {wrote}" + (f" (the previous file is {bak})" if bak else ""))
+        print(f"wrote {wrote}{previous_note([bak])}")
     elif out is not None:
         print(f"not written: {out} (--strict and warnings)")
     return code
@@ -138,9 +138,11 @@ def cmd_study_identify(args) -> int:
 
     if args.out:
         d = writable_dir(args.out, "--out")
+        before = set(os.listdir(d))
         res = go(str(d))
-        write_atomic(d / "results.json", json.dumps(res, indent=1))
-        write_atomic(d / "table.md", identify_study.format_tables(res) + "\n")
+        write_output(d / "results.json", json.dumps(res, indent=1))
+        write_output(d / "table.md", identify_study.format_tables(res) + "\n")
+        print(f"wrote {d}/{previous_note(backups_since(d, before))}", file=sys.stderr)
     else:
         with tempfile.TemporaryDirectory(prefix="tdfh-study-identify-") as tmp:
             res = go(tmp)

@@ -6,11 +6,12 @@ truncated or foreign file exits 2 with one message; ``log info`` exits 1 on dama
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
 from tdfh_rt.errors import SetupError, UsageError
-from tdfh_rt.fileio import writable_dir, writable_file
+from tdfh_rt.fileio import backups_since, previous_note, writable_dir, writable_file
 
 
 def register(sub) -> None:
@@ -194,11 +195,12 @@ def cmd_report(args) -> int:
     from tdfh_rt.logs import reader, report    # lazy: mcap, orjson and numpy kept off --help
     log = reader.load(args.file)   # a clear message before any folder is created
     out = writable_dir(args.out, "--out")
+    before = set(os.listdir(out))
     summary = report.report(args.file, out, log=log)
+    kept = backups_since(out, before)
     if args.json:
         json.dump(summary, sys.stdout, allow_nan=False, default=str)
         sys.stdout.write("\n")
-    else:
-        print(f"wrote {out / 'index.html'} and {len(report.FIGURES)} figures: {len(summary['runs'])} arm(s), "
-              f"{summary['ticks']} ticks", file=sys.stderr)
+    print(f"wrote {out / 'index.html'} and {len(report.FIGURES)} figures: {len(summary['runs'])} arm(s), "
+          f"{summary['ticks']} ticks{previous_note(kept)}", file=sys.stderr)
     return 0

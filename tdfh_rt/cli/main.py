@@ -14,7 +14,7 @@ from tdfh_rt import __version__
 from tdfh_rt.cli.options import actuation_label, actuation_overrides, parse_cases
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError
-from tdfh_rt.fileio import writable_dir, writable_file
+from tdfh_rt.fileio import previous_note, writable_dir, writable_file
 
 # ------------------------------------------------------------------------------------ commands
 
@@ -74,13 +74,12 @@ def cmd_sim(args) -> int:
         from tdfh_rt.logs.plots import overlay_figure, run_figure   # lazy: matplotlib
         for r in runs:
             path = plot_dir / f"{r['scenario']}_case{r['case']}_{r['controller']}.png"
-            run_figure(r, path)
-            print(f"wrote {path}", file=sys.stderr)
+            print(f"wrote {path}{previous_note([run_figure(r, path)])}", file=sys.stderr)
         if len(controllers) > 1:     # per case, every controller on shared axes
             for case in cases:
                 path = plot_dir / f"{scen.name}_case{case}_overlay.png"
-                overlay_figure([r for r in runs if r["case"] == case], path)
-                print(f"wrote {path}", file=sys.stderr)
+                bak = overlay_figure([r for r in runs if r["case"] == case], path)
+                print(f"wrote {path}{previous_note([bak])}", file=sys.stderr)
     for r in runs:
         if log_dir and r.get("log"):
             print(f"wrote {r['log']}", file=sys.stderr)
@@ -100,9 +99,10 @@ def cmd_bode(args) -> int:
     out = writable_file(args.plot, "--plot") if args.plot else None
     cfg = config.load_file(args.config) if args.config else config.Config()
     data = attenuation_report(cfg)
+    bak = None
     if out:
         from tdfh_rt.logs.plots import bode_figure   # lazy: matplotlib
-        bode_figure(data, out)
+        bak = bode_figure(data, out)
     if args.json:
         json.dump(data, sys.stdout, allow_nan=False)
         sys.stdout.write("\n")
@@ -112,8 +112,8 @@ def cmd_bode(args) -> int:
             for c in axis["curves"]:
                 print(f"  eps {c['eps']:<5g} peak {c['peak']:.4g} at {c['peak_w']:.3g} rad/s, "
                       f"|e/xi|(1 rad/s) = {c['at_1rad']:.4g}, stable {c['stable']}")
-        if out:
-            print(f"wrote {out}", file=sys.stderr)
+    if out:
+        print(f"wrote {out}{previous_note([bak])}", file=sys.stderr)
     return EXIT_OK
 
 

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from tdfh_rt.sim.batch import RunSpec, build_controller
 from tdfh_rt.sim.executors import LocalExecutor, run_batches
 from tdfh_rt.design.tune import Constraints, Objective, tune
-from tdfh_rt.fileio import write_atomic
+from tdfh_rt.fileio import write_output
 from tdfh_rt.design.margins import ROBUST_PARAMS, Timing, spectral_radius, tick_model
 
 TAIL_ERR_MAX = 0.5
@@ -196,8 +196,8 @@ def format_table(res: dict) -> str:
 def _write_results(res: dict, out_dir, table: str):
     """results.json and table.md into ``out_dir``, each written atomically; returns the directory."""
     out = Path(out_dir)
-    write_atomic(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
-    write_atomic(out / "table.md", table + "\n")
+    write_output(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
+    write_output(out / "table.md", table + "\n")
     return out
 
 

@@ -9,18 +9,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from tdfh_rt.fileio import atomic_path  # noqa: E402
+from tdfh_rt.fileio import atomic_path, keep_previous  # noqa: E402
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig, path: Path) -> Path | None:
     """Write atomically: a temporary file in the same folder, then rename. A new file gets the
-    permissions of any new file (0666 less the umask), as the HTML and the logs do."""
+    permissions of any new file (0666 less the umask), as the HTML and the logs do. A file already
+    there is kept first (``fileio.keep_previous``); returns that backup's path, or None."""
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
+        bak = keep_previous(path)
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
+    return bak
 
 
 # ---- panels shared by ``tdfh-rt sim --plot`` (one figure per run) and ``tdfh-rt report`` (one
@@ -60,7 +63,7 @@ def finish_axes(ax, xlabel: str = "t [s]") -> None:
     ax[-1].set_xlabel(xlabel)
 
 
-def run_figure(run: dict, path: Path) -> None:
+def run_figure(run: dict, path: Path) -> Path | None:
     """theta, psi against their references, U and phi for one run (Figs. 5, 6 and 9 style)."""
     tr = run["trace"]
     fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
@@ -74,10 +77,10 @@ def run_figure(run: dict, path: Path) -> None:
     panel_phi(ax[3], tr.t, tr.phi)
     finish_axes(ax)
     fig.tight_layout()
-    _save(fig, path)
+    return _save(fig, path)
 
 
-def overlay_figure(runs: list[dict], path: Path) -> None:
+def overlay_figure(runs: list[dict], path: Path) -> Path | None:
     """One case, several controllers on shared axes: theta, psi (with the reference), U_theta and
     U_psi of each (the comparison figure of the paper)."""
     first = runs[0]
@@ -97,10 +100,10 @@ def overlay_figure(runs: list[dict], path: Path) -> None:
         a.set_ylabel(label)
     finish_axes(ax)
     fig.tight_layout()
-    _save(fig, path)
+    return _save(fig, path)
 
 
-def bode_figure(data: dict, path: Path) -> None:
+def bode_figure(data: dict, path: Path) -> Path | None:
     """|e/xi| of (38)/(39) for each axis and epsilon (Fig. 3 style)."""
     axes = data["axes"]
     fig, ax = plt.subplots(1, len(axes), figsize=(11, 4.2), squeeze=False)
@@ -113,4 +116,4 @@ def bode_figure(data: dict, path: Path) -> None:
         a.grid(True, which="both", alpha=0.3)
         a.legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    return _save(fig, path)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tdfh_rt.fileio import write_output
 from tdfh_rt.ipc.layout import FLAG_OVERRUN, FLAG_SAT_PSI, FLAG_SAT_THETA, STATE_NAMES
 from tdfh_rt.logs.reader import load
 
@@ -243,7 +244,7 @@ figure{{margin:1em 0}}</style></head><body>
 </body></html>
 """
     path = out / "index.html"
-    path.write_text(doc, encoding="utf-8")
+    write_output(path, doc)
     return path
 
 
