@@ -20,6 +20,9 @@ from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import UsageError
 from tdfh_rt.fileio import previous_note, writable_file, write_output
 
+#: s an emulator with --exit-when-host-leaves waits for a host's loop before it exits (code 1)
+HOST_WAIT_DEFAULT = 60.0
+
 
 def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
     if transport == "serial":
@@ -82,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser, transport: str) -> None:
     p.add_argument("--exit-when-host-leaves", nargs="?", type=float, const=2.0, default=None,
                    metavar="S", help="exit once the host (the daemon) has run its loop (200 commands) "
                    "and then sent none for S seconds (default 2), as when it exits")
+    p.add_argument("--wait-for-host", type=float, default=None, metavar="S",
+                   help="exit (code 1) if no host has run its loop within S seconds of the start "
+                   f"(default with --exit-when-host-leaves: {HOST_WAIT_DEFAULT:g}; else no limit)")
     p.add_argument("--summary-json", metavar="FILE", help="write the full JSON summary here instead of "
                    "stdout (on a terminal, stdout gets a short summary; piped, the full JSON)")
 
@@ -128,6 +134,10 @@ def _check(args):
                          "(>= 0) are out of range")
     if args.exit_when_host_leaves is not None and not 0 < args.exit_when_host_leaves <= 3600:
         raise UsageError(f"--exit-when-host-leaves: {args.exit_when_host_leaves} (allowed: 0 < S <= 3600)")
+    if args.wait_for_host is not None and not 0 < args.wait_for_host <= 86400:
+        raise UsageError(f"--wait-for-host: {args.wait_for_host} (allowed: 0 < S <= 86400)")
+    if args.wait_for_host is not None and args.transport == "can" and args.interface == "virtual":
+        raise UsageError("--wait-for-host: the one-process CAN flight starts its own daemon; leave it out")
     if not -20 <= args.nice <= 19:
         raise UsageError(f"--nice: {args.nice} (allowed: -20 to 19)")
     if not 0 <= args.transport_delay_ms <= 1000 or args.seed < 0:
@@ -239,6 +249,14 @@ def short_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _host_wait(args) -> float | None:
+    """--wait-for-host, or its default beside --exit-when-host-leaves (an emulator started in the
+    background for a daemon that never came, a refused start say, does not run on forever)."""
+    if args.wait_for_host is not None:
+        return args.wait_for_host
+    return HOST_WAIT_DEFAULT if args.exit_when_host_leaves is not None else None
+
+
 def _emit(args, summary: dict) -> None:
     text = json.dumps(summary, allow_nan=False, default=str)
     if args.summary_json:
@@ -277,11 +295,12 @@ def cmd_hil(args) -> int:
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
         try:
-            summary = emu.run(args.duration, host_gone_s=args.exit_when_host_leaves)
+            summary = emu.run(args.duration, host_gone_s=args.exit_when_host_leaves,
+                              host_wait_s=_host_wait(args))
         finally:
             emu.close()
         _emit(args, summary)
-        return 0
+        return 1 if summary.get("ended") == "no host" else 0
     # one process: the emulator in a thread (SCHED_OTHER, sleeping), the daemon's loop in this one
     box = {}
     t = threading.Thread(target=lambda: box.setdefault("summary", emu.run(args.duration)),

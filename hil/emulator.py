@@ -356,11 +356,13 @@ class Emulator:
         self.k = k + 1
         self.ticks += 1
 
-    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
+    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None,
+            host_wait_s: float | None = None) -> dict:
         """Tick on absolute deadlines until ``duration`` s, ``stop()`` or ``stop_requested``; with
         ``host_gone_s``, also once the host's loop has sent commands (``HOST_LOOP_COMMANDS``) and
-        then none for that long while the link was up (the daemon exited)."""
-        end, gone_ns = self._begin(duration, host_gone_s)
+        then none for that long while the link was up (the daemon exited); with ``host_wait_s``,
+        also when no host's loop has run that long after the start (no daemon came)."""
+        end, gone_ns = self._begin(duration, host_gone_s, host_wait_s)
         now = time.perf_counter_ns
         period = self.period_ns       # 1 ms of the MCU's clock in host ns (float: --drift-ppm)
         deadline = float(self.t_start_ns)
@@ -388,9 +390,10 @@ class Emulator:
             deadline += period
         return self.summary()
 
-    def _begin(self, duration: float | None, host_gone_s: float | None) -> tuple[int | None, int]:
+    def _begin(self, duration: float | None, host_gone_s: float | None,
+               host_wait_s: float | None = None) -> tuple[int | None, int]:
         """Before the first tick: timer slack, the CFS nice value, the clocks. Returns the end time
-        (ns, or None) and the host-gone limit (ns, 0 = off)."""
+        (ns, or None) and the host-gone limit (ns, 0 = off); keeps the host-wait limit."""
         _timer_slack(1000)
         self.nice_applied = None
         if self.nice:
@@ -404,6 +407,8 @@ class Emulator:
             self.origin_ns = self.t_start_ns
         self.ended = "stopped"
         self._gone_s = host_gone_s
+        self._wait_s = host_wait_s
+        self._wait_end = self.t_start_ns + int(host_wait_s * 1e9) if host_wait_s else None
         end = self.t_start_ns + int(duration * 1e9) if duration else None
         return end, int(host_gone_s * 1e9) if host_gone_s else 0
 
@@ -418,6 +423,11 @@ class Emulator:
                 and t - self.disconnected_until > gone_ns):
             self.ended = "host gone"
             self.log(f"no command from the host for {self._gone_s:g} s: it has gone, exiting")
+            return True
+        if self._wait_end is not None and self.commands_seen < HOST_LOOP_COMMANDS and t >= self._wait_end:
+            self.ended = "no host"
+            self.log(f"no host ran its loop within {self._wait_s:g} s of the start (--wait-for-host): "
+                     "exiting")
             return True
         return False
 

@@ -476,10 +476,11 @@ class SitlEmulator(SerialEmulator):
             self.ticks += 1
             self._send_world()
 
-    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None) -> dict:
+    def run(self, duration: float | None = None, stop=None, host_gone_s: float | None = None,
+            host_wait_s: float | None = None) -> dict:
         """Relay and step the world until ``duration`` s, ``stop()``, ``stop_requested``, the host
-        has gone (``host_gone_s``) or the firmware exits by itself."""
-        end, gone_ns = self._begin(duration, host_gone_s)
+        has gone (``host_gone_s``), none came (``host_wait_s``) or the firmware exits by itself."""
+        end, gone_ns = self._begin(duration, host_gone_s, host_wait_s)
         now = time.perf_counter_ns
         sel = select.select
         while not self.stop_requested and not (stop is not None and stop()):

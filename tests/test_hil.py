@@ -323,7 +323,9 @@ def test_emulator_bad_input_exits_2(tmp_path):
              "no such file"),
             (["can"], "give the daemon's arguments after --"),
             (["can", "--interface", "nosuch"], "unknown python-can interface"),
-            (["can", "--interface", "socketcan", "--", "--arm"], "for --interface virtual only")):
+            (["can", "--interface", "socketcan", "--", "--arm"], "for --interface virtual only"),
+            (["serial", "--link", str(tmp_path / "x.pty"), "--wait-for-host", "0"], "--wait-for-host: 0.0"),
+            (["can", "--wait-for-host", "5", "--", "--arm"], "starts its own daemon")):
         r = subprocess.run([PY, "-m", "hil", *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr, r.stderr
@@ -411,6 +413,22 @@ def test_emulator_creates_the_link_folder_and_exits_when_the_host_leaves(tmp_pat
     assert emu.returncode == 0, emu.stderr.read()
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["ended"] == "host gone" and s["commands_armed"] > 0
+    assert s["mcu"]["outputs"]["mr_us"] == 800 and s["mcu"]["outputs"]["tr_us"] == 800
+
+
+def test_emulator_whose_host_never_comes_exits_1(tmp_path):
+    """An emulator put in the background for a daemon whose start was refused (or never typed)
+    does not run on forever: with --exit-when-host-leaves it waits --wait-for-host S (default 60)
+    for a host's loop, then ends with code 1, its outputs at the zero command."""
+    t0 = time.monotonic()
+    r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(tmp_path / "x.pty"),
+                        "--exit-when-host-leaves", "--wait-for-host", "1", "--summary-json",
+                        str(tmp_path / "s.json")], capture_output=True, text=True, timeout=60, env=env())
+    took = time.monotonic() - t0
+    assert r.returncode == 1, r.stderr
+    assert "no host ran its loop within 1 s" in r.stderr and "Traceback" not in r.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["ended"] == "no host" and s["commands_seen"] == 0 and 1.0 <= s["duration_s"] < took
     assert s["mcu"]["outputs"]["mr_us"] == 800 and s["mcu"]["outputs"]["tr_us"] == 800
 
 
