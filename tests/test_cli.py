@@ -1,6 +1,7 @@
 """The command line as a user runs it: real subprocesses, exit codes, stdout/stderr contracts."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -239,3 +240,24 @@ def test_hil_adds_its_command_through_the_entry_point():
     assert "hil" not in {m.__name__ for m in main.COMMANDS}
     r = tdfh("hil", "serial")
     assert r.returncode == 2 and "--link" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_missing_dependency_is_named_not_an_internal_error(tmp_path):
+    """Run with a Python that lacks one of the dependencies (here tqdm, shadowed by a package
+    that cannot be imported, as for an interpreter without it): exit 2 naming the package and
+    the interpreter, not an internal error; one of the project's own modules missing stays one."""
+    shadow = tmp_path / "tqdm"
+    shadow.mkdir()
+    (shadow / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'tqdm'\", name='tqdm')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(tmp_path), os.environ.get("PYTHONPATH"))))}
+    env.pop("TDFH_DEBUG", None)
+    r = subprocess.run([sys.executable, "-m", "tdfh_rt", "tune", "--budget", "4", "--popsize", "4",
+                        "--duration", "0.1", "--out", str(tmp_path / "t.toml")],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 2, r.stderr
+    assert "the Python package 'tqdm' is not installed for" in r.stderr and sys.executable in r.stderr
+    assert "internal error" not in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "t.toml").exists()
+    from tdfh_rt.cli.parser import missing_package
+    assert missing_package(ModuleNotFoundError("x", name="tdfh_rt.nothing")) is None
+    assert "'python-can'" in missing_package(ModuleNotFoundError("x", name="can.interfaces"))

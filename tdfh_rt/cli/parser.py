@@ -35,6 +35,24 @@ class Parser(argparse.ArgumentParser):
         return action
 
 
+#: import names whose package is installed under another name
+_PACKAGES = {"can": "python-can", "serial": "pyserial", "foxglove": "foxglove-sdk",
+             "dask": "dask[distributed]"}
+_OURS = ("tdfh_rt", "hil", "firmware_bridge")
+
+
+def missing_package(e: ModuleNotFoundError) -> str | None:
+    """The message for a third-party package this interpreter lacks (a command run with another
+    Python than the one tdfh-rt was installed into, or an install without its dependencies); None
+    when the missing module is one of this project's own (a broken install: an internal error)."""
+    top = (e.name or "").split(".")[0]
+    if not top or top in _OURS:
+        return None
+    return (f"the Python package '{_PACKAGES.get(top, top)}' is not installed for {sys.executable}: "
+            "run tdfh-rt from the environment it was installed into, or install it there "
+            "(pip install -e . in the repository)")
+
+
 def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
     """Parse, dispatch to ``args.func``, and turn every failure into a message and an exit code:
     a ``TdfhError`` its own (bad input 2), interrupted 130, an internal error 1 (a traceback only
@@ -55,6 +73,12 @@ def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_OK
+    except ModuleNotFoundError as e:
+        line = missing_package(e)
+        if line is None or os.environ.get("TDFH_DEBUG"):
+            raise
+        print(f"{prog}: error: {line}", file=sys.stderr)
+        return EXIT_USAGE
     except Exception as e:  # an internal error, not bad input: short message, traceback on request
         if os.environ.get("TDFH_DEBUG"):
             raise
