@@ -164,7 +164,8 @@ def writable_file(path: str, flag: str) -> Path:
         raise UsageError(f"'{path}' is a folder, not a file", where=flag)
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
-        raise UsageError(f"folder '{parent}' does not exist", where=flag)
+        raise UsageError(f"'{parent}' is not a folder" if parent.exists() else
+                         f"folder '{parent}' does not exist", where=flag)
     if not os.access(parent, os.W_OK):
         raise UsageError(f"folder '{parent}' is not writable", where=flag)
     return p

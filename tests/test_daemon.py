@@ -115,6 +115,9 @@ def test_failsafe_run_exits_3_and_reports_it(tmp_path):
     (["--mode", "setpoint", "--setpoint", "2.0", "0"], "--setpoint: theta 2.0"),
     (["--config", "/nonexistent.toml"], "no such file"),
     (["--stats-json", "/nonexistent/dir/s.json"], "does not exist"),
+    (["--stats-json", f"{__file__}/s.json"], f"'{__file__}' is not a folder"),
+    (["--log", f"{__file__}/x.mcap"], f"'{__file__}' is not a folder"),
+    (["--no-log", "--log", "x.mcap"], "--log and --no-log contradict each other"),
     (["--frobnicate"], "unrecognized arguments"),
 ])
 def test_bad_input_exits_2(args, needle):

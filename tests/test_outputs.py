@@ -121,3 +121,14 @@ def test_hil_summary_json_keeps_the_earlier_summary(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["ended"] == "duration"
     assert_kept(out, text, r.stderr)
+
+
+def test_service_render_keeps_the_earlier_unit(tmp_path):
+    out = tmp_path / "tdfh-rt.service"
+    text = plant_earlier(out, "[Unit]\nDescription=my edited unit\n")
+    r = cmd("service", "render", "--exec", sys.executable, "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert "ExecStart=" in out.read_text()
+    assert_kept(out, text, r.stderr)
+    r = cmd("service", "render", "-o", tmp_path / "no" / "x.service")
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr

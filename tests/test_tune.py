@@ -320,7 +320,7 @@ def test_tune_command_writes_a_config_and_reports(tmp_path):
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--budget", "3"], "--budget: 3"),
+    (["--budget", "3"], "--budget: 3 (allowed: --popsize (32) to 10000000)"),
     (["--popsize", "2"], "--popsize: 2"),
     (["--budget", "x"], "--budget"),
     (["--pole-range", "5:1"], "--pole-range: '5:1'"),

@@ -40,9 +40,11 @@ def _range(text: str, flag: str, lo_allowed: float, hi_allowed: float) -> tuple[
     return lo, hi
 
 
-def _positive_int(v: int, flag: str, lo: int, hi: int) -> int:
+def _positive_int(v: int, flag: str, lo: int, hi: int, lo_is: str = "") -> int:
+    """``v`` in lo..hi, else a UsageError; ``lo_is`` names where the lower limit comes from."""
     if not lo <= v <= hi:
-        raise UsageError(f"{flag}: {v} (allowed: {lo}-{hi})")
+        allowed = f"{lo_is} ({lo}) to {hi}" if lo_is else f"{lo}-{hi}"
+        raise UsageError(f"{flag}: {v} (allowed: {allowed})")
     return v
 
 
@@ -86,7 +88,7 @@ def cmd_tune(args) -> int:
     if not kinds or any(k not in ("ffc", "lqr") for k in kinds) or len(set(kinds)) != len(kinds):
         raise UsageError(f"--controller: '{args.controller}' (allowed: ffc, lqr or ffc,lqr)")
     _positive_int(args.popsize, "--popsize", 4, 10000)
-    _positive_int(args.budget, "--budget", args.popsize, 10_000_000)
+    _positive_int(args.budget, "--budget", args.popsize, 10_000_000, "--popsize")
     if args.seed < 0 or args.sim_seed < 0:
         raise UsageError(f"--seed/--sim-seed: {min(args.seed, args.sim_seed)} (allowed: >= 0)")
     _duration(args.duration)
@@ -227,7 +229,7 @@ def cmd_study_effort(args) -> int:
     if len(weights) < 2 or any(not (0.0 <= w <= 1e6) or w != w for w in weights):
         raise UsageError(f"--weights: '{args.weights}' (allowed: at least two effort weights in 0..1e6)")
     _positive_int(args.popsize, "--popsize", 4, 10000)
-    _positive_int(args.budget, "--budget", args.popsize, 10_000_000)
+    _positive_int(args.budget, "--budget", args.popsize, 10_000_000, "--popsize")
     if args.seed < 0:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
     _duration(args.duration)

@@ -73,6 +73,8 @@ def _validate(args, cfg, scen):
         raise UsageError(f"--duration: {args.duration} (allowed: 0 <= S <= 1e7; 0 = until stopped)")
     if args.seed < 0:
         raise UsageError(f"--seed: {args.seed} (allowed: >= 0)")
+    if args.no_log and args.log:
+        raise UsageError("--log and --no-log contradict each other")
     if args.mode == "setpoint":
         if not args.setpoint:
             raise UsageError("--mode setpoint needs --setpoint THETA PSI")

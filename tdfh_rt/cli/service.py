@@ -9,10 +9,13 @@ from pathlib import Path
 
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import EXIT_OK, SetupError
+from tdfh_rt.fileio import previous_note, writable_file, write_output
 from tdfh_rt.service import UNIT_NAME, default_exec, default_template, render_unit
 
 
 def cmd_render(args) -> int:
+    if args.output and args.output != "-":
+        writable_file(args.output, "--output")
     exec_path = args.exec_path or default_exec()
     if not exec_path:
         raise SetupError("no installed tdfh-rt script found; pass --exec PATH", where="--exec")
@@ -28,10 +31,11 @@ def cmd_render(args) -> int:
               file=sys.stderr)
     if args.output and args.output != "-":
         try:
-            Path(args.output).write_text(text)
+            bak = write_output(args.output, text)
         except OSError as e:
             raise SetupError(f"cannot write '{args.output}': {e.strerror}", where="--output") from None
-        print(f"wrote {args.output} (ExecStart program {exec_path})", file=sys.stderr)
+        print(f"wrote {args.output} (ExecStart program {exec_path}){previous_note([bak])}",
+              file=sys.stderr)
     else:
         sys.stdout.write(text)
     return EXIT_OK
