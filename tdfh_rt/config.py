@@ -626,8 +626,13 @@ def validate_config(data: dict, source: str = "") -> Config:
 
 
 def config_only(data: dict, source: str = "") -> Config:
-    """A config file's own sections validated; a ``[scenario]`` table in it is ignored here."""
-    return validate_config({k: v for k, v in data.items() if k != "scenario"}, source=source)
+    """A config file's own sections validated. A ``[scenario]`` table makes it a scenario file,
+    which is refused here (it would be ignored: the run would fly another scenario)."""
+    if "scenario" in data:
+        where = f"{source}: " if source else ""
+        raise ConfigError([f"{where}[scenario]: this is a scenario file, not a config: give it with "
+                           "--scenario FILE (a config file holds config sections only)"])
+    return validate_config(data, source=source)
 
 
 def load_file(path: str | Path) -> Config:
@@ -669,8 +674,8 @@ def load(config_file: str | None = None, scenario: str = "paper",
     sources = []
     if config_file is not None:
         file_data = read_toml(config_file)
-        if "scenario" in file_data:
-            file_data = {k: v for k, v in file_data.items() if k != "scenario"}
+        # on its own first: a bad value is refused even where the scenario would override it
+        config_only(file_data, source=str(config_file))
         data = deep_merge(data, file_data)
         sources.append(str(config_file))
     scen, overrides = load_scenario_file(scenario)

@@ -166,6 +166,32 @@ def test_a_pitch_reference_beyond_the_stops_is_refused_by_check_config_and_run(t
         config.load(None, name)
 
 
+def test_a_config_file_is_valid_on_its_own_and_is_not_a_scenario_file(tmp_path):
+    """--config FILE is validated alone before the scenario is applied: a bad value is refused even
+    where the scenario would override it (the paper scenario sets actuation.rotor_lag), as
+    check-config refuses it; and a scenario file given as --config is refused by name, where its
+    [scenario] table used to be dropped silently (the run flew the paper scenario instead)."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[actuation]\nrotor_lag = -1.0\n")
+    scen = config.SCENARIO_DIR / "paper-yaw-move.toml"
+    for args, needle in (
+            (["sim", "--case", "1", "--config", bad], f"{bad}: actuation.rotor_lag: Input should be greater"),
+            (["run", "--lockstep", "--no-log", "--duration", "1", "--config", bad], "actuation.rotor_lag"),
+            (["sim", "--case", "1", "--config", scen], f"{scen}: [scenario]: this is a scenario file, "
+             "not a config: give it with --scenario FILE"),
+            (["run", "--lockstep", "--no-log", "--duration", "1", "--config", scen], "--scenario FILE")):
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", *map(str, args)], capture_output=True,
+                           text=True, timeout=60, cwd=tmp_path)
+        assert r.returncode == 2 and needle in r.stderr, (args, r.stderr)
+        assert "Traceback" not in r.stderr and r.stdout == ""
+    r = subprocess.run([sys.executable, "-m", "tdfh_rt", "check-config", str(bad)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "actuation.rotor_lag" in r.stderr
+    ok = tmp_path / "ok.toml"
+    ok.write_text("[actuation]\nrotor_lag = 0.05\n")
+    assert config.load(str(ok), "paper")[0].actuation.rotor_lag == 0.0   # the scenario still wins
+
+
 def test_config_roundtrips_through_toml(tmp_path):
     cfg = config.validate_config({"plant": {"m": 1.1}, "ffc": {"yaw": {"k": [1.0, 4.0, 6.0, 4.0]}}})
     path = tmp_path / "out.toml"
