@@ -54,6 +54,7 @@ REFUSED_EXPIRED = 11
 REFUSED_BAD_SELECTION = 12
 REFUSED_BAD_GAIN = 13
 REFUSED_MCU_RESET = 14
+REFUSED_NOT_READY = 15
 #: refusal code -> text, for the operator
 REFUSAL_REASONS: dict[int, str] = {
     REASON_NONE: "",
@@ -74,6 +75,9 @@ REFUSAL_REASONS: dict[int, str] = {
                         "verified: arming stays refused until the daemon is restarted. Stop it, let "
                         "the body rest on its lower stop, reset the MCU there, check the rest angle "
                         "with 'tdfh-rt check sensors', then start the daemon again"),
+    REFUSED_NOT_READY: ("the body is not ready to arm: the last sample fails a failsafe check (pitch "
+                        "out of range or moving too fast, e-stop, MCU watchdog, invalid sample), so "
+                        "arming would latch FAILSAFE at once; see 'tdfh-rt ctl status'"),
 }
 
 

@@ -231,6 +231,37 @@ def test_ctl_drives_a_real_time_run(tmp_path):
     assert not sock.exists()
 
 
+def test_an_arm_that_would_trip_at_once_is_refused_with_its_reason(tmp_path):
+    """Disarmed in the air, the simulated body of the paper scenario (no stops) falls beyond the
+    safety range. An arm then would latch FAILSAFE on its first tick: the loop refuses it instead
+    (ctl exits 4, the reason given), stays DISARMED, logs the check that failed with the angles,
+    and the run ends cleanly. Through the real daemon and ctl."""
+    sock = tmp_path / "ctl.sock"
+    p = start("run", "--lockstep", "--no-auto-arm", "--duration", "100000", "--quiet", "--json",
+              "--ctl-socket", str(sock), env=clean_env())
+    try:
+        wait_for(lambda: sock.exists() and status(sock), what="the control socket")
+        assert ctl(sock, "arm").returncode == 0
+        wait_for(lambda: (status(sock) or {}).get("state") == "ACTIVE", what="ACTIVE")
+        assert ctl(sock, "disarm").returncode == 0
+        wait_for(lambda: (status(sock) or {}).get("theta", 0.0) < -1.3, what="the body below -1.3 rad")
+        r = ctl(sock, "arm")
+        assert r.returncode == EXIT_REFUSED, r.stderr
+        assert "not ready to arm" in r.stderr and "would latch FAILSAFE" in r.stderr
+        assert status(sock)["state"] == "DISARMED"
+        assert ctl(sock, "stop").returncode == 0
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["final_state"] == "DISARMED" and summary["failsafe_reason"] == ""
+    refused = [e["detail"] for e in summary["events"] if e["kind"] == "arm refused"]
+    assert len(refused) == 1 and refused[0].startswith("theta out of range: theta -1."), refused
+    assert [e["detail"] for e in summary["events"] if e["kind"] == "state"] == ["ARMING", "ACTIVE", "DISARMED"]
+
+
 def test_sigint_is_an_operator_stop_and_the_zero_command_goes_out(tmp_path):
     sock = tmp_path / "ctl.sock"
     p = start("run", "--duration", "0", "--quiet", "--json", "--ctl-socket", str(sock), env=clean_env())

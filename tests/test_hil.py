@@ -64,8 +64,9 @@ def tolerant(tmp_path_factory):
 
 
 def daemon_cmd(tmp: Path, name: str, link, *args, config: Path | None = None):
-    cmd = [PY, "-m", "tdfh_rt", "run", "--backend", f"serial://{link}", "--json", "--log",
-           str(tmp / f"{name}.mcap"), "--ctl-socket", str(tmp / f"{name}.sock"), *args]
+    log = [] if "--no-log" in args else ["--log", str(tmp / f"{name}.mcap")]
+    cmd = [PY, "-m", "tdfh_rt", "run", "--backend", f"serial://{link}", "--json", *log,
+           "--ctl-socket", str(tmp / f"{name}.sock"), *args]
     if config:
         cmd += ["--config", str(config)]
     return cmd

@@ -210,3 +210,31 @@ def test_each_state_and_reason_is_written_once_in_states():
         assert s.reason == reason and s.reason_code == code < 64     # 6 bits of the flags
     assert states.state_name(3) == "FAILSAFE" and states.state_name(9) == "state 9"
     assert states.refusal_text(states.REFUSED_ARMED) == "not allowed while armed: disarm first"
+
+
+@pytest.mark.parametrize("theta,psi,valid,estop,watchdog", [
+    (0.0, 0.0, True, False, False), (1.2, 0.0, True, False, False), (-1.2, 3.0, True, False, False),
+    (1.25, 0.0, True, False, False), (-1.21, 0.0, True, False, False), (0.0, 0.0, False, False, False),
+    (float("nan"), 0.0, True, False, False), (0.0, float("inf"), True, False, False),
+    (0.0, 0.0, True, True, False), (0.0, 0.0, True, False, True), (2.0, 0.0, False, True, True),
+])
+def test_arm_blocker_names_the_trip_an_arm_on_that_sample_would_latch(theta, psi, valid, estop, watchdog):
+    """Refusing an arm must not change what can fly: the blocker is exactly the trip that
+    check_sample (age aside) latches on the first ARMING tick with the same sample."""
+    s = Supervisor(1e-3, arm_time=0.005)
+    s.check_sample(0, 0.0, 0.0, True, 0, False, False)      # a first, good sample
+    s.check_sample(1, theta, psi, valid, 0, estop, watchdog)  # the last sample before the arm
+    blocker = s.arm_blocker(theta, psi, valid, estop, watchdog)
+    assert s.arm(2) == "" and s.state == ARMING
+    s.check_sample(2, theta, psi, valid, 0, estop, watchdog)  # the same sample again
+    assert (s.reason if s.state == FAILSAFE else "") == blocker
+
+
+def test_arm_blocker_sees_a_fast_swing_and_nothing_before_the_first_sample():
+    s = Supervisor(1e-3)
+    assert s.arm_blocker(5.0, 0.0, False, True, True) == ""   # no sample yet: the first tick judges
+    th = -1.0
+    for k in range(200):                                     # 8 rad/s of pitch, within the range
+        th += 8e-3
+        s.check_sample(k, th, 0.0, True, 0, False, False)
+    assert s.arm_blocker(th, 0.0, True, False, False) == "theta rate too high"

@@ -27,6 +27,7 @@ from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, MODE_HO
                             MODE_SCENARIO, MODE_SETPOINT, OPERATOR, REFUSED_ARMED, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
                             REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET, REFUSED_NOT_DISARMED,
+                            REFUSED_NOT_READY,
                             REFUSED_UNKNOWN_COMMAND, SIDECAR, STATE_NAMES)
 
 
@@ -537,8 +538,14 @@ class Loop:
         sup = self.sup
         reason = 0
         if code == ARM:
-            why = sup.arm(k)
-            if why:
+            s = self.backend.sample
+            blocker = "" if sup.state != DISARMED or sup.arm_lock else \
+                sup.arm_blocker(s.theta, s.psi, s.valid, s.estop, s.watchdog)
+            why = "" if blocker else sup.arm(k)
+            if blocker:
+                reason = REFUSED_NOT_READY
+                sup.note(k, "arm refused", f"{blocker}: theta {s.theta:.3f} rad, psi {s.psi:.3f} rad")
+            elif why:
                 reason = (REFUSED_MCU_RESET if sup.arm_lock else
                           REFUSED_FAILSAFE_LATCHED if sup.state == FAILSAFE else REFUSED_NOT_DISARMED)
         elif code == DISARM:

@@ -84,6 +84,29 @@ class Supervisor:
         self.note(tick, "state", "ARMING")
         return ""
 
+    def arm_blocker(self, theta: float, psi: float, valid: bool, estop: bool, watchdog: bool) -> str:
+        """Why arming on this sample would trip at once ('' when it would not): the sensor checks of
+        ``check_sample`` that do not need the sample's age, on the last sample and the rate
+        estimate. The loop refuses an operator's arm for it. Before the first sample there is
+        nothing to judge: the first tick's checks apply. Real-time side (scalar comparisons)."""
+        if self._fresh:
+            return ""
+        if estop:
+            return ESTOP
+        if watchdog:
+            return WATCHDOG
+        if not valid:
+            return INVALID
+        if not (theta == theta and psi == psi and abs(theta) < 1e9 and abs(psi) < 1e9):
+            return NONFINITE
+        if theta < self.theta_min or theta > self.theta_max:
+            return THETA_RANGE
+        if abs(self.rate_th) > self.theta_rate_max:
+            return THETA_RATE
+        if abs(self.rate_ps) > self.psi_rate_max:
+            return PSI_RATE
+        return ""
+
     def disarm(self, tick: int) -> None:
         """Back to DISARMED from any state; clears a latched failsafe. Real-time side."""
         if self.state != DISARMED:
