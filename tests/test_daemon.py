@@ -52,6 +52,14 @@ def status(sock):
     return json.loads(r.stdout)
 
 
+def stopped(p, sock, timeout=30) -> dict:
+    """``ctl stop`` to the run ``p``, then its exit code (0) and its JSON summary."""
+    assert ctl(sock, "stop").returncode == 0
+    out, err = p.communicate(timeout=timeout)
+    assert p.returncode == 0, err
+    return json.loads(out)
+
+
 def clean_env(**extra):
     env = {k: v for k, v in os.environ.items()
            if k not in ("INVOCATION_ID", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
@@ -217,13 +225,10 @@ def test_ctl_drives_a_real_time_run(tmp_path):
         assert "(scenario time)" in r.stdout.splitlines()[0]
         assert ctl(sock, "disarm").returncode == 0
         assert wait_for(lambda: (status(sock) or {}).get("state") == "DISARMED", what="DISARMED")
-        assert ctl(sock, "stop").returncode == 0
-        out, err = p.communicate(timeout=20)
+        summary = stopped(p, sock)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0, err
-    summary = json.loads(out)
     assert summary["final_state"] == "DISARMED"
     kinds = [e["detail"] for e in summary["events"] if e["kind"] == "state"]
     assert kinds == ["ARMING", "ACTIVE", "DISARMED"]
@@ -249,13 +254,10 @@ def test_an_arm_that_would_trip_at_once_is_refused_with_its_reason(tmp_path):
         assert r.returncode == EXIT_REFUSED, r.stderr
         assert "not ready to arm" in r.stderr and "would latch FAILSAFE" in r.stderr
         assert status(sock)["state"] == "DISARMED"
-        assert ctl(sock, "stop").returncode == 0
-        out, err = p.communicate(timeout=30)
+        summary = stopped(p, sock)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0, err
-    summary = json.loads(out)
     assert summary["final_state"] == "DISARMED" and summary["failsafe_reason"] == ""
     refused = [e["detail"] for e in summary["events"] if e["kind"] == "arm refused"]
     assert len(refused) == 1 and refused[0].startswith("theta out of range: theta -1."), refused
