@@ -186,6 +186,7 @@ def build(args, faults):
             raise UsageError(f"--link: cannot create folder '{parent}': {e.strerror}") from None
         if os.path.exists(link) and not os.path.islink(link):
             raise UsageError(f"--link: '{link}' exists and is not a symlink (it is never overwritten)")
+        claim_link(link)
         if args.mcu == "sitl":
             return cfg, _sitl(args, cfg, link, scen, kw)
         try:
@@ -208,6 +209,41 @@ def build(args, faults):
         raise UsageError(str(e)) from None
     except (OSError, can.CanError, ValueError) as e:
         raise UsageError(f"hil can: cannot open {args.interface}/{args.channel}: {e}") from None
+
+
+#: the lock files this process holds (one per --link), kept open until it exits
+_CLAIMS: list[int] = []
+
+
+def claim_link(link: str) -> None:
+    """Hold ``.NAME.lock`` beside the link (``flock``) for the life of this process, so that a second
+    emulator on the same --link is refused (exit 2) instead of taking the link over, and removing it
+    when it exits, from under the first one's daemon. The kernel releases the lock when the process
+    ends, however it ends; the file stays, empty of meaning (a later emulator takes it)."""
+    import fcntl
+    path = os.path.join(os.path.dirname(os.path.abspath(link)), f".{os.path.basename(link)}.lock")
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        except OSError as e:
+            raise UsageError(f"--link: cannot create the lock file '{path}': {e.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(f"--link: '{link}' is served by another emulator (pid {owner}); stop it "
+                             "first, or give this one another --link") from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino   # not a file unlinked meanwhile
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    _CLAIMS.append(fd)
 
 
 def _sitl(args, cfg, link, scen, kw):

@@ -579,7 +579,7 @@ class SerialEmulator(Emulator):
                 pass
         self.master = self.slave = -1
         try:
-            if os.path.islink(self.link):
+            if os.readlink(self.link) == self.pty_name:    # ours: never a link someone else made
                 os.unlink(self.link)
         except OSError:
             pass

@@ -6,6 +6,7 @@ watchdog, the handshake refusals, and the run's MCAP log (intact, and ``replay -
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -415,6 +416,50 @@ def test_emulator_creates_the_link_folder_and_exits_when_the_host_leaves(tmp_pat
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["ended"] == "host gone" and s["commands_armed"] > 0
     assert s["mcu"]["outputs"]["mr_us"] == 800 and s["mcu"]["outputs"]["tr_us"] == 800
+
+
+def test_a_second_emulator_on_a_link_in_use_is_refused_and_leaves_it_alone(tmp_path):
+    """Two emulators on one --link: the second is refused (exit 2, the first's pid named) and the
+    link still leads to the first one's pty, which a daemon then flies against; once the first has
+    ended (here killed: the lock goes with the process), the link can be served again."""
+    link = tmp_path / "run" / "z.pty"
+    first = subprocess.Popen([PY, "-m", "hil", "serial", "--link", str(link), "--exit-when-host-leaves", "0.5"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        deadline = time.monotonic() + 30
+        while not link.is_symlink() and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pty_of_first = os.readlink(link)
+        r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "0.5"],
+                           capture_output=True, text=True, timeout=60, env=env())
+        assert r.returncode == 2, r.stderr
+        assert f"--link: '{link}' is served by another emulator (pid {first.pid})" in r.stderr
+        assert "Traceback" not in r.stderr and os.readlink(link) == pty_of_first
+        d = subprocess.run([PY, "-m", "tdfh_rt", "run", "--backend", f"serial://{link}", "--arm",
+                            "--duration", "1", "--quiet", "--no-log", "--ctl-socket", str(tmp_path / "c.sock")],
+                           capture_output=True, text=True, timeout=60, env=env())
+        assert d.returncode == 0, d.stderr
+        first.wait(timeout=30)
+        assert first.returncode == 0 and not link.exists()
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    again = subprocess.Popen([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "30"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        deadline = time.monotonic() + 30
+        while not link.is_symlink() and again.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        again.kill()           # no clean exit: the kernel drops the lock with the process
+        again.wait()
+        r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "0.3"],
+                           capture_output=True, text=True, timeout=60, env=env())
+        assert r.returncode == 0, r.stderr
+    finally:
+        if again.poll() is None:
+            again.kill()
+            again.wait()
 
 
 def test_emulator_whose_host_never_comes_exits_1(tmp_path):
