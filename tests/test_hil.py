@@ -80,6 +80,14 @@ def run_daemon(tmp, name, link, *args, config=None, timeout=180):
     return r
 
 
+def wait_link(link: Path, emu, timeout: float = 30.0) -> None:
+    """Until the emulator ``emu`` (a Popen) has made its link (the first start builds the firmware)."""
+    deadline = time.monotonic() + timeout
+    while not link.is_symlink() and emu.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert link.is_symlink(), emu.stderr.read() if emu.poll() is not None else "no link"
+
+
 def log_is_intact(path: Path) -> dict:
     log = replay.load(path)
     seqs = [d["seq"] for d in log.ticks]
@@ -399,10 +407,7 @@ def test_emulator_creates_the_link_folder_and_exits_when_the_host_leaves(tmp_pat
                             "--summary-json", str(tmp_path / "s.json")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     try:
-        deadline = time.monotonic() + 30
-        while not link.is_symlink() and emu.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert link.is_symlink(), emu.stderr.read() if emu.poll() is not None else "no link"
+        wait_link(link, emu)
         r = subprocess.run([PY, "-m", "tdfh_rt", "run", "--backend", f"serial://{link}", "--arm",
                             "--duration", "1", "--quiet", "--no-log"],
                            capture_output=True, text=True, timeout=60, env=env())
@@ -426,9 +431,7 @@ def test_a_second_emulator_on_a_link_in_use_is_refused_and_leaves_it_alone(tmp_p
     first = subprocess.Popen([PY, "-m", "hil", "serial", "--link", str(link), "--exit-when-host-leaves", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     try:
-        deadline = time.monotonic() + 30
-        while not link.is_symlink() and first.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_link(link, first)
         pty_of_first = os.readlink(link)
         r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "0.5"],
                            capture_output=True, text=True, timeout=60, env=env())
@@ -448,9 +451,7 @@ def test_a_second_emulator_on_a_link_in_use_is_refused_and_leaves_it_alone(tmp_p
     again = subprocess.Popen([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "30"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     try:
-        deadline = time.monotonic() + 30
-        while not link.is_symlink() and again.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_link(link, again)
         again.kill()           # no clean exit: the kernel drops the lock with the process
         again.wait()
         r = subprocess.run([PY, "-m", "hil", "serial", "--link", str(link), "--duration", "0.3"],
