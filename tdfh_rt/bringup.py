@@ -356,6 +356,13 @@ def measure_servo(bench: Bench, con, pulses: list[int]) -> list[tuple[float, flo
     return pts
 
 
+def _stopped(con) -> Aborted:
+    """Why a run_for that stops on input ended early: a typed line, or the input's end."""
+    if getattr(con, "input_ended", False):
+        return Aborted("stopped: the input ended (no operator to answer)")
+    return Aborted("stopped by the operator")
+
+
 def check_motors(bench: Bench, con, cfg, pulse_us: int, seconds: float) -> bool:
     """Each rotor in turn at ``pulse_us`` for ``seconds``, armed, confirmed by the operator; True
     when both turned as they should."""
@@ -369,14 +376,14 @@ def check_motors(bench: Bench, con, cfg, pulse_us: int, seconds: float) -> bool:
         bench.hold(codec.ESC_ZERO_US, codec.ESC_ZERO_US, bench.center, True)
         con.say(f"  arming: {arm:g} s at 800 us")
         if not bench.run_for(arm, con, stop_on_input=True):
-            raise Aborted("stopped by the operator")
+            raise _stopped(con)
         mr, tr = (pulse_us, codec.ESC_ZERO_US) if name == "main" else (codec.ESC_ZERO_US, pulse_us)
         bench.hold(mr, tr, bench.center, True)
         con.say(f"  {label} at {pulse_us} us")
         done = bench.run_for(seconds, con, stop_on_input=True)
         bench.hold(codec.ESC_ZERO_US, codec.ESC_ZERO_US, bench.center, False)
         if not done:
-            raise Aborted("stopped by the operator")
+            raise _stopped(con)
         bench.run_for(0.3)
         results[name] = con.yes_no(f"Did the {label} turn, and only that rotor, in its proper "
                                    "direction?", bench)

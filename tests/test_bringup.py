@@ -343,20 +343,26 @@ def test_check_motors_spins_each_rotor_alone_at_the_low_pulse(tmp_path, cfgfile)
     assert not s["mcu"]["armed"]
 
 
-def test_check_motors_stops_at_once_on_enter_and_reports_a_no(tmp_path, cfgfile):
+@pytest.mark.parametrize("how", ["enter", "input ends"])
+def test_check_motors_stops_at_once_on_enter_or_the_inputs_end(tmp_path, cfgfile, how):
+    """Enter while a rotor spins stops it at once (the operator's stop); so does the end of the
+    input (a closed terminal, a script), which the tool names as such."""
     emu = Emu(tmp_path, "stop", *SLACK, "--config", str(cfgfile))
     op = Operator("check", "motors", "--backend", f"serial://{emu.link}", "--props-off", "--seconds", "8",
                   "--config", str(cfgfile))
     op.answer("e-stop in reach", "props off")
     op.answer("Spin the MAIN", "yes")
     op.expect("MAIN (pitch) rotor at 900 us")
-    time.sleep(0.5)
-    op.type("")
+    if how == "enter":
+        time.sleep(0.5)
+        op.type("")
     rc, out, _ = op.finish()
     s = emu.stop()
-    assert rc == EXIT_FAILED and "stopped by the operator" in out
+    said = "stopped by the operator" if how == "enter" else "stopped: the input ended"
+    assert rc == EXIT_FAILED and said in out
     driven = [dt for mr, tr, dt, _ in durations(outputs(s), s["duration_s"]) if mr > 800]
     assert len(driven) == 1 and driven[0] < 3.0
+    assert s["mcu"]["outputs"]["mr_us"] == 800 and s["mcu"]["outputs"]["tr_us"] == 800
 
 
 def test_calibrate_servo_visits_the_pulses_and_writes_the_fit(tmp_path, cfgfile):

@@ -43,6 +43,11 @@ class Console:
         except (AttributeError, ValueError, OSError):
             self.tty = False
 
+    @property
+    def input_ended(self) -> bool:
+        """The input has ended and every line of it was read."""
+        return self._eof and not self._buf
+
     def say(self, text: str = "") -> None:
         self.out.write(text + "\n")
         self.out.flush()
