@@ -164,6 +164,21 @@ def _kernel_files(folder) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if "ckernel" in p.name) if folder.exists() else []
 
 
+@needs_cc
+def test_the_table_says_why_a_run_was_not_the_c_kernels(tmp_path):
+    """The table's last line names each kernel but C with its reason: a realistic bench (the C
+    kernel has the ideal one), TDFH_SIM_KERNEL=python, and --log (the daemon's lockstep loop)."""
+    env = dict(ENV, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    for extra, kenv, tail in (
+            (["--actuation", "realistic"], {}, "kernel python (the C kernel covers the ideal bench only)"),
+            ([], {ckernel.ENV: "python"}, "kernel python (TDFH_SIM_KERNEL=python)"),
+            (["--log", str(tmp_path / "logs")], {}, "kernel loop (--log: the daemon's lockstep loop)"),
+            ([], {}, "kernel c")):
+        r = subprocess.run([sys.executable, "-m", "tdfh_rt", "sim", "--duration", "1", "--no-progress", *extra],
+                           capture_output=True, text=True, env=dict(env, **kenv), cwd=tmp_path, timeout=120)
+        assert r.returncode == 0 and r.stdout.rstrip().endswith(tail), (extra, r.stdout, r.stderr)
+
+
 def test_without_a_compiler_the_python_kernel_runs_and_says_why(tmp_path):
     env = dict(ENV, XDG_CACHE_HOME=str(tmp_path), CC="no-such-compiler-here")
     r = _py(PROBE, env)

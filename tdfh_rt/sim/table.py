@@ -100,9 +100,18 @@ def format_table(runs: list[dict], scenario: str, actuation: str, seed: int) -> 
 
 def kernel_note(runs: list[dict]) -> str:
     """Which kernels ran (``kernel c``, ``kernel python``, ``kernel loop``: docs/simulation.md) and,
-    when the Python kernel ran where C was not ruled out, why."""
+    for each but C, why."""
     used = list(dict.fromkeys(r.get("kernel", "loop") for r in runs))
-    note = "kernel " + ", ".join(used)
-    if "python" in used and ckernel.wanted() is None and ckernel.status() != "c":
-        note += f" ({ckernel.status().split(': ', 1)[1]})"
+    why = {}
+    if "python" in used:
+        if ckernel.wanted() == "python":
+            why["python"] = f"{ckernel.ENV}=python"
+        elif ckernel.status() != "c":
+            why["python"] = ckernel.status().split(": ", 1)[1]
+        else:
+            why["python"] = "the C kernel covers the ideal bench only"
+    if "loop" in used:
+        why["loop"] = ("--log: the daemon's lockstep loop" if any(r.get("log") for r in runs) else
+                       "the output average: only the loop reproduces it")
+    note = "kernel " + ", ".join(f"{k} ({why[k]})" if k in why else k for k in used)
     return note
