@@ -679,13 +679,16 @@ def load(config_file: str | None = None, scenario: str = "paper",
         data = deep_merge(data, file_data)
         sources.append(str(config_file))
     scen, overrides = load_scenario_file(scenario)
+    path = scenario_path(scenario)
+    # a scenario file is named by its path too: its name is only what its [scenario] table says
+    label = f"scenario {scen.name}" if path.parent == SCENARIO_DIR else f"{path} (scenario {scen.name})"
     data = deep_merge(data, overrides)
     if cli_overrides:
         data = deep_merge(data, cli_overrides)
-    cfg = validate_config(data, source=" + ".join(sources + [f"scenario {scen.name}"]))
+    cfg = validate_config(data, source=" + ".join(sources + [label]))
     errors = reference_range_errors(scen, cfg)
     if errors:
-        raise ConfigError([f"scenario {scen.name}: {line}" for line in errors])
+        raise ConfigError([f"{label}: {line}" for line in errors])
     return cfg, scen
 
 

@@ -150,7 +150,7 @@ def test_a_pitch_reference_beyond_the_stops_is_refused_by_check_config_and_run(t
                             "--log", str(tmp_path / "run.mcap"), "--ctl-socket", str(tmp_path / "c.sock")],
                            capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
-        assert r.stderr.startswith("tdfh-rt: error: scenario x: " + name), r.stderr
+        assert r.stderr.startswith(f"tdfh-rt: error: {path} (scenario x): " + name), r.stderr
         assert "Traceback" not in r.stderr and not (tmp_path / "run.mcap").exists()
     # the range is the plant's: a scenario that widens it may go further, a config that narrows it
     # refuses what the defaults allow
