@@ -17,7 +17,7 @@ from firmware_bridge import codec
 from hil.faults import FaultSpecError, load_schedule, parse_flag
 from tdfh_rt.cli import main as tdfh_cli
 from tdfh_rt.cli.parser import Parser, run_parser
-from tdfh_rt.errors import UsageError
+from tdfh_rt.errors import EXIT_USAGE, UsageError
 from tdfh_rt.fileio import previous_note, writable_file, write_output
 
 #: s an emulator with --exit-when-host-leaves waits for a host's loop before it exits (code 1)
@@ -322,6 +322,11 @@ def cmd_hil(args) -> int:
                          "--duration 20 --arm")
     if in_process and any(a == "--backend" or a.startswith("--backend=") for a in rest):
         raise UsageError("hil can: the daemon's --backend is can://virtual/CHANNEL here; leave it out")
+    if in_process:     # the daemon's flags, before the emulator starts (their values: at its start)
+        try:
+            tdfh_cli.build_parser("run").parse_args(["run", *rest])
+        except UsageError as e:
+            raise UsageError(f"hil can: the daemon's arguments (after --): {e}") from None
     if args.summary_json:
         writable_file(args.summary_json, "--summary-json")
     cfg, emu = build(args, faults)
@@ -349,7 +354,8 @@ def cmd_hil(args) -> int:
         emu.stop_requested = True
         t.join(timeout=10)
         emu.close()
-    _emit(args, box.get("summary") or emu.summary())
+    if rc != EXIT_USAGE:   # a refused start (bad input) leaves nothing behind: no summary
+        _emit(args, box.get("summary") or emu.summary())
     return rc
 
 

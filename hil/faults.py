@@ -84,6 +84,8 @@ def load_schedule(path: str) -> list[Fault]:
             data = tomllib.load(f)
     except FileNotFoundError:
         raise FaultSpecError(f"--schedule: {path}: no such file") from None
+    except IsADirectoryError:
+        raise FaultSpecError(f"--schedule: '{path}' is a folder, not a file") from None
     except tomllib.TOMLDecodeError as e:
         raise FaultSpecError(f"--schedule: {path}: TOML syntax error: {e}") from None
     except OSError as e:

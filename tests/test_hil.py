@@ -335,10 +335,15 @@ def test_emulator_bad_input_exits_2(tmp_path):
             (["can", "--interface", "nosuch"], "unknown python-can interface"),
             (["can", "--interface", "socketcan", "--", "--arm"], "for --interface virtual only"),
             (["serial", "--link", str(tmp_path / "x.pty"), "--wait-for-host", "0"], "--wait-for-host: 0.0"),
-            (["can", "--wait-for-host", "5", "--", "--arm"], "starts its own daemon")):
+            (["can", "--wait-for-host", "5", "--", "--arm"], "starts its own daemon"),
+            (["serial", "--link", str(tmp_path / "x.pty"), "--schedule", str(tmp_path)],
+             f"--schedule: '{tmp_path}' is a folder, not a file"),
+            (["can", "--", "--arm", "--bogus"], "the daemon's arguments (after --): unrecognized arguments: --bogus"),
+            (["can", "--", "--arm", "--case", "9"], "--case: '9' is not a disturbance case")):
         r = subprocess.run([PY, "-m", "hil", *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert r.stdout == "", (args, r.stdout)        # a refused start: no summary
 
 
 def test_schedule_file_and_duration(tmp_path):
