@@ -120,8 +120,8 @@ def cmd_tune(args) -> int:
     config.validate_config(_parse(text), source="tune output")   # the file is a valid config
     kept = [write_output(out, text + "\n")]
     if report:
-        kept.append(write_output(report, json.dumps({"meta": res.meta, "best": res.best, "history": res.history},
-                                        indent=1, allow_nan=False) + "\n"))
+        doc = {"meta": res.meta, "best": res.best, "history": res.history}
+        kept.append(write_output(report, json.dumps(doc, indent=1, allow_nan=False) + "\n"))
     summary = {"meta": res.meta, "best": {k: _brief(v) for k, v in res.best.items()}, "out": str(out)}
     wrote = f"wrote {out}" + (f" and {report}" if report else "") + previous_note(kept)
     if args.json:
