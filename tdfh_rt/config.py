@@ -630,8 +630,8 @@ def config_only(data: dict, source: str = "") -> Config:
     which is refused here (it would be ignored: the run would fly another scenario)."""
     if "scenario" in data:
         where = f"{source}: " if source else ""
-        raise ConfigError([f"{where}[scenario]: this is a scenario file, not a config: give it with "
-                           "--scenario FILE (a config file holds config sections only)"])
+        raise ConfigError([f"{where}[scenario]: this is a scenario file, not a config (a config file "
+                           "holds config sections only; run and sim take a scenario with --scenario FILE)"])
     return validate_config(data, source=source)
 
 

@@ -178,7 +178,8 @@ def test_a_config_file_is_valid_on_its_own_and_is_not_a_scenario_file(tmp_path):
             (["sim", "--case", "1", "--config", bad], f"{bad}: actuation.rotor_lag: Input should be greater"),
             (["run", "--lockstep", "--no-log", "--duration", "1", "--config", bad], "actuation.rotor_lag"),
             (["sim", "--case", "1", "--config", scen], f"{scen}: [scenario]: this is a scenario file, "
-             "not a config: give it with --scenario FILE"),
+             "not a config (a config file holds config sections only; run and sim take a scenario "
+             "with --scenario FILE)"),
             (["run", "--lockstep", "--no-log", "--duration", "1", "--config", scen], "--scenario FILE")):
         r = subprocess.run([sys.executable, "-m", "tdfh_rt", *map(str, args)], capture_output=True,
                            text=True, timeout=60, cwd=tmp_path)

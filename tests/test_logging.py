@@ -13,7 +13,7 @@ import orjson
 import pytest
 from mcap.reader import make_reader
 
-from tdfh_rt import ipc
+from tdfh_rt import config, ipc
 from tdfh_rt.sidecar.mcaplog import FLAG_NULLS, McapLogger, rotate
 
 
@@ -204,7 +204,6 @@ def test_verify_in_two_processes_gives_the_one_process_answer(run20, tmp_path, m
 def test_the_controller_snapshot_that_proves_the_split():
     """Two controllers with equal snapshots step alike; one ulp in a state or another phase of the
     output average makes the snapshots differ."""
-    from tdfh_rt import config
     from tdfh_rt.controllers import make_controller
     from tdfh_rt.logs.reader import _snapshot
     cfg, _ = config.load(None, "paper")
@@ -266,6 +265,12 @@ def test_what_if(run20, tmp_path):
     r = tdfh("replay", str(path), "--config", str(cfgf))
     assert r.returncode == 0, r.stderr
     assert "what-if: ffc -> ffc with" in r.stdout and "closed-loop re-simulation" in r.stdout
+    # the what-if config is held to run's rule: valid on its own, and not a scenario file
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[actuation]\nrotor_lag = -1.0\n")
+    for f, needle in ((bad, "actuation.rotor_lag"), (config.SCENARIO_DIR / "paper.toml", "this is a scenario file")):
+        r = tdfh("replay", str(path), "--config", str(f))
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_replay_backend_feeds_the_loop(run20, tmp_path):
@@ -478,7 +483,6 @@ class _Losing:
 def _logged_run(path, *, late_at_s=(), lose=()):
     """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes or lost
     records injected; the tuned output average on, so the controller carries history."""
-    from tdfh_rt import config
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import loop_settings, make_controller

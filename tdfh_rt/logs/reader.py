@@ -19,7 +19,7 @@ from pathlib import Path
 
 import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
 
-from tdfh_rt.config import ConfigError, ScenarioConfig, deep_merge, read_toml, validate_config
+from tdfh_rt.config import ConfigError, ScenarioConfig, config_only, deep_merge, read_toml, validate_config
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
@@ -807,8 +807,9 @@ def what_if(path, controller: str | None = None, config_file: str | None = None)
     base_name = log.config["controller"]
     new_cfg = cfg
     if config_file:
-        new_cfg = validate_config(deep_merge(cfg.model_dump(mode="json"), read_toml(config_file)),
-                                  source=str(config_file))
+        file_data = read_toml(config_file)
+        config_only(file_data, source=str(config_file))   # valid on its own, as for run and sim
+        new_cfg = validate_config(deep_merge(cfg.model_dump(mode="json"), file_data), source=str(config_file))
     new_name = controller or base_name
     ctrl = make_controller(new_name, new_cfg)
     sq = [0.0, 0.0]
