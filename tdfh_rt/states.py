@@ -86,6 +86,10 @@ def state_name(state: int) -> str:
     return STATE_NAMES[state] if 0 <= state < len(STATE_NAMES) else f"state {state}"
 
 
-def refusal_text(reason: int) -> str:
-    """The operator's text of a refusal code (a code no reason has is named by its number)."""
+def refusal_text(reason: int, detail: int = 0, x1: float = 0.0, x2: float = 0.0) -> str:
+    """The operator's text of a refusal code (a code no reason has is named by its number), with
+    the ack's detail where the reason has one (REFUSED_NOT_READY: the check and the angles)."""
+    if reason == REFUSED_NOT_READY and 0 < detail < len(FAILSAFE_REASONS):
+        return (f"the body is not ready to arm: {FAILSAFE_REASONS[detail]} (theta {x1:.3f} rad, "
+                f"psi {x2:.3f} rad), so arming would latch FAILSAFE at once; see 'tdfh-rt ctl status'")
     return REFUSAL_REASONS.get(reason) or f"refused (reason code {reason})"

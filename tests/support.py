@@ -100,7 +100,7 @@ class ScriptMailbox:
             return code
         return 0
 
-    def ack(self, result, reason):
+    def ack(self, result, reason, detail=0, x1=0.0, x2=0.0):
         self.acks.append((self.k, result, reason))
 
 

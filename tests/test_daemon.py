@@ -252,7 +252,8 @@ def test_an_arm_that_would_trip_at_once_is_refused_with_its_reason(tmp_path):
         wait_for(lambda: (status(sock) or {}).get("theta", 0.0) < -1.3, what="the body below -1.3 rad")
         r = ctl(sock, "arm")
         assert r.returncode == EXIT_REFUSED, r.stderr
-        assert "not ready to arm" in r.stderr and "would latch FAILSAFE" in r.stderr
+        assert "the body is not ready to arm: theta out of range (theta -1." in r.stderr, r.stderr
+        assert "would latch FAILSAFE" in r.stderr
         assert status(sock)["state"] == "DISARMED"
         summary = stopped(p, sock)
     finally:

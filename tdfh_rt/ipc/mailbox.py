@@ -118,15 +118,21 @@ class Mailbox(SharedBlock):
         self.code = code
         return code
 
-    def ack(self, result: int = ACK_OK, reason: int = REASON_NONE) -> None:
-        """Answer the command last returned by ``poll``. Real-time side: three integer stores.
+    def ack(self, result: int = ACK_OK, reason: int = REASON_NONE, detail: int = 0,
+            x1: float = 0.0, x2: float = 0.0) -> None:
+        """Answer the command last returned by ``poll``. Real-time side: six word stores.
 
-        ``result`` 0 (ACK_OK) accepts; nonzero refuses, with ``reason`` one of the REFUSED_* codes.
+        ``result`` 0 (ACK_OK) accepts; nonzero refuses, with ``reason`` one of the REFUSED_* codes;
+        ``detail`` and ``x1``, ``x2`` say more where the reason has them (REFUSED_NOT_READY: the
+        failsafe check's code, ``states.FAILSAFE_CODE``, and the sample's theta and psi).
         """
-        u = self._u            # [16] ack seq, [17] result, [18] reason
+        u = self._u            # [16] ack seq, [17] result, [18] reason, [19] detail; f[20], f[21]
         u[17] = result
         u[18] = reason
-        u[16] = self._seen  # publish after result and reason
+        u[19] = detail
+        self._f[20] = x1
+        self._f[21] = x2
+        u[16] = self._seen  # publish after result, reason and detail
 
     # ---------------------------------------------------------------- sidecar side
 
@@ -165,7 +171,7 @@ class Mailbox(SharedBlock):
                     reason = u[18]
                     if result == ACK_OK:
                         return True, ""
-                    return False, refusal_text(reason)
+                    return False, refusal_text(reason, u[19], f[20], f[21])
                 if time.monotonic_ns() >= deadline:
                     return False, "no answer from the loop"
                 time.sleep(0.001)

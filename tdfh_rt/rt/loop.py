@@ -23,12 +23,12 @@ from tdfh_rt.ipc.layout import (FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFIN
                                 FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG)
 from tdfh_rt.ipc.mailbox import ARM, DISARM, MODE, SELECT, SET_GAIN, STOP
 from tdfh_rt.rt.timing import LatencyHist
-from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, MODE_HOLD, MODE_NAMES,
-                            MODE_SCENARIO, MODE_SETPOINT, OPERATOR, REFUSED_ARMED, REFUSED_BAD_GAIN,
-                            REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,
-                            REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET, REFUSED_NOT_DISARMED,
-                            REFUSED_NOT_READY,
-                            REFUSED_UNKNOWN_COMMAND, SIDECAR, STATE_NAMES)
+from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, FAILSAFE_CODE, MODE_HOLD,
+                            MODE_NAMES, MODE_SCENARIO, MODE_SETPOINT, OPERATOR, REFUSED_ARMED,
+                            REFUSED_BAD_GAIN, REFUSED_BAD_MODE, REFUSED_BAD_SELECTION,
+                            REFUSED_BAD_SETPOINT, REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET,
+                            REFUSED_NOT_DISARMED, REFUSED_NOT_READY, REFUSED_UNKNOWN_COMMAND, SIDECAR,
+                            STATE_NAMES)
 
 
 @dataclass(frozen=True, slots=True)
@@ -536,14 +536,15 @@ class Loop:
         """A mailbox command (rare path): apply it and acknowledge."""
         mb = self.mailbox
         sup = self.sup
-        reason = 0
+        reason = detail = 0
+        x1 = x2 = 0.0
         if code == ARM:
             s = self.backend.sample
             blocker = "" if sup.state != DISARMED or sup.arm_lock else \
                 sup.arm_blocker(s.theta, s.psi, s.valid, s.estop, s.watchdog)
             why = "" if blocker else sup.arm(k)
             if blocker:
-                reason = REFUSED_NOT_READY
+                reason, detail, x1, x2 = REFUSED_NOT_READY, FAILSAFE_CODE[blocker], s.theta, s.psi
                 sup.note(k, "arm refused", f"{blocker}: theta {s.theta:.3f} rad, psi {s.psi:.3f} rad")
             elif why:
                 reason = (REFUSED_MCU_RESET if sup.arm_lock else
@@ -562,7 +563,7 @@ class Loop:
             reason = self._set_gain(int(mb.mode), float(mb.arg1))
         else:
             reason = REFUSED_UNKNOWN_COMMAND
-        mb.ack(1 if reason else 0, reason)
+        mb.ack(1 if reason else 0, reason, detail, x1, x2)
 
     def _select(self, index: int, case: float) -> int:
         """SELECT: the scenario (an index into ``choices``) and disturbance case of the next arm.
