@@ -149,6 +149,22 @@ def test_a_missing_key_file_runs_telemetry_only(tmp_path):
     assert any(m.get_type() == "ATTITUDE" for m in gcs.drain(0.5))
 
 
+def test_a_rate_of_0_sends_none_of_that_message(tmp_path):
+    """named_value_hz = 0 is off (docs/telemetry.md): not one NAMED_VALUE_FLOAT, not even at the
+    start (a burst of the five values went out before), while ATTITUDE streams."""
+    gcs = Peer()
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[telemetry]\nnamed_value_hz = 0\nattitude_hz = 20\n")
+    r = tdfh("run", "--config", str(cfg), "--lockstep", "--duration", "2", "--no-log", "--json",
+             "--mavlink", f"udpout:127.0.0.1:{gcs.port}", "--ctl-socket", str(tmp_path / "c.sock"))
+    assert r.returncode == 0, r.stderr
+    tel = json.loads(r.stdout)["telemetry"]
+    got = gcs.drain(0.5)
+    assert tel["named_values"] == 0 and tel["attitudes"] > 0
+    assert not [m for m in got if m.get_type() == "NAMED_VALUE_FLOAT"]
+    assert any(m.get_type() == "ATTITUDE" for m in got)
+
+
 # ------------------------------------------------------------------------------ the ground station
 
 class Peer:

@@ -182,7 +182,7 @@ class MavlinkTelemetry:
         self._sys_every = 1.0 / sys_status_hz
         now = time.monotonic()
         self._next_att = now
-        self._next_named = now
+        self._next_named = now if named_value_hz > 0 else math.inf   # 0 Hz: never, not once
         self._next_sys = now
         self._next_hb = now
         self._next_ts_save = now + 60.0
