@@ -237,22 +237,22 @@ def test_ctl_drives_a_real_time_run(tmp_path):
 
 
 def test_an_arm_that_would_trip_at_once_is_refused_with_its_reason(tmp_path):
-    """Disarmed in the air, the simulated body of the paper scenario (no stops) falls beyond the
-    safety range. An arm then would latch FAILSAFE on its first tick: the loop refuses it instead
-    (ctl exits 4, the reason given), stays DISARMED, logs the check that failed with the angles,
-    and the run ends cleanly. Through the real daemon and ctl."""
+    """An arm that the last sample would trip on its first tick is refused instead (ctl exits 4,
+    the check and the angles named), the run stays DISARMED and logs it, and it ends cleanly. The
+    sensor reads theta 1.5 rad from 1 s of ACTIVE time on (sim:// fault=range@1), beyond
+    safety.theta_max: FAILSAFE, disarm, then the arm. As a service (INVOCATION_ID set), so that the
+    FAILSAFE does not end the run. Through the real daemon and ctl."""
     sock = tmp_path / "ctl.sock"
-    p = start("run", "--lockstep", "--no-auto-arm", "--duration", "100000", "--quiet", "--json",
-              "--ctl-socket", str(sock), env=clean_env())
+    p = start("run", "--lockstep", "--backend", "sim://?fault=range@1", "--duration", "100000",
+              "--quiet", "--json", "--ctl-socket", str(sock), env=clean_env(INVOCATION_ID="0123"))
     try:
         wait_for(lambda: sock.exists() and status(sock), what="the control socket")
         assert ctl(sock, "arm").returncode == 0
-        wait_for(lambda: (status(sock) or {}).get("state") == "ACTIVE", what="ACTIVE")
+        wait_for(lambda: (status(sock) or {}).get("state") == "FAILSAFE", what="FAILSAFE")
         assert ctl(sock, "disarm").returncode == 0
-        wait_for(lambda: (status(sock) or {}).get("theta", 0.0) < -1.3, what="the body below -1.3 rad")
         r = ctl(sock, "arm")
         assert r.returncode == EXIT_REFUSED, r.stderr
-        assert "the body is not ready to arm: theta out of range (theta -1." in r.stderr, r.stderr
+        assert "the body is not ready to arm: theta out of range (theta 1.500 rad, psi " in r.stderr, r.stderr
         assert "would latch FAILSAFE" in r.stderr
         assert status(sock)["state"] == "DISARMED"
         summary = stopped(p, sock)
@@ -261,8 +261,36 @@ def test_an_arm_that_would_trip_at_once_is_refused_with_its_reason(tmp_path):
             p.kill()
     assert summary["final_state"] == "DISARMED" and summary["failsafe_reason"] == ""
     refused = [e["detail"] for e in summary["events"] if e["kind"] == "arm refused"]
-    assert len(refused) == 1 and refused[0].startswith("theta out of range: theta -1."), refused
+    assert refused == [refused[0]] and refused[0].startswith("theta out of range: theta 1.500 rad"), refused
     assert [e["detail"] for e in summary["events"] if e["kind"] == "state"] == ["ARMING", "ACTIVE", "DISARMED"]
+
+
+def test_a_body_disarmed_in_the_air_rests_on_its_stop_and_arms_again(tmp_path):
+    """The paper scenario flies without end stops (its idealization); outside ACTIVE the simulated
+    plant has them, so a body disarmed in the air falls onto its lower stop, as on the bench,
+    instead of swinging past it, and the next arm flies again."""
+    sock = tmp_path / "ctl.sock"
+    p = start("run", "--lockstep", "--no-auto-arm", "--duration", "100000", "--quiet", "--json",
+              "--ctl-socket", str(sock), env=clean_env())
+    try:
+        wait_for(lambda: sock.exists() and status(sock), what="the control socket")
+        assert ctl(sock, "arm").returncode == 0
+        wait_for(lambda: (status(sock) or {}).get("state") == "ACTIVE", what="ACTIVE")
+        assert ctl(sock, "mode", "setpoint", "0.3", "0").returncode == 0
+        wait_for(lambda: (status(sock) or {}).get("theta", -1.0) > 0.2, what="the body up at 0.3 rad")
+        assert ctl(sock, "disarm").returncode == 0
+        rest = wait_for(lambda: (st := status(sock)) and st["theta"] == -0.9 and st, what="the body on its stop")
+        assert rest["state"] == "DISARMED"
+        r = ctl(sock, "arm")
+        assert r.returncode == 0, r.stderr
+        wait_for(lambda: (status(sock) or {}).get("state") == "ACTIVE", what="ACTIVE again")
+        assert ctl(sock, "disarm").returncode == 0
+        summary = stopped(p, sock)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    states = [e["detail"] for e in summary["events"] if e["kind"] == "state"]
+    assert states == ["ARMING", "ACTIVE", "DISARMED", "ARMING", "ACTIVE", "DISARMED"], states
 
 
 def test_sigint_is_an_operator_stop_and_the_zero_command_goes_out(tmp_path):

@@ -3,7 +3,10 @@
 Takes the query options ``actuation=ideal|realistic``, ``seed=N`` and ``fault=KIND@SECONDS``
 (repeatable, seconds of ACTIVE time); gives the backend interface over the simulated bench, its plant
 held at the scenario's initial state until the first ACTIVE tick, so a lockstep run and ``tdfh-rt
-sim`` start identically. The fault kinds are in docs/daemon.md (section "Failsafe triggers").
+sim`` start identically. Outside ACTIVE (motors at zero: disarmed, arming, failsafe) the plant has
+its pitch end stops even where the scenario flies without them (the paper's idealization), so a
+body disarmed in the air comes to rest on its lower stop, as on the bench, and can be armed again.
+The fault kinds are in docs/daemon.md (section "Failsafe triggers").
 """
 
 from __future__ import annotations
@@ -75,7 +78,9 @@ class SimBackend(Backend):
         return cls(cfg, scenario, seed=seed, faults=faults)
 
     def on_state(self, state: int) -> None:
-        """Start the plant on the first ACTIVE tick. Lifecycle side (rare)."""
+        """Start the plant on the first ACTIVE tick; the end stops as the config says while ACTIVE,
+        always outside it. Lifecycle side (rare)."""
+        self.bench.plant.stops = self.cfg.plant.stops or state != ACTIVE
         if state == ACTIVE and not self.started:
             self.bench.reset()
             self.started = True
