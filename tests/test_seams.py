@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import pwd
+import re
 import shutil
 import signal
 import socket
@@ -85,10 +86,10 @@ def gone(pid):
 
 # ============================================================================ 1. sidecar liveness
 
-def _active_run(tmp_path, *extra, backend=None, name="run"):
+def _active_run(tmp_path, *extra, backend=None, name="run", as_json=True):
     sock = tmp_path / f"{name}.sock"
-    args = ["run", "--duration", "0", "--quiet", "--json", "--ctl-socket", str(sock),
-            "--log", str(tmp_path / f"{name}.mcap"), *extra]
+    args = ["run", "--duration", "0", "--quiet", *(["--json"] if as_json else []), "--ctl-socket",
+            str(sock), "--log", str(tmp_path / f"{name}.mcap"), *extra]
     if backend:
         args += ["--backend", backend]
     p = start(*args)
@@ -140,6 +141,22 @@ def test_sigkill_of_the_sidecar_latches_failsafe_and_the_log_recovers(tmp_path):
     assert events[-1]["kind"] == "end" and "no clean end" in events[-1]["detail"]
     r = tdfh("replay", str(fixed), "--verify")
     assert r.returncode == 0 and "no clean end" in r.stdout
+
+
+def test_the_text_summary_of_a_lost_sidecar_names_the_losses_and_the_zero_command(tmp_path):
+    """Without --json, a person reads: the records lost with the sidecar, when the zero command went
+    out after the loss, and the unfinished log once (it was printed twice, as an event and as the
+    log's line)."""
+    p, _, st_ = _active_run(tmp_path, as_json=False)
+    time.sleep(0.5)
+    os.kill(st_["sidecar_pid"], signal.SIGKILL)
+    out, err = finish(p)
+    assert p.returncode == 3, err
+    text = out + err
+    assert re.search(r"records dropped 0, lost [1-9]\d* \(never drained: the sidecar was lost\)", text), text
+    assert re.search(r"sidecar lost \(killed by SIGKILL\): the zero command went out \d+\.\d{3} ms after "
+                     "the loss was noticed", text), text
+    assert text.count("the file is unfinished") == 1, text
 
 
 def test_a_stopped_sidecar_counts_as_lost_and_is_reaped(tmp_path):

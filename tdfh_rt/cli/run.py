@@ -295,7 +295,13 @@ def format_summary(s: dict) -> str:
              + f", {s['active_ticks']} active ticks of {s['ticks']}",
              f"ISE theta {f(s['ise_theta'])}  psi {f(s['ise_psi'])}",
              f"overruns {lp['overruns']}, missed > 1 ms {lp['missed_gt_1ms']}, records dropped "
-             f"{s['records']['dropped']}"]
+             f"{s['records']['dropped']}" + (f", lost {s['records']['lost']} (never drained: the sidecar "
+                                             "was lost)" if s["records"].get("lost") else "")]
+    side = s.get("sidecar") or {}
+    if side.get("lost") and side.get("zero_command_ns") and side.get("detected_ns"):
+        lines.append(f"sidecar lost ({side['lost']}): the zero command went out "
+                     f"{(side['zero_command_ns'] - side['detected_ns']) / 1e6:.3f} ms after the loss "
+                     "was noticed")
     for key in ("wake_lateness_us", "compute_us", "completion_us", "sample_age_us"):
         v = lp[key]
         lines.append(f"{key:<17} p50 {v['p50']:8.1f}  p99 {v['p99']:8.1f}  p99.9 {v['p999']:8.1f}  "
@@ -304,11 +310,11 @@ def format_summary(s: dict) -> str:
         lines.append(f"  (device-paced: wake lateness is frame arrival -> loop wake; "
                      f"{lp.get('frame_timeouts', 0)} wait(s) ended without a frame and are counted "
                      "apart, in missed > 1 ms)")
+    lg = s.get("log") or {}
     for e in s["events"]:
-        if e["kind"] in ("failsafe", "log"):
+        if e["kind"] == "failsafe" or (e["kind"] == "log" and e["detail"] != lg.get("stopped")):
             lines.append(f"{e['kind']} {event_when(e)}: {e['detail']}")
-    if s.get("log"):
-        lg = s["log"]
+    if lg:
         lines.append(f"log {lg.get('path')}: " + (lg["stopped"] if lg.get("stopped") else
                      f"{lg.get('messages')} ticks, {lg.get('bytes', 0) / 1e6:.1f} MB"))
     return "\n".join(lines)
