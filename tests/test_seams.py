@@ -18,9 +18,11 @@ import shutil
 import signal
 import socket
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -312,6 +314,31 @@ def test_run_then_ctl_arm_with_no_flags(shared_tmp, xdg):
             p.kill()
     assert p.returncode == 0, err
     assert not (folder / "ctl.sock").exists()
+
+
+def test_ctl_to_a_daemon_that_hangs_up_says_so(tmp_path):
+    """A daemon shutting down accepts a connection and closes it (or resets it) unanswered: ctl says
+    that, exit 2, not 'Broken pipe'. The peer is a real Unix socket that hangs up at once."""
+    path = tmp_path / "gone.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(path))
+    srv.listen(8)
+
+    def hang_up():
+        for _ in range(2):
+            c, _ = srv.accept()
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # a reset
+            c.close()
+    t = threading.Thread(target=hang_up, daemon=True)
+    t.start()
+    try:
+        for _ in range(2):
+            r = tdfh("ctl", "--socket", str(path), "--timeout", "5", "status")
+            assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+            assert f"the daemon at '{path}' closed the connection without a reply (it is shutting down?)" \
+                in r.stderr, r.stderr
+    finally:
+        srv.close()
 
 
 def test_ctl_answers_at_once_when_no_run_would_serve_its_socket(tmp_path):

@@ -76,13 +76,15 @@ def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0)
                 buf += chunk
         except TimeoutError:
             raise CtlError(f"no answer from the daemon at '{path}' within {timeout:g} s") from None
+        except (BrokenPipeError, ConnectionResetError):
+            raise CtlError(_closed(path)) from None
         except OSError as e:
             raise CtlError(f"connection to '{path}' failed: {e.strerror or e}") from None
     finally:
         s.close()
     line = buf.split(b"\n", 1)[0]
     if not line:
-        raise CtlError(f"the daemon at '{path}' closed the connection without a reply")
+        raise CtlError(_closed(path))
     try:
         reply = json.loads(line)
     except ValueError:
@@ -90,6 +92,10 @@ def request(path: str, obj: dict, timeout: float = 5.0, wait_start: float = 0.0)
     if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
         raise CtlError(f"the daemon at '{path}' sent an unexpected reply: {line[:200]!r}")
     return reply
+
+
+def _closed(path: str) -> str:
+    return f"the daemon at '{path}' closed the connection without a reply (it is shutting down?)"
 
 
 def _not_a_socket(path: str) -> str | None:
