@@ -11,7 +11,7 @@ EXIT_INTERNAL = 1        # an internal error (a bug): the only failure without a
 EXIT_USAGE = 2           # bad input, or a start refused before the first tick
 EXIT_FAILSAFE = 3        # run: the run ended in FAILSAFE
 EXIT_REFUSED = 4         # ctl: the daemon refused the request (the reason goes to stderr)
-EXIT_FAILED = 5          # calibrate/check: a procedure was aborted or a check failed
+EXIT_FAILED = 5          # calibrate/check: a procedure was aborted or a check failed; tune: no design
 EXIT_INTERRUPTED = 130   # Ctrl-C
 
 

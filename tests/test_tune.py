@@ -319,6 +319,20 @@ def test_tune_command_writes_a_config_and_reports(tmp_path):
     assert r2.returncode == 0 and r2.stdout.strip() == "OK"
 
 
+def test_tune_that_finds_no_design_writes_no_preset_and_exits_5(tmp_path):
+    """A search with no feasible design (a tiny budget on 10 s runs) has no preset to write: the
+    file is not written (an earlier one stays as it was), the report still is, exit 5."""
+    out, rep = tmp_path / "tuned.toml", tmp_path / "tune.json"
+    out.write_text("# my earlier preset\n")
+    r = tdfh("tune", "--controller", "ffc", "--budget", "4", "--popsize", "4", "--duration", "10",
+             "--jobs", "1", "--no-progress", "--out", str(out), "--report", str(rep))
+    assert r.returncode == 5, r.stderr
+    assert f"not written: {out} (no design); wrote {rep}" in r.stdout
+    assert "error: no feasible design found for ffc within the budget" in r.stderr
+    assert out.read_text() == "# my earlier preset\n" and not (tmp_path / "tuned.toml.bak").exists()
+    assert not json.loads(rep.read_text())["best"].get("ffc")
+
+
 @pytest.mark.parametrize("args,needle", [
     (["--budget", "3"], "--budget: 3 (allowed: --popsize (32) to 10000000)"),
     (["--popsize", "2"], "--popsize: 2"),

@@ -12,7 +12,7 @@ import tomllib
 
 from tdfh_rt.cli.options import actuation_overrides
 from tdfh_rt.cli.identify import register_identify_study
-from tdfh_rt.errors import EXIT_OK, UsageError
+from tdfh_rt.errors import EXIT_FAILED, EXIT_OK, UsageError
 from tdfh_rt.fileio import backups_since, previous_note, writable_dir, writable_file, write_output
 
 #: tune's default: the smallest budget whose designs reach every target the shipped presets reach
@@ -118,12 +118,16 @@ def cmd_tune(args) -> int:
     text = result_toml(res)
     from tdfh_rt import config   # lazy: pydantic kept off --help
     config.validate_config(_parse(text), source="tune output")   # the file is a valid config
-    kept = [write_output(out, text + "\n")]
+    # nothing found: no preset to write (it would hold no design); the report still shows the search
+    none = len(missing) == len(kinds)
+    kept = [] if none else [write_output(out, text + "\n")]
     if report:
         doc = {"meta": res.meta, "best": res.best, "history": res.history}
         kept.append(write_output(report, json.dumps(doc, indent=1, allow_nan=False) + "\n"))
-    summary = {"meta": res.meta, "best": {k: _brief(v) for k, v in res.best.items()}, "out": str(out)}
-    wrote = f"wrote {out}" + (f" and {report}" if report else "") + previous_note(kept)
+    summary = {"meta": res.meta, "best": {k: _brief(v) for k, v in res.best.items()},
+               "out": None if none else str(out)}
+    wrote = (f"not written: {out} (no design)" + (f"; wrote {report}" if report else "") if none else
+             f"wrote {out}" + (f" and {report}" if report else "")) + previous_note(kept)
     if args.json:
         json.dump(summary, sys.stdout, indent=1, allow_nan=False)
         sys.stdout.write("\n")
@@ -133,9 +137,9 @@ def cmd_tune(args) -> int:
         print(_tune_table(res))
         print(wrote)
     if missing:
-        print(f"warning: no feasible design found for {', '.join(missing)} within the budget; "
-              "raise --budget or widen the ranges", file=sys.stderr)
-    return EXIT_OK
+        print(f"{'error' if none else 'warning'}: no feasible design found for {', '.join(missing)} "
+              "within the budget; raise --budget or widen the ranges", file=sys.stderr)
+    return EXIT_FAILED if none else EXIT_OK
 
 
 def _output_average(args, cfg) -> int:
