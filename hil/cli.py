@@ -6,6 +6,7 @@ message. Examples and options: docs/hil.md."""
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import signal
@@ -220,7 +221,6 @@ def claim_link(link: str) -> None:
     emulator on the same --link is refused (exit 2) instead of taking the link over, and removing it
     when it exits, from under the first one's daemon. The kernel releases the lock when the process
     ends, however it ends; the file stays, empty of meaning (a later emulator takes it)."""
-    import fcntl
     path = os.path.join(os.path.dirname(os.path.abspath(link)), f".{os.path.basename(link)}.lock")
     while True:
         try:
