@@ -353,8 +353,8 @@ def test_check_motors_stops_at_once_on_enter_or_the_inputs_end(tmp_path, cfgfile
     op.answer("e-stop in reach", "props off")
     op.answer("Spin the MAIN", "yes")
     op.expect("MAIN (pitch) rotor at 900 us")
+    time.sleep(0.5)             # the rotor spins a while, then the stop
     if how == "enter":
-        time.sleep(0.5)
         op.type("")
     rc, out, _ = op.finish()
     s = emu.stop()
