@@ -135,6 +135,7 @@ def test_study_command(tmp_path):
              "--duration", "0.5", "--no-progress", "--jobs", "1", "--out", str(tmp_path / "s"))
     assert r.returncode == 0, r.stderr
     assert "| lqr-tuned |" in r.stdout
+    assert "held: over the whole 0.5 s run the true error" in r.stdout   # shorter than the 30 s tail
     assert (tmp_path / "s" / "table.md").exists()
 
 

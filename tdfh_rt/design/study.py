@@ -186,8 +186,11 @@ def format_table(res: dict) -> str:
                           for b in s["by_amplitude"]]
         lines.append("| " + " | ".join(cells) + " |")
     m = res["meta"]
+    # runs shorter than the tail are judged over their whole length (sim.batch: tail_start >= 0)
+    over = (f"over the last {m['tail']:g} s" if m["duration"] > m["tail"] else
+            f"over the whole {m['duration']:g} s run")
     lines += ["", f"stayed stable: no divergence and the linearized sampled loop at the run's plant is "
-              f"stable with phi frozen at -A, 0, +A; held: over the last {m['tail']:g} s the true error "
+              f"stable with phi frozen at -A, 0, +A; held: {over} the true error "
               f"stayed below {TAIL_ERR_MAX} rad on both axes with the command saturated less than "
               f"{100 * TAIL_SAT_MAX:.0f} % of the time."]
     return "\n".join(lines)
