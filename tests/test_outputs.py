@@ -78,7 +78,7 @@ def test_tune_out_and_report_keep_the_earlier_files(tmp_path):
     out, rep = tmp_path / "tuned.toml", tmp_path / "tune.json"
     t_out = plant_earlier(out, "# my hand-made preset\n")
     t_rep = plant_earlier(rep, "{}\n")
-    r = cmd("tune", "--budget", "4", "--popsize", "4", "--duration", "0.2", "--no-progress",
+    r = cmd("tune", "--budget", "8", "--popsize", "4", "--duration", "0.3", "--no-progress",
             "--jobs", "1", "--out", out, "--report", rep)
     assert r.returncode == 0, r.stderr
     assert "# tdfh-rt tune" in out.read_text() and "history" in json.loads(rep.read_text())
