@@ -175,6 +175,29 @@ def _chunk_of(log, offset: int):
     return None, 0
 
 
+@pytest.mark.slow  # a process per flip, seconds: the full suite's, not the fast path's
+@pytest.mark.parametrize("bit", range(8))
+def test_a_flipped_opcode_of_a_message_index_loses_no_tick(log, tmp_path, bit):
+    """Found by test_random_byte_flips: the opcode byte of a MessageIndex between two chunks, one
+    bit flipped. 7 -> 5 read its entries as a top-level message (a bogus tick, kept by recover,
+    refused by replay); 7 -> 6 read it as a chunk and the resync lost ticks. Now every tick is
+    kept and the recovered file replays bit for bit, whichever bit flips."""
+    with open(log["path"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    second = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[1]
+    offset = min(second.message_index_offsets.values())
+    data = bytearray(log["data"])
+    assert data[offset] == 7                      # the MessageIndex opcode
+    data[offset] ^= 1 << bit
+    p, out = tmp_path / "flip.mcap", tmp_path / "fixed.mcap"
+    p.write_bytes(bytes(data))
+    r = run("log", "recover", p, out)
+    clean(r, (0,))
+    got = _recovered_ticks(out)
+    assert got == log["ticks"], (len(got), len(log["ticks"]))
+    clean(run("replay", out, "--verify"), (0,))
+
+
 @pytest.mark.slow  # a real process run, seconds: the full suite's, not the fast path's
 def test_random_byte_flips(log, tmp_path):
     data = log["data"]

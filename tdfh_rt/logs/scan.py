@@ -280,6 +280,24 @@ def _resync(b, pos: int, limit: int) -> int:
     return limit
 
 
+def _next_after(b, end: int, limit: int) -> int:
+    """``end`` when a record whose own framing held (its length led within the data) is followed
+    there by one of ``_RESYNC`` that parses exactly, or by the data's end; else 0. The walk goes
+    on there rather than searching byte by byte from inside the damaged record."""
+    if end == limit:
+        return end
+    if end + 9 > limit:
+        return 0
+    op, ln = _REC.unpack_from(b, end)
+    if op not in _RESYNC or end + 9 + ln > limit:
+        return 0
+    try:
+        _exact(b, op, end + 9, end + 9 + ln)
+    except (ValueError, struct.error):
+        return 0
+    return end
+
+
 def scan(data, messages: bool = True, sink=None) -> Scan:
     """Walk ``data`` (a whole MCAP file: bytes or an mmap) and return what is intact and what is
     damaged. With ``messages=False`` (a check only) the messages of chunks whose CRC matches are not
@@ -351,6 +369,11 @@ def scan(data, messages: bool = True, sink=None) -> Scan:
             elif op == MESSAGE:
                 if ln < _MSG_HEAD.size:
                     raise ValueError("a message record is too short")
+                if s.chunks:
+                    # a chunked file has only indexes between its chunks: this is most likely a
+                    # MessageIndex whose opcode byte flipped (7 -> 5), its entries read as a message
+                    raise ValueError("a message record between chunks (a chunked file keeps every "
+                                     "message in its chunks)")
                 cid, seq, lt, pt = _MSG_HEAD.unpack_from(b, body)
                 _take(s, [(cid, seq, lt, pt, bytes(b[body + _MSG_HEAD.size:end]))], ())
             elif op == DATA_END:
@@ -363,7 +386,7 @@ def scan(data, messages: bool = True, sink=None) -> Scan:
                 pos = end
                 break
         except (ValueError, struct.error) as e:
-            nxt = _resync(data, pos, limit)
+            nxt = _next_after(data, end, limit) or _resync(data, pos, limit)
             if op == CHUNK:
                 start, stop = _span(b, body, end)
                 _damaged(s, pos, nxt - pos, f"chunk: {e}", chunk=True, start_ns=start, end_ns=stop)
