@@ -85,27 +85,14 @@ class Supervisor:
         return ""
 
     def arm_blocker(self, theta: float, psi: float, valid: bool, estop: bool, watchdog: bool) -> str:
-        """Why arming on this sample would trip at once ('' when it would not): the sensor checks of
-        ``check_sample`` that do not need the sample's age, on the last sample and the rate
-        estimate. The loop refuses an operator's arm for it. Before the first sample there is
-        nothing to judge: the first tick's checks apply. Real-time side (scalar comparisons)."""
+        """Why arming on this sample would trip at once ('' when it would not): ``check_sample``'s
+        own checks (``_sensor_fault``) but the age, on the last sample and the rate estimate. The
+        loop refuses an operator's arm for it. Before the first sample there is nothing to judge:
+        the first tick's checks apply. Real-time side (scalar comparisons)."""
         if self._fresh:
             return ""
-        if estop:
-            return ESTOP
-        if watchdog:
-            return WATCHDOG
-        if not valid:
-            return INVALID
-        if not (theta == theta and psi == psi and abs(theta) < 1e9 and abs(psi) < 1e9):
-            return NONFINITE
-        if theta < self.theta_min or theta > self.theta_max:
-            return THETA_RANGE
-        if abs(self.rate_th) > self.theta_rate_max:
-            return THETA_RATE
-        if abs(self.rate_ps) > self.psi_rate_max:
-            return PSI_RATE
-        return ""
+        finite = theta == theta and psi == psi and abs(theta) < 1e9 and abs(psi) < 1e9
+        return self._sensor_fault(theta, valid, 0, estop, watchdog, finite)
 
     def disarm(self, tick: int) -> None:
         """Back to DISARMED from any state; clears a latched failsafe. Real-time side."""
@@ -159,22 +146,35 @@ class Supervisor:
         st = self.state
         if st != ARMING and st != ACTIVE:
             return
+        why = self._sensor_fault(theta, valid, age_ns, estop, watchdog, finite)
+        if why:
+            detail = (f"{age_ns / 1e6:.1f} ms old" if why == STALE else
+                      f"{theta:.3f} rad" if why == THETA_RANGE else
+                      f"{self.rate_th:.2f} rad/s" if why == THETA_RATE else
+                      f"{self.rate_ps:.2f} rad/s" if why == PSI_RATE else "")
+            self.trip(tick, why, detail)
+
+    def _sensor_fault(self, theta: float, valid: bool, age_ns: int, estop: bool, watchdog: bool,
+                      finite: bool) -> str:
+        """The first sensor-side trigger a sample fails, in the order they latch, or ''. One copy
+        for ``check_sample`` and ``arm_blocker``. Real-time side (returns a constant)."""
         if estop:
-            self.trip(tick, ESTOP)
-        elif watchdog:
-            self.trip(tick, WATCHDOG)
-        elif age_ns > self.stale_ns:
-            self.trip(tick, STALE, f"{age_ns / 1e6:.1f} ms old")
-        elif not valid:
-            self.trip(tick, INVALID)
-        elif not finite:
-            self.trip(tick, NONFINITE)
-        elif theta < self.theta_min or theta > self.theta_max:
-            self.trip(tick, THETA_RANGE, f"{theta:.3f} rad")
-        elif abs(self.rate_th) > self.theta_rate_max:
-            self.trip(tick, THETA_RATE, f"{self.rate_th:.2f} rad/s")
-        elif abs(self.rate_ps) > self.psi_rate_max:
-            self.trip(tick, PSI_RATE, f"{self.rate_ps:.2f} rad/s")
+            return ESTOP
+        if watchdog:
+            return WATCHDOG
+        if age_ns > self.stale_ns:
+            return STALE
+        if not valid:
+            return INVALID
+        if not finite:
+            return NONFINITE
+        if theta < self.theta_min or theta > self.theta_max:
+            return THETA_RANGE
+        if abs(self.rate_th) > self.theta_rate_max:
+            return THETA_RATE
+        if abs(self.rate_ps) > self.psi_rate_max:
+            return PSI_RATE
+        return ""
 
     def check_link(self, tick: int, adv: int) -> None:
         """One new MCU sample, ``adv`` sample periods after the previous one (``adv - 1`` lost). More
