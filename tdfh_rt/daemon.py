@@ -80,6 +80,7 @@ class _Parts:
     sidecar: object = None
     loop: object = None
     rt_report: dict | None = None
+    tick: str = "python"      # lockstep: which tick ran the ACTIVE ticks (tdfh_rt.sim.burst)
 
 
 def run(plan: RunPlan) -> dict:
@@ -216,7 +217,7 @@ def _build_loop(plan: RunPlan, parts: _Parts, controller, clock, notifier, stop)
     if plan.excitation:
         refs = excitation_references(plan.excitation, plan.scen.theta0, plan.scen.psi0,
                                      plan.duration or 60.0)
-    return Loop(settings=loop_settings(cfg), scenario=plan.scen, controller=controller, backend=plan.backend,
+    loop = Loop(settings=loop_settings(cfg), scenario=plan.scen, controller=controller, backend=plan.backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg),
                 phi_of=phi_case(plan.case), clock=clock, ring=parts.ring, record=ipc.TickRecord(),
                 mailbox=parts.mailbox, notifier=notifier, duration=plan.duration, mode=plan.mode,
@@ -224,6 +225,10 @@ def _build_loop(plan: RunPlan, parts: _Parts, controller, clock, notifier, stop)
                 service=plan.service, stop=stop, references=refs, case=plan.case,
                 choices=plan.choices,
                 watch=SidecarWatch(parts.sidecar.pid, parts.ring, stall_ms=cfg.safety.sidecar_stall_ms))
+    if plan.lockstep:
+        from tdfh_rt.sim import burst  # lazy: lockstep's C tick; a real-time run never loads it
+        loop.burst, parts.tick = burst.for_loop(loop)
+    return loop
 
 
 def _shut_down(plan: RunPlan, parts: _Parts, refused: bool) -> tuple[dict, tuple]:
@@ -308,6 +313,9 @@ def _complete_summary(plan: RunPlan, parts: _Parts, summary: dict, side: dict, c
     except Exception as e:
         summary["backend_health"] = {"error": str(e)}
     summary["lockstep"] = bool(plan.lockstep)
+    if plan.lockstep:
+        b = parts.loop.burst if parts.loop is not None else None
+        summary["tick"] = {"kernel": parts.tick, "compiled_ticks": b.ticks if b is not None else 0}
     return summary
 
 

@@ -236,6 +236,24 @@ class RecordRing(SharedBlock):
         self._shm.close()
 
 
+    def addresses(self) -> tuple[int, int]:
+        """The addresses of the first slot and of the shared write count, for a compiled producer
+        (lockstep's C tick, ``tdfh_rt.sim.burst``), which publishes as ``push`` does and then hands
+        its count back in ``_w``. Valid while the ring is open; no view of the block is kept, so
+        ``close`` can unmap it. Lifecycle side."""
+        import ctypes   # lazy: only lockstep's compiled tick asks; the loop's process never else
+        view = ctypes.c_ubyte.from_buffer(self._buf, _HEADER_SIZE)
+        slots = ctypes.addressof(view)
+        del view
+        view = ctypes.c_uint64.from_buffer(self._buf, _OFF_WRITE)
+        wcount = ctypes.addressof(view)
+        del view
+        return slots, wcount
+
+    def slot_offset(self, n: int) -> int:
+        """The offset in the block of the slot of record number ``n`` (since creation)."""
+        return _HEADER_SIZE + (n & self._mask) * RECORD_SIZE
+
     # ---------------------------------------------------------------- producer (real-time side)
 
     def push(self, rec: TickRecord) -> bool:

@@ -123,6 +123,9 @@ class Loop:
         self.t_end = 0.0
         self.k_active = 0
         self.error: str = ""
+        #: lockstep's compiled ticks (``tdfh_rt.sim.burst``), set by the caller; None: every tick
+        #: is this loop's own
+        self.burst = None
 
     # ------------------------------------------------------------------ lifecycle helpers (rare)
     def _activate(self, theta: float, psi: float) -> None:
@@ -244,7 +247,19 @@ class Loop:
         k = 0
         deadline = now() + period
         overran = False   # the next record carries FLAG_OVERRUN: the slots before it were skipped
+        burst = self.burst
         while True:
+            if burst is not None and sup.state == ACTIVE and not overran:
+                # lockstep: plain ACTIVE ticks in C, then this tick is the loop's own (commands,
+                # stop, the sidecar watch); the burst leaves every object as these ticks would
+                n = burst.run(k, deadline)
+                if n:
+                    k += n
+                    self.ticks = k
+                    deadline += n * period
+                    watch_left -= n
+                    if notifier is not None:
+                        notifier.progress(real_now())
             # ---- wake
             if paced:
                 got = backend.wait(stale_wait)
@@ -497,6 +512,8 @@ class Loop:
             else:
                 failsafe_ticks = 0
             deadline += period
+        if burst is not None:
+            burst.finish()
         self.send_zero()
         if rec is not None:
             self._final_record(k)

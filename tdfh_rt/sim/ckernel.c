@@ -3,7 +3,8 @@
  * bit to the Python kernel (and so to the daemon's loop). Built by tdfh_rt/sim/ckernel.py with
  * -O2 -ffp-contract=off (no fused multiply-add, no -ffast-math: nothing reassociated) and
  * -fno-builtin-sin/-cos (the very sin and cos of the C library that Python's math module calls).
- * Offline only: never loaded by the 1 kHz daemon. The arithmetic: docs/simulation.md.
+ * Offline only: never loaded by a real-time run of the daemon (run --lockstep loads it for
+ * tdfh_burst, its compiled tick, at the end of this file). The arithmetic: docs/simulation.md.
  *
  * Layout of the arrays (ckernel.py packs them; keep both in step, TDFH_ABI names the layout):
  *   p   parameters (P_* below), read only
@@ -18,9 +19,13 @@
  *         ise_psi), every tr_every-th tick, at most tr_cap rows (tr_every 0: no trace)
  * Returns 0, or -1 where Python would raise ZeroDivisionError (det == 0 with phi known).
  */
+#define _POSIX_C_SOURCE 199309L   /* clock_gettime under -std=c99 */
 #include <math.h>
+#include <stdint.h>
+#include <string.h>
+#include <time.h>
 
-#define TDFH_ABI 1
+#define TDFH_ABI 2
 
 enum {
     P_T, P_HH, P_H6, P_ML2, P_D11, P_MGL, P_BT, P_BP, P_JP, P_KTT, P_KPT, P_KPP, P_KTP,
@@ -655,4 +660,385 @@ int tdfh_batch_run(const double *p, const double *q, int is_ffc, long m, const d
     res[10] = (double)ticks; res[11] = diverged; res[12] = th; res[13] = ps; res[14] = thd;
     res[15] = psd;
     return 0;
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * The daemon's lockstep tick in C (tdfh_rt/sim/burst.py): up to n_ticks of tdfh_rt/rt/loop.py's
+ * ACTIVE tick over sim:// on the ideal bench, each with its record packed into the record ring, as
+ * Loop._run, SimBackend, Supervisor.check_sample/check_output, FFC or LQR (output average 1), Servo
+ * and pulse_us do it, the same operations in the same order. A tick that would do anything else
+ * (a sensor trigger, a broken output) is not run: the burst stops before it, leaving every state
+ * as it was, and the Python loop runs it. Offline only (lockstep has no deadline).
+ *   p     parameters (P_* above)
+ *   b     the loop's own (B_* below)
+ *   st    state (S_* above, then the BS_* below), read and written back
+ *   ls    loop integers (L_* below), read and written back
+ *   ring  the ring's first slot; mask its capacity - 1; wcount the shared write count
+ *   hist  three LatencyHist (compute, completion, sample age): HIST_LEN each, bins then max,
+ *         over_1ms and count
+ * Returns the ticks run (0 .. n_ticks).
+ */
+#define BURST_RECORD_FORMAT "<QddBBHddddddddddddddHHHdddddddddqqqqI"
+#define BURST_RECORD_SIZE 254
+#define ETA_MAX 16
+#define N_FINE 1000
+#define HIST_BINS (N_FINE + 9900 + 1)
+#define HIST_LEN (HIST_BINS + 3)
+
+enum {
+    B_CENTER_US, B_US_PER_RAD, B_SUP_TH_MIN, B_SUP_TH_MAX, B_RATE_TH_MAX, B_RATE_PS_MAX, B_SUP_A,
+    B_SUP_B, B_STATE, B_MODE,
+    B_N
+};
+enum { BS_RATE_TH = S_N, BS_RATE_PS, BS_PREV_TH, BS_PREV_PS, BS_SQ_TH, BS_SQ_PS, BS_SQ_TH_TRUE,
+       BS_SQ_PS_TRUE, BS_N };
+enum { L_K, L_K_ACTIVE, L_SEQ, L_SATURATED, L_W, L_I1, L_I2, L_N };
+
+const char *tdfh_record_format(void) { return BURST_RECORD_FORMAT; }
+int tdfh_burst_sizes(long *out) { out[0] = B_N; out[1] = BS_N; out[2] = L_N; out[3] = HIST_LEN;
+                                  out[4] = ETA_MAX; return BURST_RECORD_SIZE; }
+
+static inline int64_t now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+/* LatencyHist.add */
+static inline void hist_add(long long *h, long long v)
+{
+    if (v < 0)
+        v = 0;
+    if (v < 100000)
+        h[v / 100] += 1;
+    else if (v < 10000000)
+        h[N_FINE + (v - 100000) / 1000] += 1;
+    else
+        h[HIST_BINS - 1] += 1;
+    if (v > h[HIST_BINS])
+        h[HIST_BINS] = v;
+    if (v > 1000000)
+        h[HIST_BINS + 1] += 1;
+    h[HIST_BINS + 2] += 1;
+}
+
+/* pulse_us: NaN and U <= 0 give 800; round half to even as Python's round */
+static inline unsigned pulse_of(double u)
+{
+    if (!(u > 0.0))
+        return 800;
+    if (u > 6.0)
+        u = 6.0;
+    return (unsigned)nearbyint(800.0 + 200.0 * u);
+}
+
+#define PUT(type, v) do { type x_ = (type)(v); memcpy(o, &x_, sizeof x_); o += sizeof x_; } while (0)
+
+long tdfh_burst(const double *p, const double *b, double *st, long *ls,
+                double *eta1, double *eta2, long m1, long m2, const double *c1, const double *c2,
+                const double *seg1, const double *hold1, long n1,
+                const double *seg2, const double *hold2, long n2,
+                int which, const double *steps, long nsteps, int flags,
+                unsigned char *ring, long mask, uint64_t *wcount, long long *hist, long n_ticks)
+{
+    const double T = p[P_T], hh = p[P_HH], h6 = p[P_H6];
+    const struct plant pc = {p[P_ML2], p[P_D11], p[P_MGL], p[P_BT], p[P_BP], p[P_JP]};
+    const double ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
+    const double th_min = p[P_TH_MIN], th_max = p[P_TH_MAX], beta = p[P_BETA];
+    const double s_min = p[P_S_MIN], s_max = p[P_S_MAX], s_step = p[P_S_STEP];
+    const double c_lo = p[P_C_LO], c_hi = p[P_C_HI], lo = p[P_LO], hi = p[P_HI];
+    const double ct1 = p[P_CT1], ct2 = p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
+    const double al1 = p[P_AL1], al2 = p[P_AL2], Ta1 = p[P_TA1], Ta2 = p[P_TA2];
+    const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
+    const double la = p[P_LA], lb = p[P_LB];
+    const double *K = p + P_K10;
+    const double g1 = p[P_G1], g2 = p[P_G2], lT = p[P_LT];
+    const double center = b[B_CENTER_US], us_per_rad = b[B_US_PER_RAD];
+    const double sup_lo = b[B_SUP_TH_MIN], sup_hi = b[B_SUP_TH_MAX];
+    const double rate_th_max = b[B_RATE_TH_MAX], rate_ps_max = b[B_RATE_PS_MAX];
+    const double sa = b[B_SUP_A], sb = b[B_SUP_B];
+    const unsigned char state = (unsigned char)b[B_STATE], mode = (unsigned char)b[B_MODE];
+    const int stops = (flags & F_STOPS) != 0;
+    const int is_ffc = (flags & F_FFC) != 0;
+    const int phi_known = (flags & F_PHI_KNOWN) != 0;
+    const int ff_measured = (flags & F_FF_MEASURED) != 0;
+    long long *h_comp = hist, *h_done = hist + HIST_LEN, *h_age = hist + 2 * HIST_LEN;
+
+    double th = st[S_TH], ps = st[S_PS], thd = st[S_THD], psd = st[S_PSD];
+    double thrust1 = st[S_THRUST1], thrust2 = st[S_THRUST2], s_phi = st[S_SPHI];
+    double u_th = st[S_UTH], u_ps = st[S_UPS], u1 = st[S_U1], u2 = st[S_U2], phi = st[S_PHI];
+    double qd_th = st[S_QD_TH], qd_ps = st[S_QD_PS], prev_th = st[S_PREV_TH];
+    double prev_ps = st[S_PREV_PS], z_th = st[S_Z_TH], z_ps = st[S_Z_PS];
+    int fresh = st[S_FRESH] != 0.0;
+    double rate_th = st[BS_RATE_TH], rate_ps = st[BS_RATE_PS];
+    double sprev_th = st[BS_PREV_TH], sprev_ps = st[BS_PREV_PS];
+    double sq_th = st[BS_SQ_TH], sq_ps = st[BS_SQ_PS];
+    double sq_tht = st[BS_SQ_TH_TRUE], sq_pst = st[BS_SQ_PS_TRUE];
+    long k = ls[L_K], k_active = ls[L_K_ACTIVE], seq = ls[L_SEQ], saturated = ls[L_SATURATED];
+    uint64_t w = (uint64_t)ls[L_W];
+    long i1 = ls[L_I1], i2 = ls[L_I2];
+    double save1[ETA_MAX], save2[ETA_MAX];
+    long done = 0;
+    if (m1 + 1 > ETA_MAX || m2 + 1 > ETA_MAX)
+        n_ticks = 0;
+
+    for (; done < n_ticks; done++) {
+        int64_t t0 = now_ns();
+        /* read: the ideal bench senses the true angles */
+        double theta = th, psi = ps;
+        /* Supervisor.check_sample: the rate estimate, then the triggers (ACTIVE) */
+        if (!(theta == theta && psi == psi && fabs(theta) < 1e9 && fabs(psi) < 1e9))
+            break;
+        double n_rate_th = sa * rate_th + sb * (theta - sprev_th);
+        double n_rate_ps = sa * rate_ps + sb * (psi - sprev_ps);
+        if (theta < sup_lo || theta > sup_hi || fabs(n_rate_th) > rate_th_max ||
+            fabs(n_rate_ps) > rate_ps_max)
+            break;
+        /* control */
+        double t = (double)k_active * T;
+        double r1, r1d, r1dd, r2, r2d, r2dd;
+        long j1 = i1, j2 = i2;
+        ref_at(t, seg1, hold1, n1, &j1, &r1, &r1d, &r1dd);
+        ref_at(t, seg2, hold2, n2, &j2, &r2, &r2d, &r2dd);
+        double target = phi_of(which, t, steps, nsteps);
+        if (!(target == target))
+            target = 0.0;
+        if (target < s_min)
+            target = s_min;
+        else if (target > s_max)
+            target = s_max;
+        double d = target - s_phi;
+        if (d > s_step)
+            d = s_step;
+        else if (d < -s_step)
+            d = -s_step;
+        double n_phi = s_phi + d;
+        double e1 = theta - r1, e2 = psi - r2;
+        double v_u1, v_u2;
+        double n_qd_th = qd_th, n_qd_ps = qd_ps, n_z_th = z_th, n_z_ps = z_ps;
+        double n_prev_th = prev_th, n_prev_ps = prev_ps;
+        if (is_ffc) {
+            memcpy(save1, eta1, (size_t)(m1 + 1) * sizeof(double));
+            memcpy(save2, eta2, (size_t)(m2 + 1) * sizeof(double));
+            double top = eta1[m1];
+            double ev = -ct1 * e1 + ht1 * top;
+            for (long j = 0; j < m1; j++) {
+                ev -= c1[j] * eta1[j];
+                eta1[j] += Ta1 * eta1[j + 1];
+            }
+            eta1[m1] = top + Ta1 * (e1 - al1 * top);
+            double v1 = r1dd + ev;
+            top = eta2[m2];
+            ev = -ct2 * e2 + ht2 * top;
+            for (long j = 0; j < m2; j++) {
+                ev -= c2[j] * eta2[j];
+                eta2[j] += Ta2 * eta2[j + 1];
+            }
+            eta2[m2] = top + Ta2 * (e2 - al2 * top);
+            double v2 = r2dd + ev;
+            double c = cos(theta);
+            double w1 = f_d11 * v1 + f_mgL * c;
+            double w2 = (f_Jp + f_mL2 * c * c) * v2;
+            if (invert(p, phi_known, n_phi, w1, w2, &v_u1, &v_u2) == 0.0) {
+                memcpy(eta1, save1, (size_t)(m1 + 1) * sizeof(double));
+                memcpy(eta2, save2, (size_t)(m2 + 1) * sizeof(double));
+                break;
+            }
+        } else {
+            double pt = prev_th, pp = prev_ps;
+            if (fresh) {
+                pt = theta;
+                pp = psi;
+            }
+            n_qd_th = la * qd_th + lb * (theta - pt);
+            n_qd_ps = la * qd_ps + lb * (psi - pp);
+            n_prev_th = theta;
+            n_prev_ps = psi;
+            double ed1 = n_qd_th - r1d, ed2 = n_qd_ps - r2d;
+            double c = ff_measured ? cos(theta) : 1.0;
+            v_u1 = g1 * c - (K[0] * e1 + K[1] * e2 + K[2] * ed1 + K[3] * ed2 + K[4] * z_th +
+                             K[5] * z_ps);
+            v_u2 = g2 * c - (K[6] * e1 + K[7] * e2 + K[8] * ed1 + K[9] * ed2 + K[10] * z_th +
+                             K[11] * z_ps);
+            n_z_th = z_th + lT * e1;
+            n_z_ps = z_ps + lT * e2;
+        }
+        double o1 = clamp_out(v_u1, c_lo, c_hi), o2 = clamp_out(v_u2, c_lo, c_hi);
+        /* Supervisor.check_output */
+        if (!(o1 - o1 == 0.0 && o2 - o2 == 0.0)) {
+            if (is_ffc) {
+                memcpy(eta1, save1, (size_t)(m1 + 1) * sizeof(double));
+                memcpy(eta2, save2, (size_t)(m2 + 1) * sizeof(double));
+            }
+            break;
+        }
+        /* the tick runs: commit */
+        rate_th = n_rate_th;
+        rate_ps = n_rate_ps;
+        sprev_th = theta;
+        sprev_ps = psi;
+        i1 = j1;
+        i2 = j2;
+        s_phi = n_phi;
+        phi = n_phi;
+        if (!is_ffc) {
+            qd_th = n_qd_th;
+            qd_ps = n_qd_ps;
+            prev_th = n_prev_th;
+            prev_ps = n_prev_ps;
+            z_th = n_z_th;
+            z_ps = n_z_ps;
+            fresh = 0;
+        }
+        u1 = v_u1;
+        u2 = v_u2;
+        u_th = o1;
+        u_ps = o2;
+        unsigned pulse_mr = pulse_of(u_th), pulse_tr = pulse_of(u_ps);
+        unsigned pulse_servo = (unsigned)nearbyint(center + phi * us_per_rad);
+        int64_t t_comp = now_ns();
+        /* write: SimBackend.write -> SimBench.actuate, advance (model.Plant.step) */
+        thrust1 += beta * (u_th - thrust1);
+        thrust2 += beta * (u_ps - thrust2);
+        double sp = sin(phi);
+        double cp = cos(phi);
+        double t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2;
+        double t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2;
+        double a1, b1, a2, b2, a3, b3, a4, b4;
+        double th0 = th, ps0 = ps;
+        accel(&pc, t1, t2, th, thd, psd, &a1, &b1);
+        double th2 = th + hh * thd;
+        double thd2 = thd + hh * a1;
+        double psd2 = psd + hh * b1;
+        accel(&pc, t1, t2, th2, thd2, psd2, &a2, &b2);
+        double th3 = th + hh * thd2;
+        double thd3 = thd + hh * a2;
+        double psd3 = psd + hh * b2;
+        accel(&pc, t1, t2, th3, thd3, psd3, &a3, &b3);
+        double th4 = th + T * thd3;
+        double thd4 = thd + T * a3;
+        double psd4 = psd + T * b3;
+        accel(&pc, t1, t2, th4, thd4, psd4, &a4, &b4);
+        th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4);
+        ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4);
+        thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+        psd = psd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
+        if (stops) {
+            if (th <= th_min) {
+                th = th_min;
+                if (thd < 0.0)
+                    thd = 0.0;
+            } else if (th >= th_max) {
+                th = th_max;
+                if (thd > 0.0)
+                    thd = 0.0;
+            }
+        }
+        int64_t t_done = now_ns();
+        long long compute_ns = t_comp - t0, completion_ns = t_done - t0, age_ns = t_done - t0;
+        hist_add(h_comp, compute_ns);
+        hist_add(h_done, completion_ns);
+        hist_add(h_age, age_ns);
+        /* figures (adv = 1) */
+        sq_th += e1 * e1 * 1.0;
+        sq_ps += e2 * e2 * 1.0;
+        double et1 = th0 - r1, et2 = ps0 - r2;
+        sq_tht += et1 * et1 * 1.0;
+        sq_pst += et2 * et2 * 1.0;
+        unsigned flags_rec = (lo < u1 && u1 < hi ? 0u : 16u) | (lo < u2 && u2 < hi ? 0u : 32u);
+        if (flags_rec)
+            saturated += 1;
+        /* the record */
+        unsigned char *o = ring + (size_t)(w & (uint64_t)mask) * BURST_RECORD_SIZE;
+        double x[6];
+        if (is_ffc) {
+            x[0] = eta1[0];
+            x[1] = eta1[1];
+            x[2] = m1 > 1 ? eta1[2] : 0.0;
+            x[3] = eta2[0];
+            x[4] = eta2[1];
+            x[5] = m2 > 1 ? eta2[2] : 0.0;
+        } else {
+            x[0] = z_th;
+            x[1] = z_ps;
+            x[2] = qd_th;
+            x[3] = qd_ps;
+            x[4] = 0.0;
+            x[5] = 0.0;
+        }
+        PUT(uint64_t, k);
+        PUT(double, (double)k * T);
+        PUT(double, t);
+        PUT(uint8_t, state);
+        PUT(uint8_t, mode);
+        PUT(uint16_t, flags_rec);
+        PUT(double, theta);
+        PUT(double, psi);
+        PUT(double, r1);
+        PUT(double, r1d);
+        PUT(double, r1dd);
+        PUT(double, r2);
+        PUT(double, r2d);
+        PUT(double, r2dd);
+        PUT(double, e1);
+        PUT(double, e2);
+        PUT(double, u_th);
+        PUT(double, u_ps);
+        PUT(double, u1);
+        PUT(double, u2);
+        PUT(uint16_t, pulse_mr);
+        PUT(uint16_t, pulse_tr);
+        PUT(uint16_t, pulse_servo);
+        PUT(double, phi);
+        for (int j = 0; j < 6; j++)
+            PUT(double, x[j]);
+        PUT(double, th0);
+        PUT(double, ps0);
+        PUT(int64_t, 0);
+        PUT(int64_t, compute_ns);
+        PUT(int64_t, completion_ns);
+        PUT(int64_t, age_ns);
+        PUT(uint32_t, (uint64_t)seq & 0xFFFFFFFFu);
+        w += 1;
+        __atomic_store_n(wcount, w, __ATOMIC_RELEASE);   /* publish after the slot is written */
+        k += 1;
+        k_active += 1;
+        seq += 1;
+    }
+    st[S_TH] = th;
+    st[S_PS] = ps;
+    st[S_THD] = thd;
+    st[S_PSD] = psd;
+    st[S_THRUST1] = thrust1;
+    st[S_THRUST2] = thrust2;
+    st[S_SPHI] = s_phi;
+    st[S_UTH] = u_th;
+    st[S_UPS] = u_ps;
+    st[S_U1] = u1;
+    st[S_U2] = u2;
+    st[S_PHI] = phi;
+    st[S_QD_TH] = qd_th;
+    st[S_QD_PS] = qd_ps;
+    st[S_PREV_TH] = prev_th;
+    st[S_PREV_PS] = prev_ps;
+    st[S_Z_TH] = z_th;
+    st[S_Z_PS] = z_ps;
+    st[S_FRESH] = fresh ? 1.0 : 0.0;
+    st[BS_RATE_TH] = rate_th;
+    st[BS_RATE_PS] = rate_ps;
+    st[BS_PREV_TH] = sprev_th;
+    st[BS_PREV_PS] = sprev_ps;
+    st[BS_SQ_TH] = sq_th;
+    st[BS_SQ_PS] = sq_ps;
+    st[BS_SQ_TH_TRUE] = sq_tht;
+    st[BS_SQ_PS_TRUE] = sq_pst;
+    ls[L_K] = k;
+    ls[L_K_ACTIVE] = k_active;
+    ls[L_SEQ] = seq;
+    ls[L_SATURATED] = saturated;
+    ls[L_W] = (long)w;
+    ls[L_I1] = i1;
+    ls[L_I2] = i2;
+    return done;
 }

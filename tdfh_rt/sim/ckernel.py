@@ -12,7 +12,9 @@ are removed after a build). No compiler or a failed build: the Python kernel run
 and ``status()`` says why. ``TDFH_SIM_KERNEL=python|c`` forces one (``c`` then fails with the
 reason instead of falling back). Why ctypes and not numba: the standard library, no new dependency.
 
-Offline only: ``tdfh-rt run`` (the 1 kHz daemon) never imports this module (tests/test_ckernel.py).
+Offline only: a real-time ``tdfh-rt run`` (the 1 kHz daemon) never imports this module
+(tests/test_ckernel.py, tests/test_burst.py); ``run --lockstep`` loads it before its loop starts, for
+its compiled tick (``tdfh_burst``, driven by ``tdfh_rt.sim.burst``).
 Lifecycle side throughout: ``run`` packs the objects' state, calls the C loop once, and unpacks.
 """
 
@@ -35,7 +37,7 @@ SOURCE = Path(__file__).with_name("ckernel.c")
 FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-builtin-sin", "-fno-builtin-cos",
          "-std=c99", "-Wall", "-Wextra")
 LIBS = ("-lm",)
-ABI = 1
+ABI = 2
 ENV = "TDFH_SIM_KERNEL"
 CHOICES = ("python", "c")
 # ckernel.c's P_* and S_* layouts
@@ -161,6 +163,16 @@ def _open(path: Path):
                   _D, _D, ctypes.c_long, _D, _D, ctypes.c_long,
                   ctypes.c_int, _D, ctypes.c_long,
                   ctypes.c_long, ctypes.c_int, _D, _L, _D, ctypes.c_long, ctypes.c_long]
+    g = lib.tdfh_burst
+    g.restype = ctypes.c_long
+    g.argtypes = [_D, _D, _D, _L, _D, _D, ctypes.c_long, ctypes.c_long, _D, _D,
+                  _D, _D, ctypes.c_long, _D, _D, ctypes.c_long,
+                  ctypes.c_int, _D, ctypes.c_long, ctypes.c_int,
+                  ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.POINTER(ctypes.c_longlong),
+                  ctypes.c_long]
+    lib.tdfh_record_format.restype = ctypes.c_char_p
+    lib.tdfh_burst_sizes.restype = ctypes.c_int
+    lib.tdfh_burst_sizes.argtypes = [_L]
     return lib
 
 
