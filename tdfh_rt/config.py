@@ -30,7 +30,7 @@ from tdfh_rt.control import model as _model
 from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
 from tdfh_rt.control.base import OUTPUT_AVERAGE_MAX
 
-_STRICT = ConfigDict(strict=True, frozen=True, extra="forbid")
+_STRICT = ConfigDict(strict=True, frozen=True, extra="forbid", defer_build=True)
 
 Pos = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
