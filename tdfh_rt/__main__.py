@@ -1,3 +1,3 @@
-from tdfh_rt.cli.main import main
+from tdfh_rt.cli.main import entry
 
-raise SystemExit(main())
+entry()

@@ -5,6 +5,7 @@ in ``tdfh_rt.cli.parser`` (docs/daemon.md lists the codes); ``TDFH_DEBUG=1`` sho
 
 from __future__ import annotations
 
+import gc
 import importlib
 import json
 import os
@@ -199,6 +200,16 @@ def __getattr__(name: str):
     if name in MODULE_ORDER:
         return command_module(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def entry() -> None:
+    """The ``tdfh-rt`` program (and ``python -m tdfh_rt``): ``main``, then the exit. The command's
+    objects are frozen out of the garbage collector first (``gc.freeze``): the interpreter's exit
+    would otherwise walk every object the command built for cycles, which took 90 ms at the end of
+    a run; every file and socket of a command is closed before it returns."""
+    code = main()
+    gc.freeze()
+    raise SystemExit(code)
 
 
 def main(argv: list[str] | None = None) -> int:

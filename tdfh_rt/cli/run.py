@@ -161,8 +161,8 @@ def _run(args, early) -> int:
     if stats_path is not None:
         write_atomic(stats_path, json.dumps(summary["loop"], indent=1, allow_nan=False))
     if args.json:
-        json.dump(summary, sys.stdout, allow_nan=False)
-        sys.stdout.write("\n")
+        # one write (json.dump writes token by token: 400 writes when stdout is unbuffered)
+        sys.stdout.write(json.dumps(summary, allow_nan=False) + "\n")
     else:
         print(format_summary(summary), file=sys.stderr)
     return EXIT_FAILSAFE if summary["final_state"] == "FAILSAFE" else EXIT_OK

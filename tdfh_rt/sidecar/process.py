@@ -10,6 +10,7 @@ are in docs/daemon.md (section "The sidecar process").
 from __future__ import annotations
 
 import collections
+import gc
 import importlib
 import json
 import math
@@ -741,6 +742,9 @@ def _child_main(cfg: dict, conn) -> None:
         conn.send({"summary": summary})
     except OSError:
         pass
+    # the exit: everything is closed and sent; no cyclic collection of what the consumers built
+    # (a third of the time between the summary and the exit)
+    gc.freeze()
 
 
 #: the sidecar interpreter's first lines (``python -c``): ignore Ctrl-C (the loop handles it), take
@@ -832,12 +836,18 @@ def launch(warm=()) -> Launch:
 
 
 def _wait(proc, timeout: float | None) -> bool:
-    """Wait for ``proc`` to end; False if it still runs after ``timeout``."""
-    try:
-        proc.wait(timeout=timeout)
+    """Wait for ``proc`` to end; False if it still runs after ``timeout``. Polled every millisecond:
+    ``Popen.wait`` with a timeout doubles its sleeps up to 50 ms, which the end of every run waited
+    for once the sidecar had exited."""
+    if timeout is None:
+        proc.wait()
         return True
-    except subprocess.TimeoutExpired:
-        return False
+    end = time.monotonic() + timeout
+    while proc.poll() is None:
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.001)
+    return True
 
 
 # --------------------------------------------------------------------------------------------------
