@@ -158,3 +158,21 @@ def nonlinear_vs_linear(name, dx, *, th_r=0.2, ticks=3000, kappa=1.0, config=Non
         err = max(err, abs(b.plant.th - th_r - s[0]), abs(b.plant.ps - s[1]))
         traj.append(b.plant.th - th_r)
     return err, np.array(traj), tm
+
+
+def ros1_ticks(path):
+    """The ``/tdfh/tick`` messages of a log as mcap-ros1-support's ``DecoderFactory`` (the mcap
+    ecosystem's ROS 1 decoder, as Foxglove reads ``ros1``) decodes them, after checking the schema
+    and encodings; skips the test without that package (the [test] extra)."""
+    import pytest
+    from mcap.reader import make_reader
+    decoder = pytest.importorskip("mcap_ros1.decoder",
+                                  reason="mcap-ros1-support is not installed (the [test] extra)")
+    out = []
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[decoder.DecoderFactory()])
+        for schema, channel, _, msg in r.iter_decoded_messages(topics=["/tdfh/tick"],
+                                                              log_time_order=False):
+            assert (schema.name, schema.encoding, channel.message_encoding) == ("tdfh/Tick", "ros1msg", "ros1")
+            out.append(msg)
+    return out

@@ -394,11 +394,12 @@ print(json.dumps(res))
 
 def ticks_and_events(path: Path) -> tuple[list[dict], list[dict]]:
     from mcap.reader import make_reader
+    from tdfh_rt.logs.ticks import decode_one
     ticks, events = [], []
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.topic == "/tdfh/tick":
-                ticks.append(json.loads(message.data))
+                ticks.append(decode_one(channel.message_encoding, message.data))
             elif channel.topic == "/tdfh/events":
                 events.append(json.loads(message.data))
     ticks.sort(key=lambda r: r["seq"])

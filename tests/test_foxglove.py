@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from tdfh_rt.logs.ticks import decode_one
+
 pytest.importorskip("foxglove", reason="foxglove-sdk is not installed: pip install -e '.[foxglove]'")
 ws_sync = pytest.importorskip("websockets.sync.client",
                               reason="the websockets package is not installed (the [test] extra)")
@@ -159,7 +161,7 @@ def test_live_client_sees_the_run_as_logged(tmp_path):
     logged = {json.loads(m.data)["seq"]: json.loads(m.data) for _, _, m in log["/tdfh/signals"]}
     # a client that reads gets every message from its subscription on
     assert seqs == [q for q in sorted(logged) if q >= seqs[0]]
-    ticks = {json.loads(m.data)["seq"]: json.loads(m.data) for _, _, m in log["/tdfh/tick"]}
+    ticks = {t["seq"]: t for t in (decode_one(c.message_encoding, m.data) for _, c, m in log["/tdfh/tick"])}
     for _, m in live:
         assert m == logged[m["seq"]]
         t = ticks[m["seq"]]
@@ -326,7 +328,9 @@ def test_every_panel_of_the_layout_points_at_a_logged_topic(lockstep_log):
     kinds = {pid.split("!")[0] for pid in layout["configById"]}
     assert {"Plot", "StateTransitions", "RosOut", "3D"} <= kinds
     _, topics = read_log(lockstep_log)
-    first = {t: json.loads(v[0][2].data) for t, v in topics.items()}
+    # the log's first message of each topic, decoded by its encoding (/tdfh/tick is ROS 1)
+    first = {t: decode_one(v[0][1].message_encoding, v[0][2].data) if t == "/tdfh/tick"
+             else json.loads(v[0][2].data) for t, v in topics.items()}
     refs = list(_layout_refs(layout))
     assert len(refs) >= 14
     for pid, topic, field in refs:

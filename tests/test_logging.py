@@ -1,4 +1,5 @@
-"""MCAP run logs read back with the mcap library; recovery, replay --verify, what-if, replay://,
+"""MCAP run logs read back with the mcap library; the binary ticks (ROS 1) against the loop's records
+and an independent ROS 1 decoder, old JSON-tick logs; recovery, replay --verify, what-if, replay://,
 a full disk, rotation, and bad files."""
 
 import json
@@ -12,8 +13,10 @@ import time
 import orjson
 import pytest
 from mcap.reader import make_reader
+from support import ros1_ticks
 
 from tdfh_rt import config, ipc
+from tdfh_rt.logs import ticks as tickcodec
 from tdfh_rt.sidecar.mcaplog import FLAG_NULLS, McapLogger, rotate
 
 
@@ -31,6 +34,15 @@ def lockstep_log(path, *extra, duration="20", case="3"):
              "--ctl-socket", str(path.with_suffix(".sock")), *extra, env=clean_env())
     assert r.returncode in (0, 3), r.stderr
     return json.loads(r.stdout)
+
+
+def tick_of(channel, message) -> dict:
+    """A /tdfh/tick message decoded as the log readers decode it (by the channel's encoding)."""
+    return tickcodec.decode_one(channel.message_encoding, message.data)
+
+
+def ticks_of(entries) -> list[dict]:
+    return [tick_of(c, m) for _, c, m in entries]
 
 
 def read_all(path):
@@ -57,14 +69,20 @@ def test_one_file_per_run_with_every_channel(run20):
     ticks = topics["/tdfh/tick"]
     # every tick, plus the final record the loop writes on exit (final state, zero command)
     assert out["ticks"] == 22000 and len(ticks) == 22001 and out["log"]["messages"] == 22001
-    seqs = [json.loads(m.data)["seq"] for _, _, m in ticks]
+    decoded = ticks_of(ticks)
+    seqs = [d["seq"] for d in decoded]
     assert seqs == list(range(22001))
-    last = json.loads(ticks[-1][2].data)
+    last = decoded[-1]
     assert last["state_name"] == "DISARMED" and last["pulse_mr"] == 800 and last["pulse_tr"] == 800
-    schema, channel, _ = ticks[0]
-    assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
-    js = json.loads(schema.data)
-    assert js["type"] == "object" and set(ipc.FIELD_NAMES) <= set(js["properties"])
+    # ROS 1 binary: the record's fields in order, then the state's name
+    schema, channel, message = ticks[-1]
+    assert (schema.name, schema.encoding, channel.message_encoding) == ("tdfh/Tick", "ros1msg", "ros1")
+    lines = schema.data.decode().splitlines()
+    types = {"Q": "uint64", "d": "float64", "B": "uint8", "H": "uint16", "I": "uint32", "q": "int64"}
+    assert lines == [f"{types[c]} {n}" for n, c in ipc.RECORD_FIELDS] + ["string state_name"]
+    assert message.data[:ipc.RECORD_SIZE] == ipc.RECORD_STRUCT.pack(*(last[n] for n in ipc.FIELD_NAMES))
+    assert message.data[ipc.RECORD_SIZE:] == b"\x08\x00\x00\x00DISARMED"
+    assert list(decoded[0]) == list(ipc.FIELD_NAMES) + ["state_name"]   # the keys of the JSON ticks
     cfg = topics["/tdfh/config"]
     assert len(cfg) == 1
     c = json.loads(cfg[0][2].data)
@@ -78,8 +96,7 @@ def test_one_file_per_run_with_every_channel(run20):
     assert run["scenario"] == "paper" and run["case"] == "3" and run["controller"] == "ffc"
     assert meta["tdfh-rt-summary"]["gaps"] == "0"
     # the logged ISE of the ACTIVE ticks is the run's ISE
-    errs = [json.loads(m.data) for _, _, m in ticks]
-    ise = 1e-3 * sum(d["e_theta"] ** 2 for d in errs if d["state"] == 2)
+    ise = 1e-3 * sum(d["e_theta"] ** 2 for d in decoded if d["state"] == 2)
     assert ise == pytest.approx(out["ise_theta"], rel=1e-12)
 
 
@@ -95,9 +112,27 @@ def test_log_info(run20):
     assert "/tdfh/tick" in r.stdout and "drops during the run: 0" in r.stdout
 
 
-def _reencode_ticks(src, dst, encode):
-    """Copy a log, every /tdfh/tick message re-encoded with ``encode(dict) -> bytes`` (None: the
-    tick is left out, a lost record)."""
+def old_tick_jsonschema() -> dict:
+    """The JSON Schema of /tdfh/tick in the logs written before the binary ticks (message encoding
+    json), as the logger wrote it."""
+    props = {name: {"type": "integer"} if code in "BHIQq" else {"type": ["number", "null"]}
+             for name, code in ipc.RECORD_FIELDS}
+    props["state_name"] = {"type": "string"}
+    return {"type": "object", "title": "tdfh.Tick", "properties": props}
+
+
+def old_json_tick(d, dumps=orjson.dumps) -> bytes:
+    """A tick as the JSON logs had it: null for a non-finite value, and then flags bit 8."""
+    if any(v is None for v in d.values()):
+        d = dict(d, flags=d["flags"] | FLAG_NULLS)
+    return dumps(d)
+
+
+def _reencode_ticks(src, dst, encode, *, json_ticks=False):
+    """Copy a log, every /tdfh/tick message decoded as the readers decode it and re-encoded with
+    ``encode(dict) -> bytes`` (None: the tick is left out, a lost record). ``json_ticks``: the tick
+    channel of the logs written before the binary ticks (the old JSON Schema, message encoding
+    json), for an ``encode`` that writes JSON."""
     from mcap.writer import CompressionType, Writer
     with open(src, "rb") as fin, open(dst, "wb") as fout:
         reader = make_reader(fin)
@@ -106,11 +141,16 @@ def _reencode_ticks(src, dst, encode):
         ids = {}
         for schema, channel, m in reader.iter_messages(log_time_order=False):
             if channel.id not in ids:
-                sid = w.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+                if channel.topic == "/tdfh/tick" and json_ticks:
+                    sid = w.register_schema("tdfh.Tick", "jsonschema",
+                                            json.dumps(old_tick_jsonschema()).encode())
+                    ids[channel.id] = w.register_channel(channel.topic, "json", sid)
+                else:
+                    sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                    ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
             data = m.data
             if channel.topic == "/tdfh/tick":
-                data = encode(orjson.loads(data))
+                data = encode(tick_of(channel, m))
                 if data is None:
                     continue
             w.add_message(ids[channel.id], log_time=m.log_time, publish_time=m.publish_time,
@@ -131,7 +171,7 @@ def test_replay_verify_bit_for_bit_and_detects_a_change(run20, tmp_path):
     def tamper(d):
         if d["seq"] == 12345:
             d["u_theta"] = d["u_theta"] * (1 + 2 ** -52)
-        return json.dumps(d).encode()
+        return tickcodec.encode_dict(d)
     _reencode_ticks(path, bad, tamper)
     r = tdfh("replay", str(bad), "--verify")
     assert r.returncode == 1
@@ -174,7 +214,7 @@ def test_verify_in_two_processes_gives_the_one_process_answer(run20, tmp_path, m
                 return None
             if d["seq"] in change:
                 d["u_psi"] = d["u_psi"] * (1 + 2 ** -52)
-            return orjson.dumps(d)
+            return tickcodec.encode_dict(d)
         _reencode_ticks(path, bad, encode)
         one = replay.verify(bad, jobs=1)
         proved = replay._verify_halves(*replay._scan(bad))
@@ -188,9 +228,11 @@ def test_verify_in_two_processes_gives_the_one_process_answer(run20, tmp_path, m
             assert one["ok"] and [g["after_seq"] for g in one["gaps"]] == [s - 1 for s in sorted(drop)]
     # a tick that does not decode, in the child's half: the same message as in one process
     broken = tmp_path / "broken.mcap"
-    _reencode_ticks(path, broken, lambda d: b"{not json" if d["seq"] == 15000 else orjson.dumps(d))
+    _reencode_ticks(path, broken, lambda d: tickcodec.encode_dict(d)[:100] if d["seq"] == 15000
+                    else tickcodec.encode_dict(d))
     for jobs in (1, 2):
-        with pytest.raises(replay.LogError, match="a message does not decode"):
+        with pytest.raises(replay.LogError, match="a message does not decode .*/tdfh/tick message "
+                                                  "15000: 100 bytes, shorter than a tick"):
             replay.verify(broken, jobs=jobs)
     # a log whose middle tick is not ACTIVE (the child starts fresh: the next arm resets)
     short = tmp_path / "short.mcap"
@@ -227,26 +269,40 @@ def test_the_controller_snapshot_that_proves_the_split():
         assert _snapshot(a) != _snapshot(c)
 
 
-def test_logs_written_by_the_stdlib_json_encoder_still_read_and_verify(run20, tmp_path):
-    """Ticks are encoded with orjson since the offline-speed work; a log whose ticks came from the
-    stdlib encoder (every log written before) reads to the same ticks and passes every log tool.
-    And what orjson writes is plain JSON: the stdlib decoder (like Foxglove's) reads the same."""
-    from tdfh_rt.logs.reader import load
+@pytest.mark.parametrize("encoder", ["orjson", "stdlib"])
+def test_old_json_tick_logs_still_read_verify_and_report(run20, tmp_path, encoder):
+    """Every log written before the binary ticks has JSON ticks (a JSON Schema, message encoding
+    json; written by orjson, and before that by the stdlib encoder): such a log, made here from
+    a new one, reads to the same ticks, and passes replay --verify (in two processes: 22 001
+    ticks), log info and report as before. A JSON tick that does not decode is refused as before."""
+    from tdfh_rt.logs import reader
     path, _ = run20
-    old = tmp_path / "stdlib-encoded.mcap"
-    enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
-    _reencode_ticks(path, old, lambda d: enc(d).encode())
-    assert load(old).ticks == load(path).ticks
-    _, _, topics = read_all(path)
-    import orjson
-    for _, _, m in topics["/tdfh/tick"][:2000]:
-        assert json.loads(m.data) == orjson.loads(m.data)
+    old = tmp_path / f"{encoder}-encoded.mcap"
+    if encoder == "orjson":
+        dumps = orjson.dumps
+    else:
+        enc = json.JSONEncoder(separators=(",", ":"), check_circular=False, allow_nan=False).encode
+        dumps = lambda d: enc(d).encode()        # noqa: E731
+    _reencode_ticks(path, old, lambda d: old_json_tick(d, dumps), json_ticks=True)
+    _, _, topics = read_all(old)
+    schema, channel, message = topics["/tdfh/tick"][0]
+    assert (schema.name, schema.encoding, channel.message_encoding) == ("tdfh.Tick", "jsonschema", "json")
+    assert json.loads(message.data)["seq"] == 0
+    assert reader.load(old).ticks == reader.load(path).ticks
+    assert reader.verify(old, jobs=1) == reader.verify(old, jobs=2) == reader.verify(path)
     r = tdfh("replay", str(old), "--verify")
     assert r.returncode == 0 and "20000 ACTIVE ticks of ffc reproduced bit for bit" in r.stdout, r.stdout
     r = tdfh("log", "info", str(old))
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 0 and "(json, tdfh.Tick)" in r.stdout, r.stdout + r.stderr
     r = tdfh("report", str(old), "--out", str(tmp_path / "rep"))
     assert r.returncode == 0, r.stdout + r.stderr
+    if encoder == "orjson":
+        broken = tmp_path / "broken.mcap"
+        _reencode_ticks(path, broken, lambda d: b"{not json" if d["seq"] == 15000 else orjson.dumps(d),
+                        json_ticks=True)
+        for jobs in (1, 2):
+            with pytest.raises(reader.LogError, match=r"a message does not decode \(JSONDecodeError\)"):
+                reader.verify(broken, jobs=jobs)
 
 
 def test_what_if(run20, tmp_path):
@@ -369,7 +425,10 @@ def test_truncated_file_recovers(run20, tmp_path):
     assert int(r.stdout.split()[1]) > 10000
 
 
-def test_nonfinite_values_become_null_and_are_flagged(tmp_path):
+def test_nonfinite_values_are_written_as_they_are_and_read_as_none(tmp_path):
+    """A binary tick carries NaN and the infinities as they are (no flag bit, no null count); the
+    readers give None for them, as a JSON log's null reads."""
+    import struct
     path = tmp_path / "nan.mcap"
     lg = McapLogger(str(path), {"config": {}}, {"a": "b"})
     rec = ipc.TickRecord()
@@ -377,16 +436,22 @@ def test_nonfinite_values_become_null_and_are_flagged(tmp_path):
     for i in range(3):
         rec.seq = i
         rec.theta = float("nan") if i == 1 else 0.1
-        rec.u_theta = float("inf") if i == 2 else 1.0
+        rec.u_theta = float("-inf") if i == 2 else 1.0
         rows.append(ipc.RECORD_STRUCT.unpack(ipc.RECORD_STRUCT.pack(*[getattr(rec, n) for n in ipc.FIELD_NAMES])))
     lg.consume(rows)
     out = lg.close()
-    assert out["nulls"] == 3  # theta_true/psi_true are NaN on hardware: every row has nulls
+    assert out["nulls"] == 0
     _, _, topics = read_all(path)
-    ticks = [json.loads(m.data) for _, _, m in topics["/tdfh/tick"]]
+    msgs = [m.data for _, _, m in topics["/tdfh/tick"]]
+    at = {name: struct.calcsize("<" + "".join(c for _, c in ipc.RECORD_FIELDS[:k]))
+          for k, (name, _) in enumerate(ipc.RECORD_FIELDS)}
+    assert math.isnan(struct.unpack_from("<d", msgs[1], at["theta"])[0])
+    assert struct.unpack_from("<d", msgs[2], at["u_theta"])[0] == -math.inf
+    ticks = ticks_of(topics["/tdfh/tick"])
     assert ticks[1]["theta"] is None and ticks[2]["u_theta"] is None and ticks[0]["theta"] == 0.1
-    assert all(t["flags"] & FLAG_NULLS for t in ticks)
-    assert ticks[0]["theta_true"] is None
+    assert ticks[0]["u_theta"] == 1.0 and ticks[2]["theta"] == 0.1
+    assert not any(t["flags"] & FLAG_NULLS for t in ticks)
+    assert all(t["theta_true"] is None and t["psi_true"] is None for t in ticks)   # as on hardware
 
 
 def test_full_disk_stops_logging_not_the_loop(tmp_path):
@@ -480,9 +545,30 @@ class _Losing:
         return True if rec.seq in self.lose else self.inner.push(rec)
 
 
-def _logged_run(path, *, late_at_s=(), lose=()):
-    """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes or lost
-    records injected; the tuned output average on, so the controller carries history."""
+class _Tee:
+    """Between the offline sink and the logger: keeps every record the loop handed over (``kept``)
+    and gives the logger batches of ``size`` as the ring's ``pop_into`` does (a list that carries
+    the records' bytes in ``raw``), or plain lists."""
+
+    def __init__(self, logger, kept: list, raw: bool, size: int) -> None:
+        self.logger, self.kept, self.raw, self.size = logger, kept, raw, size
+
+    def consume(self, records) -> None:
+        self.kept.extend(records)
+        for i in range(0, len(records), self.size):
+            part = records[i:i + self.size]
+            if self.raw:
+                b = ipc.RecordBatch(part)
+                b.raw = b"".join(ipc.RECORD_STRUCT.pack(*r) for r in part)
+                part = b
+            self.logger.consume(part)
+
+
+def _logged_run(path, *, late_at_s=(), lose=(), faults=None, keep=None, batches=(False, 1024)):
+    """A 4 s lockstep case-3 run through the daemon's loop into an MCAP file, with late wakes, lost
+    records or ``sim://`` faults injected; the tuned output average on, so the controller carries
+    history. With ``keep`` (a list), the records handed to the logger are appended to it, in
+    ``batches`` (``_Tee``)."""
     from tdfh_rt.control.actuation import servo_from_config
     from tdfh_rt.backends.sim import SimBackend
     from tdfh_rt.controllers import loop_settings, make_controller
@@ -492,12 +578,12 @@ def _logged_run(path, *, late_at_s=(), lose=()):
     from tdfh_rt.sim.logged import DirectSink
     from tdfh_rt.rt.supervisor import supervisor_from_config
     cfg, scen = config.load(None, "paper", {"ffc": {"output_average": 20}})
-    backend = SimBackend(cfg, scen, seed=0)
+    backend = SimBackend(cfg, scen, seed=0, faults=faults)
     backend.url = "sim://?seed=0"
     _, kw = logger_spec(path, cfg, scen, controller="ffc", case=3, backend=backend.url, seed=0,
                         lockstep=True)
     logger = McapLogger(**kw)
-    direct = DirectSink(logger)
+    direct = DirectSink(logger if keep is None else _Tee(logger, keep, *batches))
     loop = Loop(settings=loop_settings(cfg), scenario=scen, controller=make_controller("ffc", cfg),
                 backend=backend,
                 supervisor=supervisor_from_config(cfg), servo=servo_from_config(cfg), phi_of=phi_case(3),
@@ -546,3 +632,51 @@ def test_slots_skipped_after_a_late_wake_are_not_lost_records_and_the_replay_goe
     assert replay._resume(seg, lambda: make_controller("ffc", cfg))[0] == v["gaps"][0]["unchecked"]
     bent = [dict(d, x0=math.nextafter(d["x0"], math.inf)) for d in seg]
     assert replay._resume(bent, lambda: make_controller("ffc", cfg)) is None
+
+
+@pytest.mark.parametrize("raw,size", [(True, 4), (True, 256), (False, 1024)])
+def test_the_ticks_read_back_are_the_records_the_loop_produced(tmp_path, raw, size):
+    """A new log's ticks, as every reader decodes them, are the loop's records field for field, with
+    the state's name, and None where a record holds a NaN (the injected fault: the measured angles
+    are NaN from 0.5 s of ACTIVE on, and the run fails safe); from the ring's bytes in batches of 4
+    (about a drain at 1 kHz) and 256 (a full drain), and from plain tuples (tdfh-rt sim --log)."""
+    from tdfh_rt.logs import reader
+    path = tmp_path / "nan.mcap"
+    kept = []
+    out, log = _logged_run(path, faults={"nan": 0.5}, keep=kept, batches=(raw, size))
+    assert out["final_state"] == "FAILSAFE" and log["messages"] == len(kept) > 3000
+    names = ipc.FIELD_NAMES
+    want = [{**{n: (None if isinstance(v, float) and not math.isfinite(v) else v) for n, v in zip(names, r)},
+             "state_name": ipc.STATE_NAMES[r[ipc.FIELD_INDEX["state"]]]} for r in kept]
+    loaded = reader.load(path)
+    assert loaded.ticks == want
+    nan = [k for k, r in enumerate(kept) if math.isnan(r[ipc.FIELD_INDEX["theta"]])]
+    assert nan and loaded.ticks[nan[0]]["state_name"] == "FAILSAFE"
+    assert all(loaded.ticks[k]["theta"] is None and loaded.ticks[k]["psi"] is None for k in nan)
+    assert ("failsafe", "non-finite sample") in [(e["kind"], e["detail"]) for e in loaded.events]
+    assert log["nulls"] == 0 and not any(d["flags"] & FLAG_NULLS for d in loaded.ticks)
+    v = reader.verify(path)
+    assert v["ok"] and v["ticks"] == sum(1 for d in want if d["state"] == 2), v
+
+
+def test_a_daemon_log_reads_the_same_with_the_mcap_ros1_decoder(tmp_path):
+    """The independent reader: mcap-ros1-support's DecoderFactory (the mcap ecosystem's ROS 1
+    decoder) reads every field of every tick of a daemon run (the sidecar writing the ring's bytes),
+    NaN included, with the values our reader gives (None for its NaN)."""
+    from tdfh_rt.logs import reader
+    path = tmp_path / "nan.mcap"
+    out = lockstep_log(path, "--backend", "sim://?fault=nan@0.5", duration="2")
+    assert out["final_state"] == "FAILSAFE"
+    ours = reader.load(path).ticks
+    theirs = ros1_ticks(path)
+    assert len(theirs) == len(ours) == out["log"]["messages"]
+    nans = 0
+    for d, m in zip(ours, theirs):
+        for name in tickcodec.KEYS:
+            v = getattr(m, name)
+            if d[name] is None:
+                assert isinstance(v, float) and math.isnan(v), name
+                nans += name == "theta"
+            else:
+                assert v == d[name] and type(v) is type(d[name]), (d["seq"], name)
+    assert nans > 400

@@ -66,6 +66,38 @@ def test_a_lean_file_at_the_log_level_reads_back_whole_with_the_library_and_the_
         LeanWriter(io.BytesIO(), compression="lz5")
 
 
+@pytest.mark.parametrize("tail", [b"", b"\x06\x00\x00\x00ACTIVE"])
+def test_a_run_of_records_is_the_bytes_of_one_message_each(tail):
+    """``add_records`` (the logger's ticks, a batch at once) writes what ``add_message`` writes for
+    each record, chunk boundaries included, and ``room`` says when a chunk closes."""
+    rnd = random.Random(3)
+    size = 254
+    block = bytes(rnd.getrandbits(8) for _ in range(size * 700))
+    times = [1_700_000_000_000_000_000 + i * 1_000_000 for i in range(700)]
+    seqs = [(2**32 - 350 + i) & 0xFFFFFFFF for i in range(700)]
+    one, many = io.BytesIO(), io.BytesIO()
+    for f, bulk in ((one, False), (many, True)):
+        w = LeanWriter(f, chunk_size=16384, compression="zstd", level=1)
+        w.start(profile="", library="x")
+        c0 = w.register_channel("/other", "json", 0)
+        c = w.register_channel("/tdfh/tick", "ros1", w.register_schema("tdfh/Tick", "ros1msg", b"uint8 a"))
+        k = 0
+        for n in (1, 3, 0, 60, 200, 436):        # runs of several lengths, another channel between
+            if bulk:
+                assert w.room(size + len(tail)) >= 1
+                w.add_records(c, times[k:k + n], seqs[k:k + n], block[k * size:(k + n) * size], size, tail)
+            else:
+                for i in range(k, k + n):
+                    w.add_message(c, log_time=times[i], publish_time=times[i], sequence=seqs[i],
+                                  data=block[i * size:(i + 1) * size] + tail)
+            w.add_message(c0, log_time=times[k], publish_time=times[k], sequence=k, data=b"{}")
+            k += n
+        w.finish()
+    assert k == 700 and one.getvalue() == many.getvalue()
+    s = scan(many.getvalue())
+    assert s.intact and s.chunks > 8 and s.n_messages == 706
+
+
 def test_every_command_is_registered_by_the_module_the_command_line_imports_for_it():
     """``tdfh-rt CMD`` builds only CMD's module: the table must name the module of every command
     the full parser has (hil comes from an entry point and takes the full build)."""

@@ -130,6 +130,25 @@ def test_every_field_round_trips(ring_factory):
     assert (ring.written, ring.read, ring.dropped, ring.pending()) == (3, 3, 0, 0)
 
 
+def test_pop_into_gives_the_tuples_and_their_bytes(ring_factory):
+    """The sidecar's batch: a list of the records' tuples (what every consumer iterates) that also
+    carries the records' bytes as the ring held them (the MCAP logger writes those), across the
+    ring's wrap; a slice is a plain list."""
+    ring = ring_factory(8)
+    assert ring.pop_into() == [] and ring.pop_into().raw == b""
+    for k in range(6):
+        assert ring.push(distinct_record(k))
+    ring.pop_into(5)
+    for k in range(6, 12):                       # these wrap around the 8 slots
+        assert ring.push(distinct_record(k))
+    b = ring.pop_into()
+    assert isinstance(b, list) and isinstance(b, ipc.RecordBatch) and len(b) == 7
+    assert [t[0] for t in b] == list(range(5, 12))
+    assert b.raw == b"".join(ipc.RECORD_STRUCT.pack(*t) for t in b)
+    assert list(ipc.RECORD_STRUCT.iter_unpack(b.raw)) == list(b)
+    assert not hasattr(b[1:3], "raw") and type(b[:]) is list
+
+
 def test_wrap_around_many_times_the_capacity(ring_factory):
     ring = ring_factory(16)
     rng = random.Random(3)

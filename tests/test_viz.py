@@ -105,3 +105,54 @@ def test_the_template_encoders_give_what_json_gives_on_the_dicts():
     for ns, th, ps, ph in ((0, 0.0, 0.0, 0.0), (1_765_000_000_123_456_789, 0.7, -3.1, 0.6)):
         assert json.loads(viz.transforms_json(ns, th, ps, ph)) == \
             json.loads(json.dumps(viz.transforms(ns, th, ps, ph)))
+
+
+def _viz_scenario():
+    """Records with every case of ``feed``: long quiet stretches across blocks and scene times,
+    states (a failsafe with its reason), lost records, slots skipped after a late wake, a repeat,
+    NaN angles, and timings that vary from tick to tick."""
+    import random
+    rnd = random.Random(11)
+    out = []
+    for s in range(0, 5200):
+        if s in (700, 701, 1995) or 3000 <= s < 3004:       # lost, and skipped after a late wake
+            continue
+        state = ipc.STATE_ARMING if s < 150 else ipc.STATE_ACTIVE if s < 4000 else ipc.STATE_FAILSAFE
+        flags = (ipc.FLAG_OVERRUN if s == 3004 else 0) | ((2 << viz.REASON_SHIFT) if s >= 4000 else 0)
+        out.append(rec(s, state=state, flags=flags, wake_ns=rnd.randint(0, 90000),
+                       completion_ns=rnd.randint(10000, 200000), theta=math.nan if s == 2500 else 0.001 * s,
+                       phi=rnd.random()))
+        if s == 1200:
+            out.append(out[-1])                               # a repeat
+    return out
+
+
+@pytest.mark.parametrize("size", [1, 5, viz.QUIET_MIN, 33, 100, 256, 1000])
+def test_a_quiet_batch_gives_the_messages_of_record_by_record(monkeypatch, size):
+    """``feed`` takes a batch in which nothing but the signals is due in one go: every message
+    (topic, time, bytes), in order, is the one the record-by-record path gives, whatever the batch
+    size, with notes between the batches."""
+    recs = _viz_scenario()
+    quiet_min = viz.QUIET_MIN
+
+    def run():
+        out = []
+        v = viz.VizTopics(lambda topic, ns, data: out.append((topic, ns, data)), period=0.001,
+                          t0_ns=10**18, reasons=("", "operator stop", "stale sample"))
+        for k, i in enumerate(range(0, len(recs), size)):
+            v.feed(recs[i:i + size])
+            if k % 7 == 3:
+                v.note("ctl", f"note {k}")
+        v.finish()
+        return out, v.counts
+
+    quiet = []
+    monkeypatch.setattr(viz.VizTopics, "_feed_quiet",
+                        lambda self, r, f=viz.VizTopics._feed_quiet: (quiet.append(len(r)), f(self, r)))
+    got = run()
+    monkeypatch.setattr(viz, "QUIET_MIN", 10**9)          # every record by record
+    want = run()
+    assert got == want
+    assert len(of([(t, n, json.loads(d)) for t, n, d in got[0]], viz.SIGNALS_TOPIC)) > 500
+    # most records go in one go from QUIET_MIN on (a batch with an event, or a scene, goes one by one)
+    assert (sum(quiet) > 0) == (size >= quiet_min) and sum(quiet) < len(recs)

@@ -12,8 +12,8 @@ from tdfh_rt.ipc.layout import (FIELD_INDEX, FIELD_NAMES, FLAG_ESTOP, FLAG_HELD,
                                 STATE_FAILSAFE, TickRecord, as_dict, decode, flag_names)
 from tdfh_rt.ipc.mailbox import (ACK_OK, ACK_REFUSED, ARM, COMMAND_NAMES, DISARM, MODE, SELECT,  # noqa: F401
                                  SET_GAIN, STOP, Mailbox)
-from tdfh_rt.ipc.ring import (BLOCK_PREFIXES, DEFAULT_CAPACITY, RecordRing, RingError,  # noqa: F401
-                              SharedBlock, clean_stale_blocks)
+from tdfh_rt.ipc.ring import (BLOCK_PREFIXES, DEFAULT_CAPACITY, RecordBatch, RecordRing,  # noqa: F401
+                              RingError, SharedBlock, clean_stale_blocks)
 from tdfh_rt.states import (MODE_HOLD, MODE_NAMES, MODE_SCENARIO, MODE_SETPOINT, REASON_NONE,  # noqa: F401
                             REFUSAL_REASONS, REFUSED_ARMED, REFUSED_BACKEND, REFUSED_BAD_GAIN,
                             REFUSED_BAD_MODE, REFUSED_BAD_SELECTION, REFUSED_BAD_SETPOINT,

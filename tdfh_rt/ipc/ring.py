@@ -107,6 +107,15 @@ class RingError(Exception):
 # the ring
 # --------------------------------------------------------------------------------------------------
 
+class RecordBatch(list):
+    """What ``RecordRing.pop_into`` returns: a list of the records as tuples in FIELD_NAMES order,
+    which carries in ``raw`` the same records as the ring held them (n * RECORD_SIZE bytes, oldest
+    first), for a consumer that stores the bytes (the MCAP logger writes them as they are). A slice
+    or a copy of it is a plain list, without ``raw``. Consumer side."""
+
+    __slots__ = ("raw",)
+
+
 _OFF_WRITE = 0
 _OFF_READ = 64
 _OFF_DROPPED = 128
@@ -177,7 +186,8 @@ class RecordRing(SharedBlock):
     The loop process creates it (``RecordRing.create``) and pushes; the sidecar attaches by name
     (``RecordRing.attach``) and pops. ``push`` never blocks: a full ring counts the record as
     dropped. ``pop_into`` returns decoded tuples in FIELD_NAMES order (``FIELD_INDEX`` maps a name
-    to its position); ``pop_bytes`` returns the raw slots for consumers that store bytes.
+    to its position) in a ``RecordBatch``, which also carries their bytes; ``pop_bytes`` returns the
+    raw slots only.
     """
 
     _kind = "record ring"
@@ -307,10 +317,13 @@ class RecordRing(SharedBlock):
         self._r_mv[0] = r  # release the slots after they are copied
         return data
 
-    def pop_into(self, max_n: int | None = None) -> list[tuple]:
-        """Pop up to ``max_n`` records (default: all pending) as tuples in FIELD_NAMES order."""
+    def pop_into(self, max_n: int | None = None) -> RecordBatch:
+        """Pop up to ``max_n`` records (default: all pending) as tuples in FIELD_NAMES order, in a
+        ``RecordBatch`` whose ``raw`` holds their bytes (empty when nothing was pending)."""
         data = self.pop_bytes(max_n)
-        return list(RECORD_STRUCT.iter_unpack(data)) if data else []
+        batch = RecordBatch(RECORD_STRUCT.iter_unpack(data)) if data else RecordBatch()
+        batch.raw = data
+        return batch
 
     @property
     def written(self) -> int:

@@ -4,15 +4,17 @@ The same file as ``mcap.writer.Writer`` writes with chunking, every index, stati
 offsets, chunk CRCs and the data section's CRC: for the same calls and the same zstd level the
 bytes are identical (tested against the library). It keeps only the calls the logger makes
 (``start``, ``register_schema``, ``register_channel``, ``add_message``, ``add_metadata``,
-``flush``, ``finish``) and does each message with one ``struct`` pack into a ``bytearray``: the
-library builds a record object and packs every field apart, about 5 times the cost, and the
-logger writes 1000 messages a second (docs/logging.md, "Why this writer").
+``flush``, ``finish``; and ``add_records``, a run of messages at once) and does each message with
+one ``struct`` pack into a ``bytearray``: the library builds a record object and packs every field
+apart, about 5 times the cost, and the logger writes 1000 messages a second (docs/logging.md, "Why
+this writer").
 """
 
 from __future__ import annotations
 
 import struct
 import zlib
+from itertools import chain, repeat
 
 from tdfh_rt.logs.scan import (CHANNEL, CHUNK, CHUNK_INDEX, DATA_END, FOOTER, HEADER, MAGIC,
                                MESSAGE, MESSAGE_INDEX, METADATA, METADATA_INDEX, SCHEMA,
@@ -20,6 +22,7 @@ from tdfh_rt.logs.scan import (CHANNEL, CHUNK, CHUNK_INDEX, DATA_END, FOOTER, HE
 
 ATTACHMENT_INDEX = 10
 _MSG = struct.Struct("<BQHIQQ").pack        # opcode, length, channel, sequence, log time, publish time
+_MSG_HEAD_SIZE = struct.calcsize("<BQHIQQ")
 _REC = struct.Struct("<BQ").pack
 _U16 = struct.Struct("<H").pack
 _U32 = struct.Struct("<I").pack
@@ -109,6 +112,41 @@ class LeanWriter:
         self._n_chunk += 1
         if len(buf) > self._chunk_size:
             self._finalize()
+
+    def room(self, size: int) -> int:
+        """How many messages of ``size`` data bytes ``add_message`` takes before one of them
+        closes the chunk being built (that one included)."""
+        free = self._chunk_size - len(self._buf)
+        return free // (_MSG_HEAD_SIZE + size) + 1 if free >= 0 else 1
+
+    def add_records(self, channel_id: int, log_times, sequences, block, size: int,
+                    tail: bytes = b"") -> None:
+        """``len(log_times)`` messages on one channel, publish time = log time, message k's data
+        ``block[k * size:(k + 1) * size] + tail``: the same bytes as ``add_message`` for each, a
+        few C loops instead of a Python call per message (the logger's ticks: a batch of ring
+        records and the state's name). Lifecycle side."""
+        n = len(log_times)
+        length = 22 + size + len(tail)
+        step = 9 + length
+        mv = memoryview(block)
+        k = 0
+        while k < n:
+            m = min(n - k, self.room(size + len(tail)))
+            buf = self._buf
+            at = len(buf)
+            times = log_times[k:k + m]
+            heads = map(_MSG, repeat(MESSAGE, m), repeat(length, m), repeat(channel_id, m),
+                        sequences[k:k + m], times, times)
+            datas = [mv[o:o + size] for o in range(k * size, (k + m) * size, size)]
+            buf += b"".join(chain.from_iterable(zip(heads, datas, repeat(tail, m))))
+            idx = self._idx.get(channel_id)
+            if idx is None:
+                idx = self._idx[channel_id] = []
+            idx.extend(chain.from_iterable(zip(times, range(at, at + m * step, step))))
+            self._n_chunk += m
+            k += m
+            if len(buf) > self._chunk_size:
+                self._finalize()
 
     def add_metadata(self, name: str, data: dict) -> None:
         rec = _record(METADATA, _str(name) + _map(data))

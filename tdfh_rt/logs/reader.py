@@ -17,15 +17,17 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-import orjson      # 5x faster than json.loads on a tick, the same values (docs/logging.md)
+import orjson      # 5x faster than json.loads on a JSON message, the same values (docs/logging.md)
 
 from tdfh_rt.config import ConfigError, ScenarioConfig, config_only, deep_merge, read_toml, validate_config
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
 from tdfh_rt.logs import scan as mcapscan
+from tdfh_rt.logs import ticks as tickcodec
 from tdfh_rt.logs.scan import MAGIC, footer_of
-from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META, TICK_TOPIC
+from tdfh_rt.logs.ticks import TICK_TOPIC, TickDecodeError
+from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META
 
 
 class LogError(SetupError):
@@ -168,7 +170,8 @@ class _Copy:
         self.saved = self.ticks = self.unknown = self.undecodable = 0
         self.config = None            # (log_time, data) of the first config message
         self.last_tick = None         # (seq, log_time)
-        self.last_tick_data = None    # the last tick's JSON, for the end marker of an unclean run
+        self.last_tick_data = None    # the last tick's (message encoding, payload), for the end
+                                      # marker of an unclean run
         self.event_channel = None     # the output channel of the events, once one was copied
         self.last_saved_tick = None
         self.losses: list[dict] = []
@@ -216,7 +219,15 @@ class _Copy:
             if ch is None:
                 self.unknown += 1
                 continue
-            if check and ch[1] == "json":
+            if ch[0] == TICK_TOPIC and ch[1] != tickcodec.JSON:
+                # a binary tick is decoded in every chunk (a few us, its lengths and name): the
+                # readers refuse one that does not decode, so the recovered file leaves it out
+                try:
+                    tickcodec.decode_one(ch[1], data)
+                except ValueError:   # TickDecodeError
+                    self.undecodable += 1
+                    continue
+            elif check and ch[1] == "json":
                 try:
                     json.loads(data)
                 except ValueError:   # UnicodeDecodeError and JSONDecodeError are ValueErrors
@@ -228,7 +239,7 @@ class _Copy:
             if ch[0] == TICK_TOPIC:
                 self.ticks += 1
                 self.last_tick = (seq, lt)
-                self.last_tick_data = data
+                self.last_tick_data = (ch[1], data)
                 for o in self._open:
                     o["before_seq"], o["before_ns"] = seq, lt
                 self._open = []
@@ -243,7 +254,7 @@ class _Copy:
             return
         seq, lt = self.last_tick
         try:
-            d = json.loads(self.last_tick_data)
+            d = tickcodec.decode_one(*self.last_tick_data)
             where = f" at tick {d['seq']} (t_loop {d['t_loop']:.3f} s, {d.get('state_name')})"
             ev = {"t": d["t_loop"], "seq": d["seq"], "kind": "end", "detail": NO_CLEAN_END + where}
         except (ValueError, KeyError, TypeError):
@@ -396,29 +407,57 @@ def _scan(path):
     return p, s, {cid: ch[0] for cid, ch in channels.items()}
 
 
+def _tick_encodings(s, topics) -> dict[int, str]:
+    """Channel id -> message encoding of the file's ``/tdfh/tick`` channels (one, in a run log:
+    ``ros1``, or ``json`` in the logs written before the binary ticks)."""
+    channels = dict(s.summary_channels)
+    channels.update(s.channels)
+    return {cid: ch[1] for cid, ch in channels.items() if topics.get(cid) == TICK_TOPIC}
+
+
+def _one_encoding(encodings: dict[int, str]) -> str | None:
+    """The tick channels' message encoding when they share one (always, in a run log), else None."""
+    found = set(encodings.values())
+    return found.pop() if len(found) == 1 else None
+
+
 def _decode(p, s, topics, ticks=None) -> RunLog:
     """The ``RunLog`` of a scan; ``ticks=()`` skips decoding the ticks (the config and metadata
-    only, for ``_verify_halves``)."""
+    only, for ``_verify_halves``). The ticks are decoded by ``tdfh_rt.logs.ticks.decode``, JSON or
+    ROS 1 by their channel's message encoding, to the same dicts."""
     out: list[dict] = []
     events: list[dict] = []
     config = None
     loads = orjson.loads
+    encodings = _tick_encodings(s, topics)
+    one = _one_encoding(encodings)
+    raw: list = []
+    cids: list[int] = []              # the channel of each tick, only when the channels differ
     try:
         with _collector_off():
             for cid, _, _, _, data in s.messages:
                 topic = topics.get(cid)
                 if topic == TICK_TOPIC:
                     if ticks is None:
-                        out.append(loads(data))
+                        raw.append(data)
+                        if one is None:
+                            cids.append(cid)
                 elif topic == EVENT_TOPIC:
                     events.append(loads(data))
                 elif topic == CONFIG_TOPIC and config is None:
                     config = loads(data)
+            if one is not None:
+                out = tickcodec.decode(one, raw)
+            else:
+                out = [tickcodec.decode(encodings[c], (d,), k)[0]
+                       for k, (c, d) in enumerate(zip(cids, raw))]
         if config is None or not (out or ticks is not None):
             raise LogError(f"{p}: not a tdfh-rt run log (no {CONFIG_TOPIC} or no {TICK_TOPIC} messages)")
         seqs = [d["seq"] for d in out]
         if seqs != sorted(seqs):       # the writer's order is the sequence's: sort only if not
             out.sort(key=lambda d: d["seq"])
+    except TickDecodeError as e:      # a binary tick that is cut or garbled: what is wrong, and where
+        raise LogError(f"{p}: a message does not decode ({e}); {recover_hint(p)}") from None
     except (ValueError, KeyError, TypeError) as e:    # JSON that does not decode, a tick without seq
         raise LogError(f"{p}: a message does not decode ({type(e).__name__}); {recover_hint(p)}") from None
     return RunLog(p, config, out, events, dict(s.metadata))
@@ -654,6 +693,9 @@ def _verify_halves(p, s, topics) -> dict | None:
     holds, this process's controller after the same tick: then the two halves are the one-process
     check. A difference, an error, a lost record near the middle or ticks out of order are left to
     the one-process check, which gives its own answer (lifecycle side)."""
+    encoding = _one_encoding(_tick_encodings(s, topics))
+    if encoding is None:          # tick channels of two encodings: never written by a run
+        return None
     raw = [data for cid, _, _, _, data in s.messages if topics.get(cid) == TICK_TOPIC]
     n = len(raw)
     if n < HALVES_MIN_TICKS:
@@ -671,7 +713,8 @@ def _verify_halves(p, s, topics) -> dict | None:
         status = 1
         try:
             os.close(rfd)
-            reply = json.dumps(_second_half(_loads(raw, mid - 1, n), make, lost, overlap)).encode()
+            reply = json.dumps(_second_half(_loads(encoding, raw, mid - 1, n), make, lost,
+                                            overlap)).encode()
             view = memoryview(reply)
             while view:
                 view = view[os.write(wfd, view):]
@@ -684,7 +727,7 @@ def _verify_halves(p, s, topics) -> dict | None:
     first, reply, status = None, b"", 1
     try:
         try:
-            first = _first_half(_loads(raw, 0, mid + overlap), mid, make, lost)
+            first = _first_half(_loads(encoding, raw, 0, mid + overlap), mid, make, lost)
         except Exception:        # noqa: BLE001  (a tick that does not decode or lacks a field:
             first = None         # the one-process check gives its own message)
         if first is not None:
@@ -719,11 +762,10 @@ def _verify_halves(p, s, topics) -> dict | None:
 _HALVES_OVERLAP = 64
 
 
-def _loads(raw, lo: int, hi: int) -> list:
+def _loads(encoding: str, raw, lo: int, hi: int) -> list:
     """Decode the tick messages ``raw[lo:hi]``; None when they are not in sequence order."""
-    loads = orjson.loads
     with _collector_off():
-        t = [loads(x) for x in raw[lo:hi]]
+        t = tickcodec.decode(encoding, raw[lo:hi], lo)
     seqs = [d["seq"] for d in t]
     return t if seqs == sorted(seqs) else None
 

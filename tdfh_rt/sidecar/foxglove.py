@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import operator
 import sys
 import time
 
@@ -30,6 +31,9 @@ REASON_SHIFT = 10
 
 # foxglove.LogLevel
 INFO, WARNING, ERROR = 2, 3, 4
+#: a batch of at least this many records goes through ``VizTopics`` in one go when nothing in it
+#: but the signals is due; a smaller one record by record (the cheaper way for a few records)
+QUIET_MIN = 32
 
 _TIME = {"type": "object", "title": "time",
          "properties": {"sec": {"type": "integer", "minimum": 0},
@@ -198,13 +202,20 @@ def transforms(ns: int, theta: float, psi: float, phi: float) -> dict:
 
 
 _TF_TEMPLATE = (
-    '{"transforms":['
-    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"yaw",'
-    '"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%r,"w":%r}},'
-    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"yaw","child_frame_id":"pitch",'
-    '"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":%r,"z":0.0,"w":%r}},'
-    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"pitch","child_frame_id":"tail",'
-    '"translation":{"x":%r,"y":0.0,"z":0.0},"rotation":{"x":%r,"y":0.0,"z":0.0,"w":%r}}]}')
+    b'{"transforms":['
+    b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"yaw",'
+    b'"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%b,"w":%b}},'
+    b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"yaw","child_frame_id":"pitch",'
+    b'"translation":{"x":0.0,"y":0.0,"z":0.0},"rotation":{"x":0.0,"y":%b,"z":0.0,"w":%b}},'
+    b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"pitch","child_frame_id":"tail",'
+    b'"translation":{"x":%b,"y":0.0,"z":0.0},"rotation":{"x":%b,"y":0.0,"z":0.0,"w":%b}}]}')
+
+
+def _numbers(values) -> list[bytes]:
+    """The JSON text of each number, as orjson writes it (a float in its shortest round-trip form,
+    NaN and the infinities as null), several times faster than ``%r`` of each."""
+    import orjson   # lazy: run's process imports this module (its --foxglove checks), never encodes
+    return orjson.dumps(values)[1:-1].split(b",")
 
 
 def transforms_json(ns: int, theta: float, psi: float, phi: float) -> bytes:
@@ -212,14 +223,15 @@ def transforms_json(ns: int, theta: float, psi: float, phi: float) -> bytes:
     angles must be finite). Sidecar side."""
     sec, nsec = divmod(ns, 1_000_000_000)
     sin, cos = math.sin, math.cos
-    return (_TF_TEMPLATE % (sec, nsec, sin(psi / 2.0), cos(psi / 2.0),
-                            sec, nsec, sin(-theta / 2.0), cos(-theta / 2.0),
-                            sec, nsec, -ARM, sin(phi / 2.0), cos(phi / 2.0))).encode()
+    a, b, c, d, e, f, g = _numbers((sin(psi / 2.0), cos(psi / 2.0), sin(-theta / 2.0),
+                                    cos(-theta / 2.0), -ARM, sin(phi / 2.0), cos(phi / 2.0)))
+    return _TF_TEMPLATE % (sec, nsec, a, b, sec, nsec, c, d, sec, nsec, e, f, g)
 
 
-_SIGNALS_TEMPLATE = ("{" + ",".join(f'"{n}":%d' if n in _INTS else f'"{n}":%r' for n in SIGNAL_FIELDS)
-                     + ',"state_name":"%s","wake_us":%r,"wake_max_us":%r,"completion_us":%r,'
-                       '"completion_max_us":%r}')
+_SIGNALS_TEMPLATE = ("{" + ",".join(f'"{n}":%b' for n in SIGNAL_FIELDS)
+                     + ',"state_name":"%b","wake_us":%b,"wake_max_us":%b,"completion_us":%b,'
+                       '"completion_max_us":%b}').encode()
+_N_SIGNALS = len(SIGNAL_FIELDS)
 
 
 def _finite(v: float) -> float:
@@ -244,9 +256,14 @@ class VizTopics:
         self.name = name
         self.counts = {t: 0 for t in topics(self.decimation)}
         self._idx = tuple(ipc.FIELD_INDEX[n] for n in SIGNAL_FIELDS)
+        self._get = operator.itemgetter(*self._idx)
         self._names = SIGNAL_FIELDS
         self._ints = tuple(n in _INTS for n in SIGNAL_FIELDS)
         I = ipc.FIELD_INDEX
+        self._get_seq, self._get_state = operator.itemgetter(I["seq"]), operator.itemgetter(I["state"])
+        self._get_tloop = operator.itemgetter(I["t_loop"])
+        self._get_wake = operator.itemgetter(I["wake_ns"])
+        self._get_compl = operator.itemgetter(I["completion_ns"])
         self._i_seq, self._i_state, self._i_flags = I["seq"], I["state"], I["flags"]
         self._i_tloop, self._i_wake, self._i_compl = I["t_loop"], I["wake_ns"], I["completion_ns"]
         self._i_theta, self._i_psi, self._i_phi = I["theta"], I["psi"], I["phi"]
@@ -294,17 +311,14 @@ class VizTopics:
         return d
 
     def signals_json(self, r, wake_max: int = 0, compl_max: int = 0) -> bytes:
-        """``signals_dict`` encoded: from a template, or through json when a value is not finite
-        (the template would write nan or inf). Sidecar side."""
+        """``signals_dict`` encoded: a template filled with the numbers as orjson writes them (a
+        value that is not finite as null, as ``signals_dict`` has None). Sidecar side."""
         s = r[self._i_state]
         w, c = r[self._i_wake], r[self._i_compl]
-        text = _SIGNALS_TEMPLATE % (*(r[i] for i in self._idx),
-                                    ipc.STATE_NAMES[s] if s < len(ipc.STATE_NAMES) else str(s),
-                                    w / 1000.0, max(wake_max, w) / 1000.0,
-                                    c / 1000.0, max(compl_max, c) / 1000.0)
-        if "nan" in text or "inf" in text:     # no field name or state name holds either
-            return self._encode(self.signals_dict(r, wake_max, compl_max)).encode()
-        return text.encode()
+        nums = _numbers((*self._get(r), w / 1000.0, max(wake_max, w) / 1000.0,
+                         c / 1000.0, max(compl_max, c) / 1000.0))
+        name = ipc.STATE_NAMES[s] if s < len(ipc.STATE_NAMES) else str(s)
+        return _SIGNALS_TEMPLATE % (*nums[:_N_SIGNALS], name.encode(), *nums[_N_SIGNALS:])
 
     def _signals(self, r) -> None:
         ns = self._ns(r[self._i_tloop])
@@ -317,6 +331,61 @@ class VizTopics:
         self._last_sent = r[self._i_seq]
 
     def feed(self, records) -> None:
+        """A batch of records: each one's checks and messages (``_feed_each``); a batch of
+        ``QUIET_MIN`` records or more in which none has anything to say but its block's signals
+        (``_quiet``) in one go, with the same messages (``_feed_quiet``). Sidecar side."""
+        if len(records) >= QUIET_MIN and self._quiet(records):
+            self._feed_quiet(records)
+        else:
+            self._feed_each(records)
+
+    def _quiet(self, records) -> bool:
+        """No log line and no scene is due in ``records``: the sequence goes on without a jump, the
+        state is the last one, and no record reaches the next scene's time (the tests of
+        ``_feed_each``, over the whole batch)."""
+        last = self._last_seq
+        if last is None:
+            return False
+        seqs = list(map(self._get_seq, records))
+        if seqs[0] != last + 1 or seqs != list(range(last + 1, last + 1 + len(seqs))):
+            return False
+        states = list(map(self._get_state, records))
+        if states.count(self._last_state) != len(states):
+            return False
+        return max(map(self._get_tloop, records)) < self._next_scene
+
+    def _feed_quiet(self, records) -> None:
+        """A quiet batch (``_quiet``): the signals of each block that starts in it, with the worst
+        timing of the records before it, as ``_feed_each`` gives them."""
+        D = self.decimation
+        n = len(records)
+        first = records[0][self._i_seq]
+        # consecutive records: a block starts where seq // D changes, every D records from the first
+        # (the last record seen was in block self._bucket, so the first is a start if seq % D == 0)
+        k = 0 if first // D != self._bucket else -first % D
+        get_w, get_c = self._get_wake, self._get_compl
+        pos = 0
+        while pos < n:
+            end = min(k, n)
+            if pos < end:                   # the records of the block being filled
+                part = records[pos:end]
+                w, c = max(map(get_w, part)), max(map(get_c, part))
+                if w > self._wake_max:
+                    self._wake_max = w
+                if c > self._compl_max:
+                    self._compl_max = c
+            if k >= n:
+                break
+            r = records[k]
+            self._bucket = r[self._i_seq] // D
+            self._signals(r)
+            pos, k = k + 1, k + D
+        r = records[-1]
+        self._last_seq = r[self._i_seq]
+        self._t_loop = r[self._i_tloop]
+        self._last = r
+
+    def _feed_each(self, records) -> None:
         D = self.decimation
         i_seq, i_state, i_tloop = self._i_seq, self._i_state, self._i_tloop
         for r in records:

@@ -1,9 +1,10 @@
 """One MCAP file per run, written in the sidecar process (never on the real-time path).
 
 A sidecar consumer: takes batches of ring records, the run's config and metadata; gives a chunked,
-CRC-checked MCAP file (``/tdfh/tick``, ``/tdfh/events``, ``/tdfh/config`` and the Foxglove topics, all
-JSON with a JSON Schema) and a summary on close. A write error raises ``LogStopped`` and stops only the
-logging. The channels, the crash safety and why JSON are in docs/logging.md.
+CRC-checked MCAP file (``/tdfh/tick`` in ROS 1 binary, the records' bytes as the ring held them;
+``/tdfh/events``, ``/tdfh/config`` and the Foxglove topics JSON with a JSON Schema) and a summary on
+close. A write error raises ``LogStopped`` and stops only the logging. The channels, the crash safety
+and why ROS 1 for the ticks are in docs/logging.md; the tick message is ``tdfh_rt.logs.ticks``.
 """
 
 from __future__ import annotations
@@ -14,23 +15,25 @@ import os
 import socket
 import subprocess
 import time
+from operator import itemgetter, sub
 from pathlib import Path
-
-import orjson
 
 from tdfh_rt import __version__
 from tdfh_rt import ipc
 from tdfh_rt.states import FAILSAFE_REASONS
+from tdfh_rt.logs import ticks
 from tdfh_rt.logs.mcapwrite import LeanWriter
 from tdfh_rt.logs.scan import writer_crcs
+from tdfh_rt.logs.ticks import TICK_TOPIC  # noqa: F401  (its home was here)
 from tdfh_rt.sidecar import foxglove as viz
 from tdfh_rt.sidecar.process import SidecarError
 
-TICK_TOPIC = "/tdfh/tick"
 EVENT_TOPIC = "/tdfh/events"
 CONFIG_TOPIC = "/tdfh/config"
 #: metadata record written when a run's log is finished; without it the run did not end cleanly
 SUMMARY_META = "tdfh-rt-summary"
+#: flags bit 8 of a JSON tick (the logs written before the binary ticks): a non-finite value was
+#: written as null. A binary tick carries NaN and the infinities as they are and never sets it.
 FLAG_NULLS = 256
 LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples) events at most
 #: zstd level of the log's chunks: level 1 compressed the ticks of a 150 s run twice as fast as
@@ -38,17 +41,10 @@ LINK_EVENT_EVERY = 1.0     # s of loop time between two 'link' (lost MCU samples
 ZSTD_LEVEL = 1
 #: the loop puts the index of the failsafe reason (tdfh_rt.states.FAILSAFE_REASONS) in flags bits 10-15
 REASON_SHIFT = 10
-
-_INT = set("BHIQq")
-
-
-def tick_schema() -> dict:
-    props = {}
-    for name, code in ipc.RECORD_FIELDS:
-        props[name] = {"type": "integer"} if code in _INT else {"type": ["number", "null"]}
-    props["state_name"] = {"type": "string"}
-    return {"type": "object", "title": "tdfh.Tick", "properties": props}
-
+#: a batch of at least this many records is written in one go when nothing in it needs a check
+#: (``McapLogger._quiet``); a smaller one record by record, which costs less for a few records (the
+#: sidecar drains 4 or 5 records at a time at 1 kHz, up to 256 when the ring backs up, as lockstep)
+BULK_MIN = 32
 
 EVENT_SCHEMA = {"type": "object", "title": "tdfh.Event",
                 "properties": {"t": {"type": "number"}, "seq": {"type": "integer"},
@@ -162,10 +158,10 @@ class McapLogger:
             self.w = LeanWriter(self._f, chunk_size=chunk_size, compression=compression,
                                 level=ZSTD_LEVEL)
         self.w.start(profile="", library=f"tdfh-rt {__version__}")
-        tick = self.w.register_schema("tdfh.Tick", "jsonschema", json.dumps(tick_schema()).encode())
+        tick = self.w.register_schema(ticks.SCHEMA_NAME, ticks.SCHEMA_ENCODING, ticks.msgdef().encode())
         ev = self.w.register_schema("tdfh.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
         cf = self.w.register_schema("tdfh.Config", "jsonschema", json.dumps(CONFIG_SCHEMA).encode())
-        self.ch_tick = self.w.register_channel(TICK_TOPIC, "json", tick)
+        self.ch_tick = self.w.register_channel(TICK_TOPIC, ticks.ROS1, tick)
         self.ch_event = self.w.register_channel(EVENT_TOPIC, "json", ev)
         self.ch_config = self.w.register_channel(CONFIG_TOPIC, "json", cf)
         self._viz_ch = {}
@@ -184,6 +180,7 @@ class McapLogger:
         self._next_flush = time.monotonic() + flush_interval
         self.messages = 0
         self.events = 0
+        #: ticks written with a null: JSON ticks only (the logs before the binary ticks), so 0 here
         self.nulls = 0
         self.gaps = 0
         self.missing = 0
@@ -192,7 +189,6 @@ class McapLogger:
         self._last_seq = None
         self._last_tloop = 0.0
         self._last_state = None
-        self._names = ipc.FIELD_NAMES
         self._state_names = tuple(ipc.STATE_NAMES)
         self._i_seq = ipc.FIELD_INDEX["seq"]
         self._i_state = ipc.FIELD_INDEX["state"]
@@ -203,8 +199,14 @@ class McapLogger:
         self._lost_pending = 0    # ... not reported in a 'link' event yet
         self._lost_since = 0.0    # t_loop of the last 'link' event
         self._last_sseq = None
-        # orjson, not json: 5-15x faster on a tick, the same JSON values (docs/logging.md)
-        self._encode = orjson.dumps
+        self._get_seq = itemgetter(self._i_seq)
+        self._get_state = itemgetter(self._i_state)
+        self._get_sseq = itemgetter(self._i_sseq)
+        self._get_tloop = itemgetter(self._i_tloop)
+        #: the end of a tick's payload (``string state_name``) by state code
+        self._tails: dict[int, bytes] = {}
+        # the lean writer takes a run of ticks at once; mcap's Writer (lz4) one message a call
+        self._bulk = isinstance(self.w, LeanWriter)
         self.stopped = ""
         self.stopped_t: float | None = None   # t_loop of the tick whose write failed
         self._event(0, 0.0, "log", f"logging to {os.path.basename(self.path)}")
@@ -249,19 +251,94 @@ class McapLogger:
                 pass
             raise LogStopped(self.stopped) from None
 
+    def _tail(self, state: int) -> bytes:
+        tail = self._tails.get(state)
+        if tail is None:
+            tail = self._tails[state] = ticks.name_tail(ticks.state_name(state))
+        return tail
+
     def _consume(self, records) -> None:
-        names = self._names
+        n = len(records)
+        if n:
+            raw = getattr(records, "raw", None)
+            if raw is None or len(raw) != n * ipc.RECORD_SIZE:
+                # a plain list (tests, the offline DirectSink): pack as the ring would have
+                pack = ipc.RECORD_STRUCT.pack
+                raw = b"".join([pack(*r) for r in records])
+            seqs = self._quiet(records)
+            if seqs is not None:
+                self._ticks(records, raw, seqs)
+            else:
+                self._checked(records, raw)
+        now = time.monotonic()
+        if now >= self._next_flush:
+            self.w.flush()
+            self._next_flush = now + self._flush_every
+
+    def _quiet(self, records) -> list | None:
+        """The batch's sequence numbers when there is nothing in it for the checks of ``_checked``
+        to do (the sequence goes on without a jump, the state is the last one, no MCU sample was
+        lost, no 'link' event falls due), else None. Each test is the per-record one over the
+        whole batch, in C loops."""
+        if not self._bulk or len(records) < BULK_MIN:
+            return None
+        last_seq, last_state, last_sseq = self._last_seq, self._last_state, self._last_sseq
+        seqs = list(map(self._get_seq, records))
+        first = seqs[0]
+        if last_seq is None or first != last_seq + 1 or seqs != list(range(first, first + len(seqs))):
+            return None
+        states = list(map(self._get_state, records))
+        if states[0] != last_state or states.count(last_state) != len(states):
+            return None
+        if last_sseq is None:
+            return None
+        ss = list(map(self._get_sseq, records))
+        steps = list(map(sub, ss, [last_sseq] + ss[:-1]))
+        if min(steps) < 0 or max(steps) > 1:     # a jump, or a counter that wrapped: the records' own test
+            return None
+        if self._lost_pending and (max(map(self._get_tloop, records)) - self._lost_since
+                                   >= LINK_EVENT_EVERY):
+            return None
+        return seqs
+
+    def _ticks(self, records, raw, seqs) -> None:
+        """Write a quiet batch (``_quiet``, which gave its sequence numbers): one state, so one
+        name, and every record as it is."""
+        n = len(records)
+        tl = list(map(self._get_tloop, records))
+        t0 = self.t0_ns
+        times = [t0 + int(x * 1e9) for x in tl]
+        self._last_seq = seqs[-1]
+        self._last_sseq = self._get_sseq(records[-1])
+        if seqs[-1] > 0xFFFFFFFF:
+            seqs = [q & 0xFFFFFFFF for q in seqs]
+        tail = self._tail(self._last_state)
+        size = ipc.RECORD_SIZE
+        w = self.w
+        k = 0
+        while k < n:
+            m = min(n - k, w.room(size + len(tail)))
+            self._last_tloop = tl[k + m - 1]      # a write that fails is dated by the chunk it closes
+            w.add_records(self.ch_tick, times[k:k + m], seqs[k:k + m], raw[k * size:(k + m) * size],
+                          size, tail)
+            self.messages += m
+            k += m
+
+    def _checked(self, records, raw) -> None:
+        """Each record's checks (drops, skipped slots, lost MCU samples, state changes and the
+        failsafe reason) and its tick, one by one."""
         i_seq, i_state, i_flags, i_tloop, i_sseq = (self._i_seq, self._i_state, self._i_flags,
                                                     self._i_tloop, self._i_sseq)
         add = self.w.add_message
         ch = self.ch_tick
         t0 = self.t0_ns
-        dumps = self._encode
+        size = ipc.RECORD_SIZE
         state_names = self._state_names
         n_states = len(state_names)
         last_seq, last_sseq, last_state = self._last_seq, self._last_sseq, self._last_state
+        tail = self._tail(last_state) if last_state is not None else b""
         try:
-            for r in records:
+            for k, r in enumerate(records):
                 seq = r[i_seq]
                 t_loop = r[i_tloop]
                 if last_seq is not None and seq != last_seq + 1:
@@ -295,25 +372,13 @@ class McapLogger:
                         self._event(seq, t_loop, "failsafe", why)
                     self._event(seq, t_loop, "state", name)
                     last_state = state
-                d = dict(zip(names, r))
-                d["state_name"] = state_names[state] if state < n_states else str(state)
-                data = dumps(d)
-                # orjson writes NaN and the infinities as null, and no other field can be null
-                # (integers, and state_name is one of the state names): a non-finite value is
-                # the rare case, flagged and written again
-                if b"null" in data:
-                    d["flags"] = r[i_flags] | FLAG_NULLS
-                    data = dumps(d)
-                    self.nulls += 1
+                    tail = self._tail(state)
                 ns = t0 + int(t_loop * 1e9)
-                add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF, data=data)
+                add(ch, log_time=ns, publish_time=ns, sequence=seq & 0xFFFFFFFF,
+                    data=raw[k * size:(k + 1) * size] + tail)
                 self.messages += 1
         finally:
             self._last_seq, self._last_sseq, self._last_state = last_seq, last_sseq, last_state
-        now = time.monotonic()
-        if now >= self._next_flush:
-            self.w.flush()
-            self._next_flush = now + self._flush_every
 
     def _link_event(self, seq: int, t_loop: float) -> None:
         """MCU samples lost since the last such event, with the run's total. Sidecar side."""
