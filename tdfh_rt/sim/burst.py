@@ -61,7 +61,6 @@ class Burst:
         self.hist = (ctypes.c_longlong * (3 * self.hist_len))()
         self.steps = ckernel._arr(ckernel._CASE2)
         self.ticks = 0             # ticks the bursts ran
-        self.bursts = 0
         self._refs = None
         self._phi_of = None
         self._setup_constants()
@@ -170,12 +169,8 @@ class Burst:
             st[14:21] = [ctrl.qd_th, ctrl.qd_ps, ctrl.prev_th, ctrl.prev_ps, ctrl.z_th, ctrl.z_ps,
                          1.0 if ctrl._fresh else 0.0]
         else:
-            pe, ye = ctrl.pitch.eta, ctrl.yaw.eta
-            e1, e2 = self.eta1, self.eta2
-            for j in range(self.m1 + 1):
-                e1[j] = pe[j]
-            for j in range(self.m2 + 1):
-                e2[j] = ye[j]
+            self.eta1[:self.m1 + 1] = ctrl.pitch.eta
+            self.eta2[:self.m2 + 1] = ctrl.yaw.eta
         st[21:29] = [sup.rate_th, sup.rate_ps, sup._prev_th, sup._prev_ps, lp.sq_th, lp.sq_ps,
                      lp.sq_th_true, lp.sq_ps_true]
         ls = self.ls
@@ -190,7 +185,6 @@ class Burst:
         if not done:
             return 0
         self.ticks += done
-        self.bursts += 1
         # ---- write-back: the objects as the Python ticks leave them
         plant.th, plant.ps, plant.thd, plant.psd = st[0], st[1], st[2], st[3]
         bench.thrust1, bench.thrust2 = st[4], st[5]
@@ -200,15 +194,10 @@ class Burst:
         bench.phi = st[11]
         bench.k += done
         servo.phi = st[6]
-        servo.pulse = int(round(servo.center_us + st[6] * servo.us_per_rad))
         ctrl.u_theta, ctrl.u_psi, ctrl.u_theta_raw, ctrl.u_psi_raw = u_th, u_ps, st[9], st[10]
         if is_ffc:
-            pe, ye = ctrl.pitch.eta, ctrl.yaw.eta
-            e1, e2 = self.eta1, self.eta2
-            for j in range(self.m1 + 1):
-                pe[j] = e1[j]
-            for j in range(self.m2 + 1):
-                ye[j] = e2[j]
+            ctrl.pitch.eta[:] = self.eta1[:self.m1 + 1]
+            ctrl.yaw.eta[:] = self.eta2[:self.m2 + 1]
         else:
             (ctrl.qd_th, ctrl.qd_ps, ctrl.prev_th, ctrl.prev_ps, ctrl.z_th, ctrl.z_ps) = st[14:20]
             ctrl._fresh = st[20] != 0.0
@@ -230,6 +219,7 @@ class Burst:
         rec = lp.rec
         for name, v in zip(ipc.FIELD_NAMES, last):
             setattr(rec, name, v)
+        servo.pulse = rec.pulse_servo
         smp = be.sample
         smp.theta, smp.psi = rec.theta, rec.psi
         smp.theta_true, smp.psi_true = rec.theta_true, rec.psi_true

@@ -120,6 +120,97 @@ static inline void accel(const struct plant *P, double t1, double t2, double th,
     *b = (t2 + 2.0 * msc * thd * psd - P->Bp * psd) / (P->Jp + P->mL2 * c * c);
 }
 
+/* Servo.step on the case's target: clamp, then the slew limit from the servo's last phi. */
+static inline double servo_step(double target, double s_phi, double s_min, double s_max,
+                                double s_step)
+{
+    if (!(target == target))
+        target = 0.0;
+    if (target < s_min)
+        target = s_min;
+    else if (target > s_max)
+        target = s_max;
+    double d = target - s_phi;
+    if (d > s_step)
+        d = s_step;
+    else if (d < -s_step)
+        d = -s_step;
+    return s_phi + d;
+}
+
+/* FFCAxis.step: the output e_v[k] from e[k], the eta chain advanced to k + 1 in place. */
+static inline double ffc_axis(double *eta, long m, const double *c, double ct, double ht,
+                              double al, double Ta, double e)
+{
+    double top = eta[m];
+    double ev = -ct * e + ht * top;
+    for (long j = 0; j < m; j++) {
+        ev -= c[j] * eta[j];
+        eta[j] += Ta * eta[j + 1];
+    }
+    eta[m] = top + Ta * (e - al * top);
+    return ev;
+}
+
+/* The rotor thrusts and the tilt to torques, then model.Plant.step: RK4 over one period with the
+ * torques held, then the end stops. */
+struct stepper {
+    struct plant pc;
+    double T, hh, h6, ktt, kpt, kpp, ktp, th_min, th_max;
+};
+
+static inline struct stepper stepper_of(const double *p)
+{
+    struct stepper S = {{p[P_ML2], p[P_D11], p[P_MGL], p[P_BT], p[P_BP], p[P_JP]},
+                        p[P_T], p[P_HH], p[P_H6], p[P_KTT], p[P_KPT], p[P_KPP], p[P_KTP],
+                        p[P_TH_MIN], p[P_TH_MAX]};
+    return S;
+}
+
+static inline void plant_step(const struct stepper *S, int stops, double thrust1, double thrust2,
+                              double phi, double *thp, double *psp, double *thdp, double *psdp)
+{
+    const double T = S->T, hh = S->hh, h6 = S->h6;
+    double th = *thp, ps = *psp, thd = *thdp, psd = *psdp;
+    double sp = sin(phi);
+    double cp = cos(phi);
+    double t1 = S->ktt * thrust1 + (S->kpp * sp + S->ktp * cp) * thrust2;
+    double t2 = S->kpt * thrust1 + (S->kpp * cp + S->ktp * sp) * thrust2;
+    double a1, b1, a2, b2, a3, b3, a4, b4;
+    accel(&S->pc, t1, t2, th, thd, psd, &a1, &b1);
+    double th2 = th + hh * thd;
+    double thd2 = thd + hh * a1;
+    double psd2 = psd + hh * b1;
+    accel(&S->pc, t1, t2, th2, thd2, psd2, &a2, &b2);
+    double th3 = th + hh * thd2;
+    double thd3 = thd + hh * a2;
+    double psd3 = psd + hh * b2;
+    accel(&S->pc, t1, t2, th3, thd3, psd3, &a3, &b3);
+    double th4 = th + T * thd3;
+    double thd4 = thd + T * a3;
+    double psd4 = psd + T * b3;
+    accel(&S->pc, t1, t2, th4, thd4, psd4, &a4, &b4);
+    th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4);
+    ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4);
+    thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+    psd = psd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
+    if (stops) {
+        if (th <= S->th_min) {
+            th = S->th_min;
+            if (thd < 0.0)
+                thd = 0.0;
+        } else if (th >= S->th_max) {
+            th = S->th_max;
+            if (thd > 0.0)
+                thd = 0.0;
+        }
+    }
+    *thp = th;
+    *psp = ps;
+    *thdp = thd;
+    *psdp = psd;
+}
+
 /* The FFC's input inversion u = K(phi)^-1 w (phi known) or K(0)^-1 w; returns det K(phi) (1 when
  * phi is not known). */
 static inline double invert(const double *p, int phi_known, double phi, double w1, double w2,
@@ -147,6 +238,39 @@ static inline double clamp_out(double a, double lo, double hi)
     return a < lo ? lo : (a > hi ? hi : a);
 }
 
+/* FFC.step on the ideal bench: both axes, D(q) and g(q) on the measured pitch, the inversion;
+ * returns det K (0: Python's ZeroDivisionError). */
+static inline double ffc_u(const double *p, double *eta1, long m1, const double *c1, double *eta2,
+                           long m2, const double *c2, int phi_known, double phi, double theta,
+                           double e1, double e2, double r1dd, double r2dd, double *u1, double *u2)
+{
+    double v1 = r1dd + ffc_axis(eta1, m1, c1, p[P_CT1], p[P_HT1], p[P_AL1], p[P_TA1], e1);
+    double v2 = r2dd + ffc_axis(eta2, m2, c2, p[P_CT2], p[P_HT2], p[P_AL2], p[P_TA2], e2);
+    double c = cos(theta);
+    double w1 = p[P_F_D11] * v1 + p[P_F_MGL] * c;
+    double w2 = (p[P_F_JP] + p[P_F_ML2] * c * c) * v2;
+    return invert(p, phi_known, phi, w1, w2, u1, u2);
+}
+
+/* LQR.step from its states (prev_*: the difference memory, already seeded on a fresh start): the
+ * new rate estimates and the command; the integrators' update (z + T e) is the caller's. */
+static inline void lqr_u(const double *p, int ff_measured, double theta, double psi, double e1,
+                         double e2, double r1d, double r2d, double qd_th, double qd_ps,
+                         double prev_th, double prev_ps, double z_th, double z_ps, double *qd1,
+                         double *qd2, double *u1, double *u2)
+{
+    const double *K = p + P_K10;
+    *qd1 = p[P_LA] * qd_th + p[P_LB] * (theta - prev_th);
+    *qd2 = p[P_LA] * qd_ps + p[P_LB] * (psi - prev_ps);
+    double ed1 = *qd1 - r1d;
+    double ed2 = *qd2 - r2d;
+    double c = ff_measured ? cos(theta) : 1.0;
+    *u1 = p[P_G1] * c - (K[0] * e1 + K[1] * e2 + K[2] * ed1 + K[3] * ed2 + K[4] * z_th +
+                         K[5] * z_ps);
+    *u2 = p[P_G2] * c - (K[6] * e1 + K[7] * e2 + K[8] * ed1 + K[9] * ed2 + K[10] * z_th +
+                         K[11] * z_ps);
+}
+
 int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, long m2,
              const double *c1, const double *c2,
              const double *seg1, const double *hold1, long n1,
@@ -155,22 +279,11 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
              long n_ticks, int flags, double *out, long *iout,
              double *trace, long tr_every, long tr_cap)
 {
-    const double T = p[P_T], hh = p[P_HH], h6 = p[P_H6];
-    const double mL2 = p[P_ML2], d11 = p[P_D11], mgL = p[P_MGL], Bt = p[P_BT], Bp = p[P_BP];
-    const struct plant pc = {mL2, d11, mgL, Bt, Bp, p[P_JP]};
-    const double ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
-    const double th_min = p[P_TH_MIN], th_max = p[P_TH_MAX], beta = p[P_BETA];
+    const struct stepper S = stepper_of(p);
+    const double T = p[P_T], beta = p[P_BETA];
     const double s_min = p[P_S_MIN], s_max = p[P_S_MAX], s_step = p[P_S_STEP];
     const double c_lo = p[P_C_LO], c_hi = p[P_C_HI], lo = p[P_LO], hi = p[P_HI];
-    const double ct1 = p[P_CT1], ct2 = p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
-    const double al1 = p[P_AL1], al2 = p[P_AL2], Ta1 = p[P_TA1], Ta2 = p[P_TA2];
-    const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
-    const double la = p[P_LA], lb = p[P_LB];
-    const double k10 = p[P_K10], k11 = p[P_K11], k12 = p[P_K12], k13 = p[P_K13], k14 = p[P_K14],
-                 k15 = p[P_K15];
-    const double k20 = p[P_K20], k21 = p[P_K21], k22 = p[P_K22], k23 = p[P_K23], k24 = p[P_K24],
-                 k25 = p[P_K25];
-    const double g1 = p[P_G1], g2 = p[P_G2], lT = p[P_LT];
+    const double lT = p[P_LT];
     const int stops = (flags & F_STOPS) != 0;
     const int is_ffc = (flags & F_FFC) != 0;
     const int phi_known = (flags & F_PHI_KNOWN) != 0;
@@ -197,45 +310,14 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
         ref_at(t, seg1, hold1, n1, &i1, &r1, &r1d, &r1dd);
         ref_at(t, seg2, hold2, n2, &i2, &r2, &r2d, &r2dd);
         /* servo (Servo.step) */
-        double target = phi_of(which, t, steps, nsteps);
-        if (!(target == target))
-            target = 0.0;
-        if (target < s_min)
-            target = s_min;
-        else if (target > s_max)
-            target = s_max;
-        double d = target - s_phi;
-        if (d > s_step)
-            d = s_step;
-        else if (d < -s_step)
-            d = -s_step;
-        phi = s_phi + d;
+        phi = servo_step(phi_of(which, t, steps, nsteps), s_phi, s_min, s_max, s_step);
         s_phi = phi;
         /* controller */
         double e1 = th_m - r1;
         double e2 = ps_m - r2;
-        double c;
         if (is_ffc) {
-            double top = eta1[m1];
-            double ev = -ct1 * e1 + ht1 * top;
-            for (long j = 0; j < m1; j++) {
-                ev -= c1[j] * eta1[j];
-                eta1[j] += Ta1 * eta1[j + 1];
-            }
-            eta1[m1] = top + Ta1 * (e1 - al1 * top);
-            double v1 = r1dd + ev;
-            top = eta2[m2];
-            ev = -ct2 * e2 + ht2 * top;
-            for (long j = 0; j < m2; j++) {
-                ev -= c2[j] * eta2[j];
-                eta2[j] += Ta2 * eta2[j + 1];
-            }
-            eta2[m2] = top + Ta2 * (e2 - al2 * top);
-            double v2 = r2dd + ev;
-            c = cos(th_m);
-            double w1 = f_d11 * v1 + f_mgL * c;
-            double w2 = (f_Jp + f_mL2 * c * c) * v2;
-            if (invert(p, phi_known, phi, w1, w2, &u1, &u2) == 0.0) {
+            if (ffc_u(p, eta1, m1, c1, eta2, m2, c2, phi_known, phi, th_m, e1, e2, r1dd, r2dd,
+                      &u1, &u2) == 0.0) {
                 status = -1;
                 break;
             }
@@ -245,17 +327,10 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
                 prev_ps = ps_m;
                 fresh = 0;
             }
-            double qd1 = la * qd_th + lb * (th_m - prev_th);
-            double qd2 = la * qd_ps + lb * (ps_m - prev_ps);
-            qd_th = qd1;
-            qd_ps = qd2;
+            lqr_u(p, ff_measured, th_m, ps_m, e1, e2, r1d, r2d, qd_th, qd_ps, prev_th, prev_ps,
+                  z_th, z_ps, &qd_th, &qd_ps, &u1, &u2);
             prev_th = th_m;
             prev_ps = ps_m;
-            double ed1 = qd1 - r1d;
-            double ed2 = qd2 - r2d;
-            c = ff_measured ? cos(th_m) : 1.0;
-            u1 = g1 * c - (k10 * e1 + k11 * e2 + k12 * ed1 + k13 * ed2 + k14 * z_th + k15 * z_ps);
-            u2 = g2 * c - (k20 * e1 + k21 * e2 + k22 * ed1 + k23 * ed2 + k24 * z_th + k25 * z_ps);
             z_th = z_th + lT * e1;
             z_ps = z_ps + lT * e2;
         }
@@ -289,39 +364,7 @@ int tdfh_run(const double *p, double *st, double *eta1, double *eta2, long m1, l
         /* actuation (rotor lag) and plant (model.Plant.step: RK4, then the end stops) */
         thrust1 += beta * (u_th - thrust1);
         thrust2 += beta * (u_ps - thrust2);
-        double sp = sin(phi);
-        double cp = cos(phi);
-        double t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2;
-        double t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2;
-        double a1, b1, a2, b2, a3, b3, a4, b4;
-        accel(&pc, t1, t2, th, thd, psd, &a1, &b1);
-        double th2 = th + hh * thd;
-        double thd2 = thd + hh * a1;
-        double psd2 = psd + hh * b1;
-        accel(&pc, t1, t2, th2, thd2, psd2, &a2, &b2);
-        double th3 = th + hh * thd2;
-        double thd3 = thd + hh * a2;
-        double psd3 = psd + hh * b2;
-        accel(&pc, t1, t2, th3, thd3, psd3, &a3, &b3);
-        double th4 = th + T * thd3;
-        double thd4 = thd + T * a3;
-        double psd4 = psd + T * b3;
-        accel(&pc, t1, t2, th4, thd4, psd4, &a4, &b4);
-        th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4);
-        ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4);
-        thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
-        psd = psd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
-        if (stops) {
-            if (th <= th_min) {
-                th = th_min;
-                if (thd < 0.0)
-                    thd = 0.0;
-            } else if (th >= th_max) {
-                th = th_max;
-                if (thd > 0.0)
-                    thd = 0.0;
-            }
-        }
+        plant_step(&S, stops, thrust1, thrust2, phi, &th, &ps, &thd, &psd);
         if (!(fabs(th) < 1e3 && fabs(ps) < 1e6)) {
             diverged = 1;
             break;
@@ -742,18 +785,11 @@ long tdfh_burst(const double *p, const double *b, double *st, long *ls,
                 int which, const double *steps, long nsteps, int flags,
                 unsigned char *ring, long mask, uint64_t *wcount, long long *hist, long n_ticks)
 {
-    const double T = p[P_T], hh = p[P_HH], h6 = p[P_H6];
-    const struct plant pc = {p[P_ML2], p[P_D11], p[P_MGL], p[P_BT], p[P_BP], p[P_JP]};
-    const double ktt = p[P_KTT], kpt = p[P_KPT], kpp = p[P_KPP], ktp = p[P_KTP];
-    const double th_min = p[P_TH_MIN], th_max = p[P_TH_MAX], beta = p[P_BETA];
+    const struct stepper S = stepper_of(p);
+    const double T = p[P_T], beta = p[P_BETA];
     const double s_min = p[P_S_MIN], s_max = p[P_S_MAX], s_step = p[P_S_STEP];
     const double c_lo = p[P_C_LO], c_hi = p[P_C_HI], lo = p[P_LO], hi = p[P_HI];
-    const double ct1 = p[P_CT1], ct2 = p[P_CT2], ht1 = p[P_HT1], ht2 = p[P_HT2];
-    const double al1 = p[P_AL1], al2 = p[P_AL2], Ta1 = p[P_TA1], Ta2 = p[P_TA2];
-    const double f_d11 = p[P_F_D11], f_mgL = p[P_F_MGL], f_Jp = p[P_F_JP], f_mL2 = p[P_F_ML2];
-    const double la = p[P_LA], lb = p[P_LB];
-    const double *K = p + P_K10;
-    const double g1 = p[P_G1], g2 = p[P_G2], lT = p[P_LT];
+    const double lT = p[P_LT];
     const double center = b[B_CENTER_US], us_per_rad = b[B_US_PER_RAD];
     const double sup_lo = b[B_SUP_TH_MIN], sup_hi = b[B_SUP_TH_MAX];
     const double rate_th_max = b[B_RATE_TH_MAX], rate_ps_max = b[B_RATE_PS_MAX];
@@ -801,72 +837,24 @@ long tdfh_burst(const double *p, const double *b, double *st, long *ls,
         long j1 = i1, j2 = i2;
         ref_at(t, seg1, hold1, n1, &j1, &r1, &r1d, &r1dd);
         ref_at(t, seg2, hold2, n2, &j2, &r2, &r2d, &r2dd);
-        double target = phi_of(which, t, steps, nsteps);
-        if (!(target == target))
-            target = 0.0;
-        if (target < s_min)
-            target = s_min;
-        else if (target > s_max)
-            target = s_max;
-        double d = target - s_phi;
-        if (d > s_step)
-            d = s_step;
-        else if (d < -s_step)
-            d = -s_step;
-        double n_phi = s_phi + d;
+        double n_phi = servo_step(phi_of(which, t, steps, nsteps), s_phi, s_min, s_max, s_step);
         double e1 = theta - r1, e2 = psi - r2;
         double v_u1, v_u2;
-        double n_qd_th = qd_th, n_qd_ps = qd_ps, n_z_th = z_th, n_z_ps = z_ps;
-        double n_prev_th = prev_th, n_prev_ps = prev_ps;
+        double n_qd_th = qd_th, n_qd_ps = qd_ps;
+        int ok = 1;
         if (is_ffc) {
             memcpy(save1, eta1, (size_t)(m1 + 1) * sizeof(double));
             memcpy(save2, eta2, (size_t)(m2 + 1) * sizeof(double));
-            double top = eta1[m1];
-            double ev = -ct1 * e1 + ht1 * top;
-            for (long j = 0; j < m1; j++) {
-                ev -= c1[j] * eta1[j];
-                eta1[j] += Ta1 * eta1[j + 1];
-            }
-            eta1[m1] = top + Ta1 * (e1 - al1 * top);
-            double v1 = r1dd + ev;
-            top = eta2[m2];
-            ev = -ct2 * e2 + ht2 * top;
-            for (long j = 0; j < m2; j++) {
-                ev -= c2[j] * eta2[j];
-                eta2[j] += Ta2 * eta2[j + 1];
-            }
-            eta2[m2] = top + Ta2 * (e2 - al2 * top);
-            double v2 = r2dd + ev;
-            double c = cos(theta);
-            double w1 = f_d11 * v1 + f_mgL * c;
-            double w2 = (f_Jp + f_mL2 * c * c) * v2;
-            if (invert(p, phi_known, n_phi, w1, w2, &v_u1, &v_u2) == 0.0) {
-                memcpy(eta1, save1, (size_t)(m1 + 1) * sizeof(double));
-                memcpy(eta2, save2, (size_t)(m2 + 1) * sizeof(double));
-                break;
-            }
+            ok = ffc_u(p, eta1, m1, c1, eta2, m2, c2, phi_known, n_phi, theta, e1, e2, r1dd, r2dd,
+                       &v_u1, &v_u2) != 0.0;
         } else {
-            double pt = prev_th, pp = prev_ps;
-            if (fresh) {
-                pt = theta;
-                pp = psi;
-            }
-            n_qd_th = la * qd_th + lb * (theta - pt);
-            n_qd_ps = la * qd_ps + lb * (psi - pp);
-            n_prev_th = theta;
-            n_prev_ps = psi;
-            double ed1 = n_qd_th - r1d, ed2 = n_qd_ps - r2d;
-            double c = ff_measured ? cos(theta) : 1.0;
-            v_u1 = g1 * c - (K[0] * e1 + K[1] * e2 + K[2] * ed1 + K[3] * ed2 + K[4] * z_th +
-                             K[5] * z_ps);
-            v_u2 = g2 * c - (K[6] * e1 + K[7] * e2 + K[8] * ed1 + K[9] * ed2 + K[10] * z_th +
-                             K[11] * z_ps);
-            n_z_th = z_th + lT * e1;
-            n_z_ps = z_ps + lT * e2;
+            lqr_u(p, ff_measured, theta, psi, e1, e2, r1d, r2d, qd_th, qd_ps,
+                  fresh ? theta : prev_th, fresh ? psi : prev_ps, z_th, z_ps, &n_qd_th, &n_qd_ps,
+                  &v_u1, &v_u2);
         }
         double o1 = clamp_out(v_u1, c_lo, c_hi), o2 = clamp_out(v_u2, c_lo, c_hi);
-        /* Supervisor.check_output */
-        if (!(o1 - o1 == 0.0 && o2 - o2 == 0.0)) {
+        /* Supervisor.check_output (or where Python raises ZeroDivisionError): the loop's tick */
+        if (!ok || !(o1 - o1 == 0.0 && o2 - o2 == 0.0)) {
             if (is_ffc) {
                 memcpy(eta1, save1, (size_t)(m1 + 1) * sizeof(double));
                 memcpy(eta2, save2, (size_t)(m2 + 1) * sizeof(double));
@@ -885,10 +873,10 @@ long tdfh_burst(const double *p, const double *b, double *st, long *ls,
         if (!is_ffc) {
             qd_th = n_qd_th;
             qd_ps = n_qd_ps;
-            prev_th = n_prev_th;
-            prev_ps = n_prev_ps;
-            z_th = n_z_th;
-            z_ps = n_z_ps;
+            prev_th = theta;
+            prev_ps = psi;
+            z_th = z_th + lT * e1;
+            z_ps = z_ps + lT * e2;
             fresh = 0;
         }
         u1 = v_u1;
@@ -901,40 +889,8 @@ long tdfh_burst(const double *p, const double *b, double *st, long *ls,
         /* write: SimBackend.write -> SimBench.actuate, advance (model.Plant.step) */
         thrust1 += beta * (u_th - thrust1);
         thrust2 += beta * (u_ps - thrust2);
-        double sp = sin(phi);
-        double cp = cos(phi);
-        double t1 = ktt * thrust1 + (kpp * sp + ktp * cp) * thrust2;
-        double t2 = kpt * thrust1 + (kpp * cp + ktp * sp) * thrust2;
-        double a1, b1, a2, b2, a3, b3, a4, b4;
         double th0 = th, ps0 = ps;
-        accel(&pc, t1, t2, th, thd, psd, &a1, &b1);
-        double th2 = th + hh * thd;
-        double thd2 = thd + hh * a1;
-        double psd2 = psd + hh * b1;
-        accel(&pc, t1, t2, th2, thd2, psd2, &a2, &b2);
-        double th3 = th + hh * thd2;
-        double thd3 = thd + hh * a2;
-        double psd3 = psd + hh * b2;
-        accel(&pc, t1, t2, th3, thd3, psd3, &a3, &b3);
-        double th4 = th + T * thd3;
-        double thd4 = thd + T * a3;
-        double psd4 = psd + T * b3;
-        accel(&pc, t1, t2, th4, thd4, psd4, &a4, &b4);
-        th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4);
-        ps = ps + h6 * (psd + 2.0 * psd2 + 2.0 * psd3 + psd4);
-        thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
-        psd = psd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
-        if (stops) {
-            if (th <= th_min) {
-                th = th_min;
-                if (thd < 0.0)
-                    thd = 0.0;
-            } else if (th >= th_max) {
-                th = th_max;
-                if (thd > 0.0)
-                    thd = 0.0;
-            }
-        }
+        plant_step(&S, stops, thrust1, thrust2, phi, &th, &ps, &thd, &psd);
         int64_t t_done = now_ns();
         long long compute_ns = t_comp - t0, completion_ns = t_done - t0, age_ns = t_done - t0;
         hist_add(h_comp, compute_ns);
