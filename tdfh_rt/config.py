@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import difflib
-import ipaddress
 import math
 import os
 import tomllib
@@ -26,6 +25,8 @@ from typing import Annotated, Any, Literal
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
+from tdfh_rt.configbase import (PITCH_POLES, YAW_POLES, SCENARIO_DIR, AxisDesignMethods,  # noqa: F401
+                                 LoopMethods, PlantMethods, parse_endpoint, scenario_names, scenario_path)
 from tdfh_rt.control import model as _model
 from tdfh_rt.errors import ConfigError  # noqa: F401  (re-exported: tdfh_rt.config.ConfigError)
 from tdfh_rt.control.base import OUTPUT_AVERAGE_MAX
@@ -42,7 +43,7 @@ class _Model(BaseModel):
 
 # ----------------------------------------------------------------------------------------- plant
 
-class PlantConfig(_Model):
+class PlantConfig(PlantMethods, _Model):
     """Table 1 of the paper. Units: m, kg, kg m^2, N m s, N m / %PWM."""
 
     L: float = Field(0.164, gt=0.0, le=2.0, allow_inf_nan=False, description="m (L_cm)")
@@ -66,19 +67,11 @@ class PlantConfig(_Model):
             raise ValueError("det K(0) = k_tt k_pp - k_pt k_tp is zero: the plant is not flat at phi = 0")
         return self
 
-    def params(self) -> _model.PlantParams:
-        return _model.PlantParams(L=self.L, m=self.m, J_theta=self.J_theta, J_psi=self.J_psi,
-                                  B_theta=self.B_theta, B_psi=self.B_psi, k_tt=self.k_tt,
-                                  k_pt=self.k_pt, k_pp=self.k_pp, k_tp=self.k_tp, g=self.g)
-
 
 # ------------------------------------------------------------------------------------------- FFC
 
-PITCH_POLES = [[-43.28, 0.0], [-0.74, 0.0], [-0.48, 2.17], [-0.48, -2.17]]
-YAW_POLES = [[-5.01, 0.0], [-0.55, 0.0], [-1.06, 1.79], [-1.06, -1.79]]
 
-
-class AxisDesignConfig(_Model):
+class AxisDesignConfig(AxisDesignMethods, _Model):
     """One FFC axis: ``poles`` as [[re, im], ...] (both members of a pair) or ``k = [k0, ..., k_{m+2}]``.
 
     The extended-state order is m = len - 3 (m >= 1).
@@ -113,16 +106,6 @@ class AxisDesignConfig(_Model):
                 raise ValueError("gains k do not give a Hurwitz polynomial s^(m+3) + k_(m+2) s^(m+2) + "
                                  f"... + k0 (roots {np.round(roots, 4).tolist()})")
         return self
-
-    def pole_list(self) -> list[complex]:
-        if self.poles is not None:
-            return [complex(re, im) for re, im in self.poles]
-        import numpy as np  # lazy: only a design given by its gains needs it (start-up)
-        return list(np.roots(np.concatenate(([1.0], np.asarray(self.k[::-1], dtype=float)))))
-
-    @property
-    def m(self) -> int:
-        return (len(self.poles) if self.poles is not None else len(self.k)) - 3
 
 
 #: ``output_average``: ticks of the controller's output moving average (the host-side anti-alias
@@ -175,12 +158,8 @@ class SaturationConfig(_Model):
         return self
 
 
-class LoopConfig(_Model):
+class LoopConfig(LoopMethods, _Model):
     rate_hz: float = Field(1000.0, ge=50.0, le=10000.0, allow_inf_nan=False)
-
-    @property
-    def period(self) -> float:
-        return 1.0 / self.rate_hz
 
 
 class ActuationConfig(_Model):
@@ -306,26 +285,6 @@ class BridgeConfig(_Model):
                                  "trips 'link degraded' (1 = never)")
     link_window_ms: int = Field(1000, ge=10, le=60000,
                                 description="sliding window of the loss check, in MCU samples (ms)")
-
-
-def parse_endpoint(text: str) -> tuple[str, str, int]:
-    """``udpout:HOST:PORT`` (send to a ground station listening there) or ``udpin:HOST:PORT`` (listen
-    there, answer whoever sent last) -> (kind, host, port). HOST is an IPv4 address or ``localhost``.
-    Raises ValueError with the allowed forms."""
-    allowed = "allowed: udpout:HOST:PORT or udpin:HOST:PORT, HOST an IPv4 address or localhost"
-    parts = text.split(":") if isinstance(text, str) else []
-    if len(parts) != 3 or parts[0] not in ("udpout", "udpin"):
-        raise ValueError(f"endpoint '{text}' ({allowed}, e.g. udpout:127.0.0.1:14550)")
-    kind, host, port = parts
-    if host == "localhost":
-        host = "127.0.0.1"
-    try:
-        ipaddress.IPv4Address(host)
-    except ValueError:
-        raise ValueError(f"endpoint '{text}': host '{parts[1]}' ({allowed})") from None
-    if not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise ValueError(f"endpoint '{text}': port '{port}' (allowed: 1-65535)")
-    return kind, host, int(port)
 
 
 class TelemetryConfig(_Model):
@@ -537,9 +496,6 @@ def format_errors(exc: ValidationError, prefix: str = "") -> list[str]:
 
 # --------------------------------------------------------------------------------------- loading
 
-SCENARIO_DIR = Path(__file__).parent / "scenarios"
-
-
 #: deepest nesting of arrays and tables a config or scenario file may have (the schema needs 4)
 MAX_TOML_DEPTH = 16
 
@@ -638,21 +594,6 @@ def config_only(data: dict, source: str = "") -> Config:
 def load_file(path: str | Path) -> Config:
     """One config file alone (no scenario applied), validated. Bad files raise ConfigError."""
     return config_only(read_toml(path), source=str(path))
-
-
-def scenario_names() -> list[str]:
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-
-
-def scenario_path(name_or_file: str) -> Path:
-    p = Path(name_or_file)
-    if p.suffix == ".toml" or p.exists() or "/" in name_or_file:
-        return p
-    builtin = SCENARIO_DIR / f"{name_or_file}.toml"
-    if not builtin.exists():
-        raise ConfigError([f"--scenario: unknown scenario '{name_or_file}' "
-                           f"(allowed: {', '.join(scenario_names())} or a .toml file)"])
-    return builtin
 
 
 def load_scenario_file(name_or_file: str) -> tuple[ScenarioConfig, dict]:

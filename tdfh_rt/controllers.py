@@ -15,13 +15,18 @@ import json
 import os
 from pathlib import Path
 
-from tdfh_rt.config import PITCH_POLES, YAW_POLES, Config, read_toml, validate_config
+from typing import TYPE_CHECKING
+
+from tdfh_rt.configbase import PITCH_POLES, YAW_POLES
 from tdfh_rt.control import ffc as _ffc
 from tdfh_rt.control.base import Controller
 from tdfh_rt.control.ffc import FFC, AxisDesign
 from tdfh_rt.fileio import cache_dir, write_atomic
 from tdfh_rt.control.lqr import LQR, PAPER_K, design_lqr
 from tdfh_rt.rt.loop import LoopSettings
+
+if TYPE_CHECKING:
+    from tdfh_rt.config import Config
 
 #: names accepted by --controller; ``all`` expands to the first three
 NAMES = ("ffc", "lqr-paper", "lqr")
@@ -37,6 +42,7 @@ TUNED_FILE = PRESET_DIR / "tuned.toml"
 @functools.lru_cache(maxsize=1)
 def tuned_preset() -> Config:
     """The shipped tuned gains, a config file written by ``tdfh-rt tune`` (lifecycle side)."""
+    from tdfh_rt.config import read_toml, validate_config  # lazy: pydantic (a run may not need it)
     return validate_config(read_toml(TUNED_FILE), source=str(TUNED_FILE.name))
 
 

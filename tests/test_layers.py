@@ -100,6 +100,26 @@ def _violations(modules=None):
     return sorted(set(out))
 
 
+#: what ``tdfh-rt run`` imports before its first tick, when its config was validated before
+#: (``tdfh_rt.configcache``): pydantic and ``tdfh_rt.config`` only inside a function
+NO_PYDANTIC_AT_IMPORT = ("tdfh_rt.configbase", "tdfh_rt.configcache", "tdfh_rt.controllers",
+                         "tdfh_rt.daemon", "tdfh_rt.backends", "tdfh_rt.sidecar", "tdfh_rt.rt",
+                         "tdfh_rt.ipc", "tdfh_rt.control", "tdfh_rt.cli.run", "tdfh_rt.cli.main")
+
+
+def test_the_run_path_imports_no_pydantic_at_the_top_of_a_file():
+    got = []
+    for name, path in MODULES.items():
+        if not _in(name, *NO_PYDANTIC_AT_IMPORT):
+            continue
+        for line, target, _, src in _imports(name, path):
+            # an indented import runs later, if ever (in a function, under TYPE_CHECKING)
+            if not src[:1].isspace() and _in(target, "pydantic", "tdfh_rt.config"):
+                got.append(f"{path.relative_to(ROOT)}:{line}: imports {target} at the top (a run "
+                           "whose config is cached must not import pydantic)")
+    assert not got, "\n".join(got)
+
+
 def test_every_import_respects_the_layers():
     got = _violations()
     assert not got, f"{len(got)} import(s) break the layering:\n" + "\n".join(got)

@@ -226,3 +226,178 @@ def test_a_run_whose_design_was_made_before_imports_no_numpy(tmp_path):
     assert got[1:3] == ["imported []", "imported []"], got
     # with telemetry a PARAM_SET may redesign while DISARMED: numpy is imported before the first tick
     assert got[3] == "imported ['numpy']", got
+
+
+# ---------------------------------------------------------------------------- the config cache
+
+def _same(want, got, where="config"):
+    """``got`` (a ConfigView) holds what the pydantic model ``want`` holds: the class name, every
+    field's value and type, down through the sections, lists and moves."""
+    from tdfh_rt.configcache import ConfigView
+    assert isinstance(got, ConfigView) and type(got).__name__ == type(want).__name__, where
+    assert list(got.__dict__) == list(type(want).model_fields), where
+    for name in type(want).model_fields:
+        a, b = getattr(want, name), getattr(got, name)
+        if hasattr(type(a), "model_fields"):
+            _same(a, b, f"{where}.{name}")
+        elif isinstance(a, list) and a and hasattr(type(a[0]), "model_fields"):
+            assert len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b)):
+                _same(x, y, f"{where}.{name}[{i}]")
+        else:
+            assert type(a) is type(b) and a == b, f"{where}.{name}: {a!r} != {b!r}"
+
+
+def _gains_config(tmp_path):
+    """A config with a design given by gains, an LQR of its own, lists and strings set."""
+    p = tmp_path / "bench.toml"
+    p.write_text('[ffc.yaw]\nk = [40.0, 90.0, 70.0, 20.0]\n[ffc]\noutput_average = 20\n'
+                 '[lqr]\nQ = [100.0, 100.0, 1.0, 1.0, 10.0, 10.0]\ngravity_ff = "trim"\n'
+                 '[realtime]\ncpus = [1]\n[daemon]\nlog_dir = "runs"\n[plant]\nm = 1.1\n')
+    return p
+
+
+def test_a_cached_config_is_the_validated_config_field_for_field(monkeypatch, tmp_path):
+    """``configcache.load`` gives what ``config.load`` gives, for every built-in scenario with and
+    without a config file: on the first call (validated, then written) and on the next (read back,
+    nothing validated), with the same methods, equality, dump and pickle, read-only."""
+    import pickle
+    from tdfh_rt import config, configcache
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    real = config.load
+    for conf in (None, str(_gains_config(tmp_path))):
+        for name in config.scenario_names():
+            want_cfg, want_scen = real(conf, name)
+            first = configcache.load(conf, name)
+            monkeypatch.setattr(config, "load", lambda *a, **k: pytest.fail("validated again"))
+            second = configcache.load(conf, name)
+            monkeypatch.setattr(config, "load", real)
+            for cfg, scen in (first, second):
+                _same(want_cfg, cfg)
+                _same(want_scen, scen, "scenario")
+                assert cfg.plant.params() == want_cfg.plant.params()
+                for axis in ("pitch", "yaw"):
+                    assert getattr(cfg.ffc, axis).pole_list() == getattr(want_cfg.ffc, axis).pole_list()
+                    assert getattr(cfg.ffc, axis).m == getattr(want_cfg.ffc, axis).m
+                assert cfg.loop.period == want_cfg.loop.period
+                assert cfg == want_cfg and want_cfg == cfg and scen == want_scen
+                assert cfg.model_dump(mode="json") == want_cfg.model_dump(mode="json")
+                assert scen.model_dump() == want_scen.model_dump()
+                back = pickle.loads(pickle.dumps(cfg))
+                assert back == cfg and hash(back) == hash(cfg) and back.ffc.yaw.m == cfg.ffc.yaw.m
+                with pytest.raises(AttributeError, match="read-only"):
+                    cfg.plant.m = 2.0
+                with pytest.raises(AttributeError, match="no_such"):
+                    cfg.no_such
+            assert first[0] != configcache.load(None if conf else str(_gains_config(tmp_path)), name)[0]
+
+
+def test_every_method_of_a_config_model_is_shared_with_the_cached_views():
+    """A model defines only fields and validators: each method is a ``configbase`` mixin's, the one
+    ``configbase.METHODS`` gives the views of that model (a method defined on a model alone would
+    be missing from a run whose config came from the cache)."""
+    import inspect
+    from tdfh_rt import config, configbase
+    mixins = set(configbase.METHODS.values())
+    for cls in config._all_models():
+        own = [n for n, v in vars(cls).items() if not n.startswith("_") and n != "model_config"
+               and (inspect.isfunction(v) or isinstance(v, (property, classmethod, staticmethod)))]
+        assert own == [], f"{cls.__name__} defines {own}: put them in a configbase mixin"
+        bases = [b for b in cls.__mro__ if b in mixins]
+        assert bases == ([configbase.METHODS[cls.__name__]] if cls.__name__ in configbase.METHODS
+                         else []), cls.__name__
+    assert set(configbase.METHODS) <= {c.__name__ for c in config._all_models()}
+
+
+def test_changed_damaged_or_bad_input_is_validated_again(monkeypatch, tmp_path):
+    """A changed config file is validated again (its new value is used), a damaged entry is
+    validated again and rewritten, a bad config is never cached (its errors come from pydantic each
+    time), ``TDFH_CONFIG_CACHE=0`` validates every time, a file changed during the validation is not
+    cached, and a cache folder that cannot be made only costs the time."""
+    import json
+    from tdfh_rt import config, configcache
+    from tdfh_rt.errors import ConfigError
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    folder = tmp_path / "cache" / "tdfh-rt" / configcache.FOLDER
+    real, calls = config.load, []
+    monkeypatch.setattr(config, "load", lambda *a, **k: calls.append(a) or real(*a, **k))
+    p = tmp_path / "bench.toml"
+    p.write_text("[plant]\nm = 1.1\n")
+    assert configcache.load(str(p))[0].plant.m == 1.1 and len(calls) == 1
+    assert configcache.load(str(p))[0].plant.m == 1.1 and len(calls) == 1
+    p.write_text("[plant]\nm = 1.2\n")
+    assert configcache.load(str(p))[0].plant.m == 1.2 and len(calls) == 2
+    entry = folder / f"{configcache.key(str(p), 'paper', None)}.json"
+    good = entry.read_text()
+    damaged = json.loads(good)
+    damaged["config"]["plant"]["m"] = 5.0            # a changed digit: the digest fails
+    for text in ("not json {", "[]", json.dumps(damaged)):
+        entry.write_text(text)
+        assert configcache.load(str(p))[0].plant.m == 1.2
+        assert json.loads(entry.read_text()) == json.loads(good)
+    assert len(calls) == 5
+    n = len(list(folder.glob("*.json")))
+    p.write_text("[plant]\nm = -1.0\n")
+    for _ in range(2):
+        with pytest.raises(ConfigError) as e:
+            configcache.load(str(p))
+        assert "plant.m" in str(e.value.errors)
+    assert len(list(folder.glob("*.json"))) == n and len(calls) == 7
+    p.write_text("[plant]\nm = 1.3\n")
+    monkeypatch.setenv("TDFH_CONFIG_CACHE", "0")
+    assert [configcache.load(str(p))[0].plant.m for _ in range(2)] == [1.3, 1.3] and len(calls) == 9
+    assert len(list(folder.glob("*.json"))) == n
+    monkeypatch.delenv("TDFH_CONFIG_CACHE")
+
+    def changing(*a, **k):                           # the file changes while it is validated
+        out = real(*a, **k)
+        p.write_text("[plant]\nm = 1.4\n")
+        return out
+    monkeypatch.setattr(config, "load", changing)
+    assert configcache.load(str(p))[0].plant.m == 1.3
+    assert len(list(folder.glob("*.json"))) == n
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))   # a file where the folder goes
+    assert configcache.load(str(p))[0].plant.m == 1.4
+
+
+def test_a_run_whose_config_was_validated_before_imports_no_pydantic(tmp_path):
+    """``tdfh-rt run`` through the real command: the first run validates its config with pydantic
+    and caches it; the next runs of the same inputs, with the default config and with a config
+    file, read it back and never import pydantic (nor numpy: the design is cached too). A changed
+    file is validated again, and the run flies its new value."""
+    import json
+    import os
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    env.pop("TDFH_CONFIG_CACHE", None)
+    probe = ("import sys\nfrom tdfh_rt.cli.main import main\nrc = main({args!r})\n"
+             "print('imported', [m for m in ('pydantic', 'numpy', 'tdfh_rt.config') if m in sys.modules])\n"
+             "sys.exit(rc)")
+    conf = tmp_path / "bench.toml"           # (a design given by its gains k would need numpy)
+    conf.write_text('[plant]\nm = 1.1\n[ffc]\noutput_average = 20\n[ffc.yaw]\n'
+                    'poles = [[-6.0, 0.0], [-0.6, 0.0], [-1.0, 1.5], [-1.0, -1.5]]\n')
+    run = ["run", "--lockstep", "--case", "3", "--duration", "0.05", "--json", "--no-log",
+           "--ctl-socket", str(tmp_path / "c.sock")]
+    got, ise = [], []
+    for args in (run, run, run + ["--config", str(conf)], run + ["--config", str(conf)], "m = 1.2",
+                 run + ["--config", str(conf)]):
+        if isinstance(args, str):                    # an edit: the next run flies the new value
+            conf.write_text(conf.read_text().replace("m = 1.1", args))
+            continue
+        r = subprocess.run([sys.executable, "-c", probe.format(args=args)], capture_output=True,
+                           text=True, timeout=120, env=env, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        got.append(r.stdout.strip().splitlines()[-1])
+        summary = json.loads(r.stdout.strip().splitlines()[0])
+        assert summary["final_state"] == "DISARMED" and summary["active_ticks"] == 50, summary
+        ise.append(summary["ise_theta"])
+    assert got[0] == "imported ['pydantic', 'numpy', 'tdfh_rt.config']", got
+    assert got[1] == "imported []", got
+    assert got[2] == "imported ['pydantic', 'numpy', 'tdfh_rt.config']" and got[3] == "imported []", got
+    assert got[4] == "imported ['pydantic', 'tdfh_rt.config']", got     # the design is cached
+    assert ise[0] == ise[1] and ise[2] == ise[3] and len({ise[0], ise[2], ise[4]}) == 3, ise
+    # a bad edit: refused by pydantic, exit 2, one message
+    conf.write_text("[plant]\nm = -1.0\n")
+    r = subprocess.run([sys.executable, "-m", "tdfh_rt", *run, "--config", str(conf)],
+                       capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert r.returncode == 2 and "plant.m" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -12,7 +12,6 @@ The fault kinds are in docs/daemon.md (section "Failsafe triggers").
 from __future__ import annotations
 
 from tdfh_rt.backends import BackendURLError
-from tdfh_rt.config import IDEAL, REALISTIC, deep_merge, validate_config
 from tdfh_rt.backends.base import Backend, BackendError, Command, Sample
 from tdfh_rt.sim.plant import bench_from_config
 from tdfh_rt.states import ACTIVE
@@ -72,6 +71,7 @@ class SimBackend(Backend):
             mode = opts["actuation"]
             if mode not in ("ideal", "realistic"):
                 raise BackendURLError(f"--backend: actuation must be ideal or realistic, got '{mode}'")
+            from tdfh_rt.config import IDEAL, REALISTIC, deep_merge, validate_config  # lazy: pydantic
             over = ({"actuation": dict(REALISTIC), "plant": {"stops": True}} if mode == "realistic"
                     else {"actuation": dict(IDEAL)})
             cfg = validate_config(deep_merge(cfg.model_dump(), over))

@@ -8,7 +8,7 @@ import os
 import sys
 
 from tdfh_rt.backends import open_backend
-from tdfh_rt.errors import EXIT_FAILSAFE, EXIT_OK, UsageError
+from tdfh_rt.errors import EXIT_FAILSAFE, EXIT_OK, ConfigError, UsageError
 from tdfh_rt.fileio import writable_dir, writable_file, write_atomic
 from tdfh_rt.rt import sdnotify
 from tdfh_rt.sidecar import foxglove
@@ -111,10 +111,11 @@ def _sidecar_modules(args) -> list:
 
 
 def _run(args, early) -> int:
-    from tdfh_rt import config                       # lazy: pydantic kept off --help
-    from tdfh_rt import daemon                       # lazy: numpy kept off --help
+    from tdfh_rt import configcache                  # lazy: kept off --help
+    from tdfh_rt import daemon                       # lazy: kept off --help
 
-    cfg, scen = config.load(args.config, args.scenario)
+    # pydantic validates the config once; the same inputs again are read back validated
+    cfg, scen = configcache.load(args.config, args.scenario)
     _validate(args, cfg, scen)
     service = sdnotify.under_systemd()
     if service and args.arm:
@@ -210,7 +211,7 @@ def selectable(args, cfg, scen) -> list:
     """What MAV_CMD_USER_1 may select: (scenario, ACTIVE duration or None), the run's own first, then
     every built-in scenario whose effective config is the running one (a scenario that overrides
     other config sections would need another controller). Empty for excitation runs."""
-    from tdfh_rt import config         # lazy: pydantic kept off --help
+    from tdfh_rt import configbase, configcache   # lazy: kept off --help
     if args.excitation:
         return []
 
@@ -223,10 +224,10 @@ def selectable(args, cfg, scen) -> list:
         return d
 
     out = [(scen, duration(scen))]
-    for name in config.scenario_names():
+    for name in configbase.scenario_names():
         try:
-            cfg2, scen2 = config.load(args.config, name)
-        except config.ConfigError:
+            cfg2, scen2 = configcache.load(args.config, name)
+        except ConfigError:
             continue
         if scen2.name != scen.name and cfg2 == cfg:
             out.append((scen2, duration(scen2)))

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from tdfh_rt import ipc
-from tdfh_rt.config import parse_endpoint
+from tdfh_rt.configbase import parse_endpoint
 from tdfh_rt.control.gains import gain_table
 from tdfh_rt.fileio import write_atomic
 from tdfh_rt.sidecar.process import SidecarError
