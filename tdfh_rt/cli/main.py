@@ -215,9 +215,22 @@ def entry() -> None:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     first = args[0] if args and not args[0].startswith("-") else None
+    early = None
+    if first == "run" and not {"-h", "--help"} & set(args):
+        # the sidecar's interpreter starts before anything else: it imports on the other core
+        # while this process imports and reads its config (docs/daemon.md, "Start-up")
+        from tdfh_rt.sidecar.launch import SidecarError, prelaunch  # lazy: only run has a sidecar
+        try:
+            early = prelaunch()
+        except SidecarError:
+            early = None           # the run's own launch tries again and reports it
     try:
-        parser = build_parser(first)   # imports the command modules: Ctrl-C can land here
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return run_parser(parser, argv)
+        try:
+            parser = build_parser(first)   # imports the command modules: Ctrl-C can land here
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        return run_parser(parser, argv)
+    finally:
+        if early is not None:
+            early.discard()        # a no-op once the run's sidecar took it

@@ -91,8 +91,9 @@ def _validate(args, cfg, scen):
 
 
 def cmd_run(args) -> int:
-    # the sidecar's interpreter starts first: it imports what it runs on the other core while this
-    # process imports and validates the config (docs/daemon.md, "Start-up"); a refused start ends it
+    # the sidecar's interpreter (started first, by ``tdfh_rt.cli.main``) imports what it runs on
+    # the other core while this process reads the config (docs/daemon.md, "Start-up"); a refused
+    # start ends it
     early = launch(_sidecar_modules(args))
     try:
         return _run(args, early)

@@ -9,7 +9,6 @@ and why ROS 1 for the ticks are in docs/logging.md; the tick message is ``tdfh_r
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import socket
@@ -58,25 +57,45 @@ class LogStopped(Exception):
     """Logging had to stop (for example a full disk); the run goes on."""
 
 
-@functools.lru_cache(maxsize=1)
-def git_describe() -> str:
-    """``git describe`` of the source tree when it is a checkout, else the package version (once
-    per process: the tree does not change during a run)."""
+_GIT: dict = {}
+
+
+def _git_start() -> None:
+    """Start ``git describe`` of the source tree (once per process: the tree does not change during
+    a run); ``git_describe`` takes its answer."""
+    if "proc" in _GIT or "text" in _GIT:
+        return
     here = Path(__file__).resolve().parent.parent
     try:
-        r = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty", "--tags"],
-                           capture_output=True, text=True, timeout=5)
-        if r.returncode == 0 and r.stdout.strip():
-            return r.stdout.strip()
+        _GIT["proc"] = subprocess.Popen(["git", "-C", str(here), "describe", "--always", "--dirty", "--tags"],
+                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                        stdin=subprocess.DEVNULL, text=True)
     except (OSError, subprocess.SubprocessError):
-        pass
-    return f"v{__version__}"
+        _GIT["text"] = f"v{__version__}"
+
+
+def git_describe() -> str:
+    """``git describe`` of the source tree when it is a checkout, else the package version."""
+    if "text" not in _GIT:
+        _git_start()
+        proc = _GIT.pop("proc", None)
+        text = ""
+        if proc is not None:
+            try:
+                out, _ = proc.communicate(timeout=5)
+                text = out.strip() if proc.returncode == 0 else ""
+            except (OSError, subprocess.SubprocessError):
+                proc.kill()
+                proc.wait()
+        _GIT["text"] = text or f"v{__version__}"
+    return _GIT["text"]
 
 
 def warm_up() -> None:
-    """What a sidecar launched early does while the loop's process validates its config
-    (``tdfh_rt.sidecar.process.launch``): run ``git describe``, a process of its own. Sidecar side."""
-    git_describe()
+    """What a sidecar launched early does while the loop's process reads its config
+    (``tdfh_rt.sidecar.process.launch``): start ``git describe``, a process of its own, whose
+    answer the log's metadata takes when the log opens. Sidecar side."""
+    _git_start()
 
 
 def run_metadata(*, scenario: str, case: int, controller: str, backend: str, seed: int) -> dict:

@@ -23,12 +23,12 @@ import subprocess
 import sys
 import threading
 import time
-from multiprocessing.connection import Connection
 from pathlib import Path
 
 from tdfh_rt.errors import SetupError
 from tdfh_rt.fileio import write_atomic
 from tdfh_rt import ipc
+from tdfh_rt.sidecar.launch import Launch, SidecarError, launch, prelaunch  # noqa: F401  (this module's API too)
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
@@ -49,10 +49,6 @@ CLIENT_IDLE_S = 10.0
 LOOP_START_WAIT_S = 4.0
 #: records handed to the consumers per batch: the ring's read count moves at least this often
 DRAIN_BATCH = 256
-
-
-class SidecarError(SetupError):
-    """The sidecar could not start (bad consumer, socket in use, ring missing) or did not answer."""
 
 
 class SocketPathError(SetupError):
@@ -747,14 +743,6 @@ def _child_main(cfg: dict, conn) -> None:
     gc.freeze()
 
 
-#: the sidecar interpreter's first lines (``python -c``): ignore Ctrl-C (the loop handles it), take
-#: the parent's ``sys.path`` from the pipe, then import only this module
-_BOOT = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-         "from multiprocessing.connection import Connection; conn = Connection(int(sys.argv[1])); "
-         "sys.path[:] = conn.recv(); from tdfh_rt.sidecar.process import _launched_main; "
-         "_launched_main(conn)")
-
-
 def _launched_main(conn) -> None:
     """The sidecar interpreter after its boot lines: import the modules it was told it will need
     (and run their ``warm_up()``, if they have one) while the parent validates its config, then
@@ -773,66 +761,6 @@ def _launched_main(conn) -> None:
     except (EOFError, OSError):
         return
     _child_main(cfg, conn)
-
-
-def _interpreter_flags() -> list:
-    """The flags of this interpreter that a child should get too (-X, -W, -I...)."""
-    flags = getattr(subprocess, "_args_from_interpreter_flags", None)
-    try:
-        return list(flags()) if flags else []
-    except Exception:
-        return []
-
-
-class Launch:
-    """A sidecar interpreter started ahead of its configuration (``launch``). Lifecycle side.
-
-    A new interpreter takes a few hundred milliseconds to import what the sidecar runs; started
-    first, it does that on the other core while the loop's process reads and validates its config,
-    so ``Sidecar.start`` finds it ready. ``discard`` ends it (a refused start); a launch that is
-    never used ends by itself when its pipe closes, and when this process dies.
-    """
-
-    def __init__(self, warm=()) -> None:
-        parent, child = socket.socketpair()
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, *_interpreter_flags(), "-c", _BOOT, str(child.fileno())],
-                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL)
-        except OSError as e:
-            parent.close()
-            raise SidecarError(f"the sidecar could not start: {e.strerror or e}") from None
-        finally:
-            child.close()
-        self.conn = Connection(parent.detach())
-        self.taken = False
-        try:
-            self.conn.send(list(sys.path))
-            self.conn.send([str(m) for m in warm])
-        except OSError:
-            pass   # it died already: ``Sidecar.start`` reports it
-
-    def discard(self) -> None:
-        """End an interpreter that was not taken by a ``Sidecar`` (it holds nothing yet: no
-        socket, no file, no shared memory). Safe to call twice."""
-        if self.taken:
-            return
-        self.taken = True
-        try:
-            self.proc.kill()
-        except OSError:
-            pass
-        self.proc.wait()
-        try:
-            self.conn.close()
-        except OSError:
-            pass
-
-
-def launch(warm=()) -> Launch:
-    """Start a sidecar interpreter now and let it import ``warm`` (module names: hints) until a
-    ``Sidecar(..., launched=...)`` configures it. Lifecycle side."""
-    return Launch(warm)
 
 
 def _wait(proc, timeout: float | None) -> bool:
