@@ -141,19 +141,23 @@ def help_(repeat: int) -> dict:
 
 
 def run_startup(repeat: int, keep: str) -> dict:
-    """Process start to the loop's first tick of ``run --lockstep`` (default log, and no log)."""
+    """Process start to the loop's first tick of ``run --lockstep`` (default log, and no log): a
+    config run before (read back from the cache of validated configs, which one run first fills),
+    and a config validated by pydantic as on a first run (``TDFH_CONFIG_CACHE=0``: ``_validated``)."""
     out = {}
     for name, extra in (("default_log", []), ("no_log", ["--no-log"])):
-        starts = []
-        for _ in range(repeat):
-            d = tempfile.mkdtemp(dir=keep)
-            t0 = time.time()
-            r, _ = _cli(["run", "--lockstep", "--case", "3", "--duration", "0.05", "--json",
-                         "--ctl-socket", os.path.join(d, "c.sock"), *extra], cwd=d)
-            s = json.loads(r.stdout)
-            starts.append(s["loop_started_unix"] - t0 if "loop_started_unix" in s else None)
-        out[name] = {"median_s": statistics.median(starts) if None not in starts else None,
-                     "all_s": starts}
+        for label, env in ((name, ENV), (f"{name}_validated", {**ENV, "TDFH_CONFIG_CACHE": "0"})):
+            starts = []
+            for i in range(repeat + 1):
+                d = tempfile.mkdtemp(dir=keep)
+                t0 = time.time()
+                r, _ = _cli(["run", "--lockstep", "--case", "3", "--duration", "0.05", "--json",
+                             "--ctl-socket", os.path.join(d, "c.sock"), *extra], cwd=d, env=env)
+                s = json.loads(r.stdout)
+                if i:                                # the first one fills the caches
+                    starts.append(s["loop_started_unix"] - t0 if "loop_started_unix" in s else None)
+            out[label] = {"median_s": statistics.median(starts) if None not in starts else None,
+                          "all_s": starts}
     return out
 
 

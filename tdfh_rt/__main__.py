@@ -1,3 +1,3 @@
-from tdfh_rt.cli.main import entry
+from tdfh_rt.cli import entry
 
 entry()

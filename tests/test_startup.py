@@ -33,6 +33,34 @@ def test_a_launched_sidecar_is_configured_by_the_sidecar_or_ended_by_discard():
     unused.discard()                          # twice: no error
 
 
+def test_a_run_starts_its_sidecar_interpreter_first_and_takes_it():
+    """``prelaunch_for`` starts an interpreter for ``run`` only (not its ``--help``, not another
+    command), once; the run's ``launch`` takes that one and sends it its hints; a second launch
+    starts a new one."""
+    from tdfh_rt.sidecar import launch as L
+    assert L.prelaunch_for(["run", "--help"]) is None and L.prelaunch_for(["sim", "--case", "1"]) is None
+    assert L.prelaunch_for([]) is None and L._prelaunched is None
+    early = L.prelaunch_for(["run", "--lockstep"])
+    try:
+        assert early is not None and not early.warmed and early.proc.poll() is None
+        assert L.prelaunch_for(["run"]) is early
+        got = launch(["tdfh_rt.sidecar.consumers"])
+        assert got is early and got.warmed and L._prelaunched is None
+        other = launch()
+        assert other is not early
+        other.discard()
+        ring = RecordRing.create(64)
+        try:
+            side = Sidecar(ring, consumers=["counting"], launched=early).start(timeout=60)
+            assert side.pid == early.proc.pid
+            assert side.stop(timeout=30)["exit"] == "stop"
+        finally:
+            ring.close()
+            ring.unlink()
+    finally:
+        early.discard()
+
+
 def test_a_launched_sidecar_whose_consumer_fails_reports_it_and_exits():
     early = launch()
     ring = RecordRing.create(64)
@@ -73,7 +101,7 @@ def _marked(mark: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("refusal", ["bad input", "socket taken"])
+@pytest.mark.parametrize("refusal", ["bad input", "bad flag", "socket taken"])
 def test_a_refused_start_leaves_no_sidecar_interpreter_and_no_log(tmp_path, refusal):
     """The sidecar is launched before the config is read: a start refused on bad input (before
     the sidecar step) or at it (another daemon answers on the socket) still exits 2 with one
@@ -89,6 +117,8 @@ def test_a_refused_start_leaves_no_sidecar_interpreter_and_no_log(tmp_path, refu
     listener = None
     if refusal == "bad input":
         args += ["--case", "9"]
+    elif refusal == "bad flag":               # refused by the parser, after the sidecar's launch
+        args += ["--no-such-flag"]
     else:
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         listener.bind(str(sock_path))
@@ -100,7 +130,8 @@ def test_a_refused_start_leaves_no_sidecar_interpreter_and_no_log(tmp_path, refu
         if listener is not None:
             listener.close()
     assert r.returncode == 2, r.stderr
-    assert ("--case" if refusal == "bad input" else "another daemon answers") in r.stderr
+    assert {"bad input": "--case", "bad flag": "--no-such-flag",
+            "socket taken": "another daemon answers"}[refusal] in r.stderr
     assert "Traceback" not in r.stderr and "internal error" not in r.stderr
     assert not (tmp_path / "run.mcap").exists()
     assert _marked(mark) == []

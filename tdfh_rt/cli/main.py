@@ -16,6 +16,7 @@ from tdfh_rt.cli.options import actuation_label, actuation_overrides, parse_case
 from tdfh_rt.cli.parser import Parser, run_parser
 from tdfh_rt.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, UsageError
 from tdfh_rt.fileio import previous_note, writable_dir, writable_file
+from tdfh_rt.sidecar.launch import prelaunch_for
 
 # ------------------------------------------------------------------------------------ commands
 
@@ -203,7 +204,7 @@ def __getattr__(name: str):
 
 
 def entry() -> None:
-    """The ``tdfh-rt`` program (and ``python -m tdfh_rt``): ``main``, then the exit. The command's
+    """The ``tdfh-rt`` program after ``tdfh_rt.cli.entry``: ``main``, then the exit. The command's
     objects are frozen out of the garbage collector first (``gc.freeze``): the interpreter's exit
     would otherwise walk every object the command built for cycles, which took 90 ms at the end of
     a run; every file and socket of a command is closed before it returns."""
@@ -215,15 +216,10 @@ def entry() -> None:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     first = args[0] if args and not args[0].startswith("-") else None
-    early = None
-    if first == "run" and not {"-h", "--help"} & set(args):
-        # the sidecar's interpreter starts before anything else: it imports on the other core
-        # while this process imports and reads its config (docs/daemon.md, "Start-up")
-        from tdfh_rt.sidecar.launch import SidecarError, prelaunch  # lazy: only run has a sidecar
-        try:
-            early = prelaunch()
-        except SidecarError:
-            early = None           # the run's own launch tries again and reports it
+    # the sidecar's interpreter of a run starts before anything else (``tdfh_rt.cli.entry`` started
+    # it before this module was imported): it imports on the other core while this process imports
+    # and reads its config (docs/daemon.md, "Start-up")
+    early = prelaunch_for(args)
     try:
         try:
             parser = build_parser(first)   # imports the command modules: Ctrl-C can land here

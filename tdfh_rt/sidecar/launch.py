@@ -113,6 +113,21 @@ def prelaunch() -> Launch:
     return _prelaunched
 
 
+def prelaunch_for(args) -> Launch | None:
+    """``prelaunch`` when ``args`` (the command line, without the program) are those of ``tdfh-rt
+    run`` other than its ``--help``, once per process (the one started already, if any); None
+    otherwise, or when the interpreter cannot start (the run's own ``launch`` tries again and
+    reports it). Lifecycle side."""
+    if _prelaunched is not None:
+        return _prelaunched
+    if list(args[:1]) != ["run"] or {"-h", "--help"} & set(args):
+        return None
+    try:
+        return prelaunch()
+    except SidecarError:
+        return None
+
+
 def launch(warm=()) -> Launch:
     """Start a sidecar interpreter now (or take the one of ``prelaunch``) and let it import
     ``warm`` (module names: hints) until a ``Sidecar(..., launched=...)`` configures it.
