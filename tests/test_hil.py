@@ -132,7 +132,10 @@ def test_hil_case3_tracks_like_the_lockstep_sim_and_replay_verifies(tmp_path, to
     # (A queue overflow is the loop dropping samples that the pty delivered in a late burst.)
     assert h["lost"] <= summary["skipped_ticks"] and h["duplicates"] == 0
     assert h["overflow"] <= 0.005 * h["samples"] and h["mcu_resets"] == 0
-    assert h["samples"] >= 0.9 * out["ticks"] and h["hello_ok"] and h["decoder"]["bad"] == 0
+    # nearly every sample the MCU made arrived: those of the ticks it skipped while it ran late (a
+    # loaded machine: its summary counts them) were never made, and the loop ticked on without them
+    made = out["ticks"] - summary["skipped_ticks"]
+    assert h["samples"] >= 0.9 * made and h["hello_ok"] and h["decoder"]["bad"] == 0, (h["samples"], made)
     assert summary["watchdog_trips"] == 0 and summary["commands_seen"] >= out["ticks"]
     # the log of an HIL run replays bit for bit
     log = log_is_intact(tmp_path / "case3.mcap")
