@@ -19,14 +19,14 @@ Lifecycle side only: nothing here runs per tick.
 
 from __future__ import annotations
 
+import functools
 import hashlib
-import importlib.util
 import json
 import os
 from pathlib import Path
 
 from tdfh_rt import configbase
-from tdfh_rt.fileio import cache_dir, write_atomic
+from tdfh_rt.fileio import cache_dir, code_stamp, json_digest, write_atomic
 
 #: the folder of the entries in ``fileio.cache_dir()``, and how many of them are kept
 FOLDER = "configs"
@@ -59,10 +59,15 @@ class ConfigView:
         """The plain values (every one is a JSON value: ``mode`` changes nothing)."""
         if mode not in ("python", "json"):
             raise ValueError(f"mode {mode!r} (allowed: python, json)")
-        return {k: _plain(v) for k, v in self.__dict__.items()}
+        return self._values(False)
 
-    def _tree(self) -> dict:
-        return {"@": self._kind, **{k: _encode(v) for k, v in self.__dict__.items()}}
+    def _values(self, tagged: bool) -> dict:
+        """The values, each section a dict; ``tagged`` puts its class name under ``@`` (``view``
+        reads that back)."""
+        out = {"@": self._kind} if tagged else {}
+        for k, v in self.__dict__.items():
+            out[k] = _values(v, tagged)
+        return out
 
     def __eq__(self, other):
         if isinstance(other, ConfigView):
@@ -76,7 +81,7 @@ class ConfigView:
         return hash((self._kind, json.dumps(self.model_dump(), sort_keys=True)))
 
     def __reduce__(self):
-        return (view, (self._tree(),))
+        return (view, (self._values(True),))
 
     def __repr__(self):
         return f"{self._kind}({', '.join(f'{k}={v!r}' for k, v in self.__dict__.items())})"
@@ -94,19 +99,11 @@ def _view_class(kind: str) -> type:
     return cls
 
 
-def _plain(v):
+def _values(v, tagged: bool):
     if isinstance(v, ConfigView):
-        return v.model_dump()
+        return v._values(tagged)
     if isinstance(v, list):
-        return [_plain(x) for x in v]
-    return v
-
-
-def _encode(v):
-    if isinstance(v, ConfigView):
-        return v._tree()
-    if isinstance(v, list):
-        return [_encode(x) for x in v]
+        return [_values(x, tagged) for x in v]
     return v
 
 
@@ -149,19 +146,11 @@ def _encode_value(v):
 
 # -------------------------------------------------------------------------------------- the cache
 
+@functools.lru_cache(maxsize=1)
 def _stamp() -> str:
-    """The validating code and the installed pydantic (their files' sizes and times, found without
-    importing pydantic)."""
-    h = hashlib.sha256()
-    for rel in _CODE:
-        h.update((_HERE / rel).read_bytes())
-    for name in ("pydantic", "pydantic_core"):
-        spec = importlib.util.find_spec(name)
-        origin = spec.origin if spec is not None else None
-        if origin:
-            st = os.stat(origin)
-            h.update(f"{origin} {st.st_size} {st.st_mtime_ns}".encode())
-    return h.hexdigest()
+    """The validating code and the installed pydantic (once per process: neither changes during
+    it)."""
+    return code_stamp([_HERE / rel for rel in _CODE], ["pydantic", "pydantic_core"])
 
 
 def _file_bytes(path) -> bytes | None:
@@ -200,15 +189,11 @@ def key(config_file: str | None, scenario: str, cli_overrides: dict | None) -> s
     return h.hexdigest()[:40]
 
 
-def _digest(k: str, body: dict) -> str:
-    return hashlib.sha256((k + json.dumps(body, sort_keys=True)).encode()).hexdigest()
-
-
 def _read(k: str):
     try:
         data = json.loads((cache_dir() / FOLDER / f"{k}.json").read_text(encoding="utf-8"))
         body = {"config": data["config"], "scenario": data["scenario"]}
-        if data["key"] != k or data["sha"] != _digest(k, body):
+        if data["key"] != k or data["sha"] != json_digest(k, body):
             return None
         cfg, scen = view(body["config"]), view(body["scenario"])
     except (OSError, ValueError, TypeError, KeyError, AttributeError):
@@ -222,7 +207,7 @@ def _write(k: str, body: dict) -> None:
     folder = cache_dir() / FOLDER
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        write_atomic(folder / f"{k}.json", json.dumps({"key": k, "sha": _digest(k, body), **body},
+        write_atomic(folder / f"{k}.json", json.dumps({"key": k, "sha": json_digest(k, body), **body},
                                                        allow_nan=False))
         old = sorted(folder.glob("*.json"), key=lambda p: p.stat().st_mtime)[:-KEEP]
         for p in old:

@@ -9,19 +9,15 @@ presets are in README.md ("Controllers") and docs/control.md; the tuned ones in 
 from __future__ import annotations
 
 import functools
-import hashlib
-import importlib.util
 import json
-import os
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 from tdfh_rt.configbase import PITCH_POLES, YAW_POLES
 from tdfh_rt.control import ffc as _ffc
 from tdfh_rt.control.base import Controller
 from tdfh_rt.control.ffc import FFC, AxisDesign
-from tdfh_rt.fileio import cache_dir, write_atomic
+from tdfh_rt.fileio import cache_dir, code_stamp, json_digest, write_atomic
 from tdfh_rt.control.lqr import LQR, PAPER_K, design_lqr
 from tdfh_rt.rt.loop import LoopSettings
 
@@ -55,17 +51,7 @@ _designs: dict[str, AxisDesign] = {}
 def _design_stamp() -> str:
     """What a design depends on besides its poles and period: the design code (``control/ffc.py``)
     and the installed numpy (its package file's size and time, found without importing it)."""
-    h = hashlib.sha256(Path(_ffc.__file__).read_bytes())
-    spec = importlib.util.find_spec("numpy")
-    if spec is not None and spec.origin:
-        st = os.stat(spec.origin)
-        h.update(f"{spec.origin} {st.st_size} {st.st_mtime_ns}".encode())
-    return h.hexdigest()[:20]
-
-
-def _digest(stamp: str, entries: dict) -> str:
-    """The check of a cache file's designs: a damaged digit fails it."""
-    return hashlib.sha256((stamp + json.dumps(entries, sort_keys=True)).encode()).hexdigest()
+    return code_stamp([_ffc.__file__], ["numpy"])[:20]
 
 
 def axis_design(poles, T: float) -> AxisDesign:
@@ -84,7 +70,7 @@ def axis_design(poles, T: float) -> AxisDesign:
     entries: dict = {}
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-        if data["stamp"] == stamp and data["sha"] == _digest(stamp, data["designs"]):
+        if data["stamp"] == stamp and data["sha"] == json_digest(stamp, data["designs"]):
             entries = data["designs"]
             e = entries.get(key)
             if e is not None:
@@ -101,7 +87,7 @@ def axis_design(poles, T: float) -> AxisDesign:
         entries = dict(list(entries.items())[-DESIGN_CACHE_MAX:])     # the newest last
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_atomic(path, json.dumps({"stamp": stamp, "sha": _digest(stamp, entries),
+            write_atomic(path, json.dumps({"stamp": stamp, "sha": json_digest(stamp, entries),
                                            "designs": entries}))
         except OSError:
             pass

@@ -5,6 +5,9 @@ never called from the 1 kHz loop."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import importlib.util
+import json
 import os
 from pathlib import Path
 
@@ -13,9 +16,30 @@ from tdfh_rt.errors import UsageError
 
 def cache_dir() -> Path:
     """The per-user cache folder (``$XDG_CACHE_HOME/tdfh-rt/``, else ``~/.cache/tdfh-rt/``) of the
-    built simulation kernels and the FFC designs of past runs; only a speed-up, never needed."""
+    built simulation kernels, the FFC designs and the validated configs of past runs; only a
+    speed-up, never needed."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "tdfh-rt"
+
+
+def code_stamp(files, packages=()) -> str:
+    """What a cache entry was made by: a SHA-256 of the bytes of ``files`` and of the installed
+    ``packages``' package files' paths, sizes and times (found without importing them). Raises
+    OSError for a file that cannot be read."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(Path(f).read_bytes())
+    for name in packages:
+        spec = importlib.util.find_spec(name)
+        if spec is not None and spec.origin:
+            st = os.stat(spec.origin)
+            h.update(f"{spec.origin} {st.st_size} {st.st_mtime_ns}".encode())
+    return h.hexdigest()
+
+
+def json_digest(stamp: str, data) -> str:
+    """The check of a cache entry's JSON ``data`` under ``stamp``: a damaged digit fails it."""
+    return hashlib.sha256((stamp + json.dumps(data, sort_keys=True)).encode()).hexdigest()
 
 
 def _temp_beside(p: Path, mode: int | None) -> tuple[int, Path, int | None]:

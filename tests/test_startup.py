@@ -191,6 +191,7 @@ def test_a_damaged_foreign_or_unwritable_cache_is_recomputed(monkeypatch, tmp_pa
     import json
     from tdfh_rt.config import PITCH_POLES
     from tdfh_rt.control.ffc import AxisDesign
+    from tdfh_rt.fileio import json_digest
     poles = [complex(a, b) for a, b in PITCH_POLES]
     want = AxisDesign.from_poles(poles, 0.001)
     controllers, path = _fresh(monkeypatch, tmp_path)
@@ -208,12 +209,12 @@ def test_a_damaged_foreign_or_unwritable_cache_is_recomputed(monkeypatch, tmp_pa
 
     def short(data):
         data["designs"][key]["c"] = data["designs"][key]["c"][:1]
-        data["sha"] = controllers._digest(data["stamp"], data["designs"])
+        data["sha"] = json_digest(data["stamp"], data["designs"])
 
     def stamp(data):
         data["stamp"] = "another design code"
         data["designs"][key]["alpha"] = 1.0
-        data["sha"] = controllers._digest(data["stamp"], data["designs"])
+        data["sha"] = json_digest(data["stamp"], data["designs"])
 
     for text in ("not json {", "[]", changed(digit), changed(short), changed(stamp)):
         path.write_text(text)

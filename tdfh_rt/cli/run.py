@@ -91,7 +91,7 @@ def _validate(args, cfg, scen):
 
 
 def cmd_run(args) -> int:
-    # the sidecar's interpreter (started first, by ``tdfh_rt.cli.main``) imports what it runs on
+    # the sidecar's interpreter (started first, by ``tdfh_rt.cli.entry``) imports what it runs on
     # the other core while this process reads the config (docs/daemon.md, "Start-up"); a refused
     # start ends it
     early = launch(_sidecar_modules(args))

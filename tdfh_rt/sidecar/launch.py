@@ -1,4 +1,4 @@
-"""Starting the sidecar's interpreter ahead of its configuration (``launch``, ``prelaunch``).
+"""Starting the sidecar's interpreter ahead of its configuration (``launch``, ``prelaunch_for``).
 
 This module imports only what a ``Popen`` needs, so that ``tdfh-rt run`` can start the sidecar's
 interpreter before it even imports the rest of the daemon (docs/daemon.md, "Start-up"). The
@@ -46,7 +46,7 @@ class Launch:
     """
 
     def __init__(self, warm=()) -> None:
-        """``warm=None`` sends no hints yet: ``warm`` sends them later (``prelaunch``)."""
+        """``warm=None`` sends no hints yet: ``warm`` sends them later (``prelaunch_for``)."""
         parent, child = socket.socketpair()
         try:
             self.proc = subprocess.Popen(
@@ -104,32 +104,27 @@ class Launch:
 _prelaunched: Launch | None = None
 
 
-def prelaunch() -> Launch:
-    """Start a sidecar interpreter before even the command line is parsed (``tdfh-rt run``); the
-    next ``launch`` takes it and sends its hints. The caller ``discard``s it when the command ends
-    (a no-op once a ``Sidecar`` took it). Lifecycle side."""
-    global _prelaunched
-    _prelaunched = Launch(warm=None)
-    return _prelaunched
-
-
 def prelaunch_for(args) -> Launch | None:
-    """``prelaunch`` when ``args`` (the command line, without the program) are those of ``tdfh-rt
-    run`` other than its ``--help``, once per process (the one started already, if any); None
-    otherwise, or when the interpreter cannot start (the run's own ``launch`` tries again and
-    reports it). Lifecycle side."""
+    """Start a sidecar interpreter before even the command line is parsed, when ``args`` (the
+    command line, without the program) are those of ``tdfh-rt run`` other than its ``--help``;
+    once per process (the one started already, if any). The next ``launch`` takes it and sends its
+    hints; the caller ``discard``s it when the command ends (a no-op once a ``Sidecar`` took it).
+    None for another command, or when the interpreter cannot start (the run's own ``launch`` tries
+    again and reports it). Lifecycle side."""
+    global _prelaunched
     if _prelaunched is not None:
         return _prelaunched
     if list(args[:1]) != ["run"] or {"-h", "--help"} & set(args):
         return None
     try:
-        return prelaunch()
+        _prelaunched = Launch(warm=None)
     except SidecarError:
         return None
+    return _prelaunched
 
 
 def launch(warm=()) -> Launch:
-    """Start a sidecar interpreter now (or take the one of ``prelaunch``) and let it import
+    """Start a sidecar interpreter now (or take the one of ``prelaunch_for``) and let it import
     ``warm`` (module names: hints) until a ``Sidecar(..., launched=...)`` configures it.
     Lifecycle side."""
     global _prelaunched

@@ -93,7 +93,7 @@ def git_describe() -> str:
 
 def warm_up() -> None:
     """What a sidecar launched early does while the loop's process reads its config
-    (``tdfh_rt.sidecar.process.launch``): start ``git describe``, a process of its own, whose
+    (``tdfh_rt.sidecar.launch``): start ``git describe``, a process of its own, whose
     answer the log's metadata takes when the log opens. Sidecar side."""
     _git_start()
 

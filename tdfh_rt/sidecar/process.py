@@ -28,7 +28,7 @@ from pathlib import Path
 from tdfh_rt.errors import SetupError
 from tdfh_rt.fileio import write_atomic
 from tdfh_rt import ipc
-from tdfh_rt.sidecar.launch import Launch, SidecarError, launch, prelaunch  # noqa: F401  (this module's API too)
+from tdfh_rt.sidecar.launch import Launch, SidecarError, launch  # noqa: F401  (this module's API too)
 
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
