@@ -587,3 +587,37 @@ def test_a_bad_config_exits_2_and_is_not_restarted(ct):
     j = journal(ct, mark)
     assert "period" in j and "Traceback" not in j, _tail(j, 20)
     ct.sh(f"truncate -s 0 /etc/tdfh-rt/config.toml; systemctl reset-failed {UNIT}")
+
+
+def loaded_pydantic(ct: Container, pid: int) -> bool:
+    """Whether process ``pid`` has mapped pydantic-core's extension (it imported pydantic)."""
+    return "pydantic_core" in ct.sh(f"cat /proc/{pid}/maps").stdout
+
+
+def test_the_service_keeps_its_caches_and_a_restart_does_not_validate_again(ct):
+    """``CacheDirectory=tdfh-rt`` with ``XDG_CACHE_HOME=/var/cache``: a start keeps its validated
+    config and its FFC designs in /var/cache/tdfh-rt (tdfh's, 0750), and the next start reads them
+    back, so its loop process never imports pydantic, where a start with an empty cache does. Under
+    ``ProtectSystem=strict`` and ``ProtectHome=yes`` the daemon had no cache it could write."""
+    running(ct)
+    ct.sh(f"systemctl stop {UNIT}; rm -rf /var/cache/tdfh-rt/configs /var/cache/tdfh-rt/ffc-designs.json",
+          timeout=30)
+    first = running(ct)
+    assert loaded_pydantic(ct, int(first["MainPID"])), "a start with an empty cache validated nothing"
+    assert ct.sh("stat -c '%U %G %a' /var/cache/tdfh-rt").stdout.split() == ["tdfh", "tdfh", "750"]
+    entries = ct.sh("ls /var/cache/tdfh-rt/configs").stdout.split()
+    assert entries and all(e.endswith(".json") for e in entries), entries
+    ct.sh("test -s /var/cache/tdfh-rt/ffc-designs.json")
+    ct.sh(f"systemctl restart {UNIT}", timeout=90)
+    second = wait_for("the restarted unit",
+                      lambda: (lambda v: v if v and v["MainPID"] != first["MainPID"] else None)(active(ct)),
+                      60)
+    assert not loaded_pydantic(ct, int(second["MainPID"])), \
+        "the restarted daemon validated its config again instead of reading the cache"
+    wait_for("the restarted daemon's socket", lambda: ctl(ct, "status", check=False).returncode == 0, 30)
+    assert state(ct) == "DISARMED"
+    # an edited config is validated again, and a bad one is still refused (never cached)
+    ct.sh("printf '[loop]\\nperiod = \"fast\"\\n' > /etc/tdfh-rt/config.toml")
+    assert ct.sh(f"systemctl restart {UNIT}", check=False, timeout=90).returncode != 0
+    assert show(ct, "ExecMainStatus")["ExecMainStatus"] == "2"
+    ct.sh(f"truncate -s 0 /etc/tdfh-rt/config.toml; systemctl reset-failed {UNIT}")

@@ -21,7 +21,7 @@ from tdfh_rt.rt import sdnotify
 
 # ================================================================================ sd_notify
 
-from tdfh_rt import service
+from tdfh_rt import fileio, service
 
 @pytest.fixture
 def path_socket(tmp_path):
@@ -403,7 +403,7 @@ def test_the_syscall_filter_keeps_what_the_realtime_setup_and_notify_need():
 
 # ------------------------------------------------------------------------------------- the keys
 
-def test_unit_keys():
+def test_unit_keys(monkeypatch):
     keys = service_keys(UNIT.read_text())
     one = {k: v[-1] for k, v in keys.items()}
     assert one["Type"] == "notify" and one["NotifyAccess"] == "main"
@@ -420,6 +420,12 @@ def test_unit_keys():
     assert "/var/log/tdfh-rt" in one["ReadWritePaths"].split()
     assert one["LogsDirectory"] == "tdfh-rt" and one["WorkingDirectory"] == "/var/log/tdfh-rt"
     assert one["RuntimeDirectory"] == "tdfh-rt" and one["RuntimeDirectoryMode"] == "0750"
+    # the caches of past starts: $XDG_CACHE_HOME/tdfh-rt is the unit's CacheDirectory=
+    assert one["CacheDirectory"] == "tdfh-rt" and one["CacheDirectoryMode"] == "0750"
+    env = dict(kv.split("=", 1) for kv in " ".join(keys["Environment"]).split())
+    assert env["XDG_CACHE_HOME"] == "/var/cache"
+    monkeypatch.setenv("XDG_CACHE_HOME", env["XDG_CACHE_HOME"])
+    assert fileio.cache_dir() == Path("/var/cache") / one["CacheDirectory"]
     assert set(one["RestrictAddressFamilies"].split()) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_CAN",
                                                            "AF_NETLINK"}
     assert one["EnvironmentFile"] == "-/etc/tdfh-rt/tdfh-rt.env"
