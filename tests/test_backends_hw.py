@@ -55,7 +55,7 @@ class FakeMcuPty:
 
     def _hello_req(self, p):
         if self.answer:
-            os.write(self.master, bytes(C.frame(self.mcu.hello())))
+            self.send(bytes(C.frame(self.mcu.hello())))
 
     def _run(self):
         os.set_blocking(self.master, False)
@@ -68,11 +68,25 @@ class FakeMcuPty:
             except OSError:
                 return
             if self.garbage:
-                os.write(self.master, bytes(range(1, 200)))
+                try:
+                    os.write(self.master, bytes(range(1, 200)))
+                except BlockingIOError:       # a full buffer: noise may as well be dropped
+                    pass
             time.sleep(0.002)
 
-    def send(self, data: bytes):
-        os.write(self.master, data)
+    def send(self, data: bytes, timeout: float = 5.0):
+        """Write all of ``data``. The master is non-blocking (for the reader thread), and a pty
+        whose buffer the kernel has not yet passed on (late on a loaded machine) answers EAGAIN or
+        takes part of a write: wait and write the rest, as a UART driver would."""
+        rest = memoryview(data)
+        deadline = time.monotonic() + timeout
+        while rest:
+            try:
+                rest = rest[os.write(self.master, rest):]
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.001)
 
     def close(self):
         self.stop = True
