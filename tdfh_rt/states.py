@@ -55,6 +55,9 @@ REFUSED_BAD_SELECTION = 12
 REFUSED_BAD_GAIN = 13
 REFUSED_MCU_RESET = 14
 REFUSED_NOT_READY = 15
+REFUSED_GAIN_VALUE = 16
+REFUSED_GAIN_UNSTABLE = 17
+REFUSED_GAIN_DESIGN = 18
 #: refusal code -> text, for the operator
 REFUSAL_REASONS: dict[int, str] = {
     REASON_NONE: "",
@@ -70,7 +73,11 @@ REFUSAL_REASONS: dict[int, str] = {
     REFUSED_SHUTTING_DOWN: "the daemon is shutting down",
     REFUSED_EXPIRED: "the command expired before the loop took it",
     REFUSED_BAD_SELECTION: "no such scenario or disturbance case",
-    REFUSED_BAD_GAIN: "gain refused: unknown index, not finite, or the design would not be stable",
+    REFUSED_BAD_GAIN: "this controller has no gain of that index",
+    REFUSED_GAIN_VALUE: "a gain must be a finite number of magnitude 1e6 or less",
+    REFUSED_GAIN_UNSTABLE: ("with that value the axis's design polynomial is not Hurwitz (an unstable "
+                            "closed loop): the gains are unchanged"),
+    REFUSED_GAIN_DESIGN: "the discrete design of these gains failed: the gains are unchanged",
     REFUSED_MCU_RESET: ("the MCU rebooted under this daemon (MCU reset), so the encoder zero is not "
                         "verified: arming stays refused until the daemon is restarted. Stop it, let "
                         "the body rest on its lower stop, reset the MCU there, check the rest angle "

@@ -23,8 +23,10 @@ from tdfh_rt.backends import open_backend
 from tdfh_rt.controllers import loop_settings, make_controller
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.rt.loop import Loop
-from tdfh_rt.ipc import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION, SELECT,
-                            SET_GAIN)
+from tdfh_rt import ipc
+from tdfh_rt.sidecar.process import GAIN_EVENT
+from tdfh_rt.ipc import (ARM, REFUSED_ARMED, REFUSED_BAD_GAIN, REFUSED_BAD_SELECTION,
+                         REFUSED_GAIN_UNSTABLE, REFUSED_GAIN_VALUE, SELECT, SET_GAIN)
 from tdfh_rt.sim.scalar import simulate
 from tdfh_rt.rt.supervisor import supervisor_from_config
 from tdfh_rt.rt.timing import SimClock
@@ -86,7 +88,9 @@ def test_set_gain_while_disarmed_runs_the_new_design():
     out = loop.run()
     acks = {k: (res, why) for k, res, why in mb.acks}
     assert acks[3] == (0, 0)
-    assert all(acks[k] == (1, REFUSED_BAD_GAIN) for k in (4, 5, 6))   # non-Hurwitz, unknown, NaN
+    # each refusal names its cause: not Hurwitz, no such gain, not a finite number
+    assert (acks[4], acks[5], acks[6]) == ((1, REFUSED_GAIN_UNSTABLE), (1, REFUSED_BAD_GAIN),
+                                           (1, REFUSED_GAIN_VALUE))
     assert acks[200] == (1, REFUSED_ARMED)
     cfg2 = config.validate_config(config.deep_merge(cfg.model_dump(mode="json"), {"ffc": {"pitch": {"poles": None,
                                                                          "k": k_pitch}}}))
@@ -350,11 +354,72 @@ def test_signed_param_set_changes_the_gain_when_allowed(bench):
             p.kill()
             p.communicate()
     assert p.returncode == 0, err
-    # the loop ran the new gain: the logged commands are not those of the logged config's gains
-    v = tdfh("replay", str(log), "--verify", "--json")
-    assert v.returncode == 1 and json.loads(v.stdout)["first_difference"] is not None
+    # the refusal names its cause (STATUSTEXT in 50-character chunks, joined by their id)
+    chunks: dict = {}
+    for m in gcs.log:
+        if m.get_type() == "STATUSTEXT":
+            chunks.setdefault(m.id or id(m), []).append((m.chunk_seq, m.text))
+    texts = ["".join(t for _, t in sorted(c)) for c in chunks.values()]
+    assert any(t.startswith("PARAM_SET FFC_P_K0 refused: ") and "not Hurwitz" in t for t in texts), texts
+    # the accepted change is in the log: its tick (DISARMED, flagged FLAG_GAIN) and its exact value
     from tdfh_rt.logs.reader import load
-    assert any(e["kind"] == "command" and "FFC_P_K2 = 95: accepted" in e["detail"] for e in load(log).events)
+    run = load(log)
+    assert any(e["kind"] == "command" and "FFC_P_K2 = 95: accepted" in e["detail"] for e in run.events)
+    gains = [json.loads(e["detail"]) for e in run.events if e["kind"] == GAIN_EVENT]
+    assert [(g["index"], g["value"]) for g in gains] == [(2, 95.0)]
+    by_seq = {d["seq"]: d for d in run.ticks}
+    assert by_seq[gains[0]["tick"]]["state"] == ipc.STATE_DISARMED      # the tick it took effect on
+    assert gains[0]["tick"] < min(d["seq"] for d in run.ticks if d["state"] == ipc.STATE_ACTIVE)
+    # so replay --verify repeats the change and reproduces the loop that ran the new gain
+    v = tdfh("replay", str(log), "--verify", "--json")
+    assert v.returncode == 0, v.stdout + v.stderr
+    got = json.loads(v.stdout)
+    assert got["ok"] and got["gain_changes"] == 1 and got["ticks"] > 0
+    assert "1 gain change(s) (set_gain) repeated" in tdfh("replay", str(log), "--verify").stdout
+    # without the change repeated the commands differ: the check is not vacuous
+    from tdfh_rt.logs import reader
+    cfg_run, _ = reader._config_of(run)
+    make = lambda: make_controller("ffc", cfg_run)                     # noqa: E731
+    plain, _ = reader._check(run.ticks, make, "")
+    assert not plain["ok"] and plain["first_difference"] is not None
+    # across a gap after the change, the check takes the controller up with the new gain too
+    changes = reader._gain_changes(run.events)
+    active = [i for i, d in enumerate(run.ticks) if d["state"] == ipc.STATE_ACTIVE]
+    mid = active[len(active) // 2]
+    res, _ = reader._check(run.ticks[:mid] + run.ticks[mid + 5:], make, "", changes=changes)
+    assert res["ok"] and [g["missing"] for g in res["gaps"]] == [5], res
+    # a log of such a run without its gain events (as written before they existed) fails, and says why
+    old = tmp / "old.mcap"
+    _copy_log(log, old, drop=lambda channel, data: channel.topic == "/tdfh/events"
+              and json.loads(data)["kind"] == GAIN_EVENT)
+    v = tdfh("replay", str(old), "--verify")
+    assert v.returncode == 1 and "FAILED at tick" in v.stdout, v.stdout + v.stderr
+    assert "changed 1 gain(s)" in v.stdout and "does not hold their values" in v.stdout, v.stdout
+
+
+def _copy_log(src, dst, drop):
+    """A copy of the MCAP file ``src`` (through the mcap library) without the messages ``drop``
+    picks."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start(profile="", library="test")
+        schemas, channels = {}, {}
+        for schema, channel, message in r.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas.get(channel.schema_id, 0),
+                                                          dict(channel.metadata))
+            if not drop(channel, message.data):
+                w.add_message(channels[channel.id], message.log_time, message.data,
+                              message.publish_time, message.sequence)
+        for m in r.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        w.finish()
 
 
 # ------------------------------------------------------------------------------ MAVProxy

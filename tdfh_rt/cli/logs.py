@@ -126,15 +126,18 @@ def _verify_one(path: str, as_json: bool, named: bool) -> bool:
     if as_json:
         print(json.dumps({"file": path, **out} if named else out))
     elif out["ok"]:
+        changed = out.get("gain_changes")
         print(f"{head}OK: {out['ticks']} ACTIVE ticks of {out['controller']} reproduced bit for bit"
+              + (f", with the run's {changed} gain change(s) (set_gain) repeated" if changed else "")
               + _gap_note(out["gaps"]) + ("" if out["clean_end"] else f"; {reader.NO_CLEAN_END}"))
     elif out.get("error"):
-        print(f"{head}FAILED: {out['error']}")
+        print(f"{head}FAILED: {out['error']}" + (f"; {out['note']}" if out.get("note") else ""))
     else:
         fd = out["first_difference"]
         fields = ", ".join(f"{k} logged {v['logged']!r} replayed {v['replayed']!r}"
                            for k, v in fd["fields"].items())
-        print(f"{head}FAILED at tick {fd['seq']} (t = {fd['t']:.3f} s): {fields}")
+        print(f"{head}FAILED at tick {fd['seq']} (t = {fd['t']:.3f} s): {fields}"
+              + (f"; {out['note']}" if out.get("note") else ""))
     return bool(out["ok"])
 
 

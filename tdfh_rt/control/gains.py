@@ -35,14 +35,30 @@ def gain_table(ctrl) -> list[tuple[str, float]]:
     return []
 
 
-def set_gain(ctrl, index: int, value: float) -> bool:
-    """Set gain ``index`` of ``gain_table(ctrl)`` to ``value``; False if refused (nothing changes)."""
-    if not (isinstance(value, float) and math.isfinite(value) and abs(value) <= GAIN_LIMIT):
-        return False
+#: why ``set_gain`` refused a value (its answer; "" is accepted)
+NO_SUCH_GAIN = "index"
+BAD_VALUE = "value"
+NOT_HURWITZ = "unstable"
+DESIGN_FAILED = "design"
+
+
+def set_gain(ctrl, index: int, value: float) -> str:
+    """Set gain ``index`` of ``gain_table(ctrl)`` to ``value``: "" when done, else why it was refused
+    (``NO_SUCH_GAIN``, ``BAD_VALUE``, ``NOT_HURWITZ``, ``DESIGN_FAILED``), and nothing changes.
+    Also how ``replay --verify`` repeats a logged gain change, so the replayed controller is the
+    loop's to the bit."""
     if isinstance(ctrl, FFC):
         sizes = [len(d.k) for d in ctrl.designs]
         if not 0 <= index < sum(sizes):
-            return False
+            return NO_SUCH_GAIN
+    elif isinstance(ctrl, LQR):
+        if not 0 <= index < 12:
+            return NO_SUCH_GAIN
+    else:
+        return NO_SUCH_GAIN
+    if not (isinstance(value, float) and math.isfinite(value) and abs(value) <= GAIN_LIMIT):
+        return BAD_VALUE
+    if isinstance(ctrl, FFC):
         axis = 0 if index < sizes[0] else 1
         j = index - (0 if axis == 0 else sizes[0])
         old = ctrl.designs[axis]
@@ -50,24 +66,20 @@ def set_gain(ctrl, index: int, value: float) -> bool:
         k[j] = value
         try:
             if not is_hurwitz(k):
-                return False
+                return NOT_HURWITZ
             design = AxisDesign.from_gains(k, old.T)
         except (ValueError, ArithmeticError):
-            return False
+            return DESIGN_FAILED
         net = FFCAxis(design)
         if axis == 0:
             ctrl.pitch = net
         else:
             ctrl.yaw = net
         ctrl.designs[axis] = design
-        return True
-    if isinstance(ctrl, LQR):
-        if not 0 <= index < 12:
-            return False
-        r, c = divmod(index, 6)
-        rows = [list(row) for row in ctrl.K]
-        rows[r][c] = value
-        ctrl.K = tuple(tuple(row) for row in rows)
-        setattr(ctrl, f"_k{r + 1}{c}", value)
-        return True
-    return False
+        return ""
+    r, c = divmod(index, 6)
+    rows = [list(row) for row in ctrl.K]
+    rows[r][c] = value
+    ctrl.K = tuple(tuple(row) for row in rows)
+    setattr(ctrl, f"_k{r + 1}{c}", value)
+    return ""

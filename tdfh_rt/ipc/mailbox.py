@@ -145,11 +145,18 @@ class Mailbox(SharedBlock):
         within ``timeout`` seconds (plus 50 ms for an ack already on its way). The command expires
         after ``timeout``: a loop that polls later refuses it without acting. Waits in 1 ms sleeps.
         """
+        ok, reason, _ = self.post(code, mode, arg1, arg2, timeout)
+        return ok, reason
+
+    def post(self, code: int, mode: int = 0, arg1: float = 0.0, arg2: float = 0.0,
+             timeout: float = 1.0) -> tuple[bool, str, int]:
+        """``send``, with the ack's detail word as well: (accepted, reason, detail). An accepted
+        SET_GAIN's detail is the tick the new gain took effect on."""
         if code not in COMMAND_NAMES:
             raise ValueError(f"command code {code!r} (allowed: {sorted(COMMAND_NAMES)})")
         with self._send_lock:
             if self._closed:
-                return False, REFUSAL_REASONS[REFUSED_SHUTTING_DOWN]
+                return False, REFUSAL_REASONS[REFUSED_SHUTTING_DOWN], 0
             u = self._u
             f = self._f
             s = max(self._sent, u[0]) + 1
@@ -169,9 +176,10 @@ class Mailbox(SharedBlock):
                 if u[16] == s:
                     result = u[17]
                     reason = u[18]
+                    detail = u[19]
                     if result == ACK_OK:
-                        return True, ""
-                    return False, refusal_text(reason, u[19], f[20], f[21])
+                        return True, "", detail
+                    return False, refusal_text(reason, detail, f[20], f[21]), detail
                 if time.monotonic_ns() >= deadline:
-                    return False, "no answer from the loop"
+                    return False, "no answer from the loop", 0
                 time.sleep(0.001)

@@ -22,12 +22,14 @@ import orjson      # 5x faster than json.loads on a JSON message, the same value
 from tdfh_rt.config import ConfigError, ScenarioConfig, config_only, deep_merge, read_toml, validate_config
 from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
+from tdfh_rt.control.gains import set_gain
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
 from tdfh_rt.logs import scan as mcapscan
 from tdfh_rt.logs import ticks as tickcodec
 from tdfh_rt.logs.scan import MAGIC, footer_of
 from tdfh_rt.logs.ticks import TICK_TOPIC, TickDecodeError
 from tdfh_rt.sidecar.mcaplog import CONFIG_TOPIC, EVENT_TOPIC, SUMMARY_META
+from tdfh_rt.sidecar.process import GAIN_EVENT
 
 
 class LogError(SetupError):
@@ -626,7 +628,19 @@ def verify(path, jobs: int | None = None) -> dict:
         log = load(path)
     cfg, _ = _config_of(log)
     name = log.config["controller"]
-    out, _ = _check(log.ticks, lambda: make_controller(name, cfg), _lost_note(log.meta))
+    changes = _gain_changes(log.events)
+    if isinstance(changes, str):
+        return {"ok": False, "ticks": 0, "first_difference": None, "gaps": [],
+                "error": f"the run's gain changes cannot be repeated: {changes}"}
+    out, _ = _check(log.ticks, lambda: make_controller(name, cfg), _lost_note(log.meta),
+                    changes=changes)
+    if changes:
+        out["gain_changes"] = len(changes)
+    untold = _untold_gain_changes(log.events)
+    if not out["ok"] and untold:
+        out["note"] = (f"the run changed {untold} gain(s) (set_gain, a MAVLink PARAM_SET) and this "
+                       "log does not hold their values (written before tdfh-rt logged them), so "
+                       "the check ran the gains of the logged config")
     if out["ok"]:
         out.update(controller=name, clean_end=clean_end(log.meta))
     return out
@@ -636,12 +650,13 @@ def _lost_note(meta) -> str:
     return " (ticks log recover could not save)" if "tdfh-rt-recovered" in meta else ""
 
 
-def _check(t, make, lost: str, first=None):
+def _check(t, make, lost: str, first=None, changes=()):
     """The check of the ticks ``t`` (in sequence order): (result, controller after the last tick).
 
     ``first`` is how the first stretch begins: None at the start of a log (a new controller), or
     (index of the first tick to check, the controller, the state before it) for a check that takes
-    up in the middle of a log (``_verify_halves``)."""
+    up in the middle of a log (``_verify_halves``). ``changes`` are the run's gain changes
+    (``_gain_changes``): each is made, as the loop made it, on its (DISARMED) tick."""
     # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
     # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
     # record.
@@ -649,9 +664,18 @@ def _check(t, make, lost: str, first=None):
     cuts = [i for i, (a, b) in enumerate(zip(seqs, seqs[1:]), 1)
             if b != a + 1 and not (b > a and (t[i].get("flags") or 0) & FLAG_OVERRUN)]
     segments = [t[i:j] for i, j in zip([0] + cuts, cuts + [len(t)])]
-    ctrl = first[1] if first else make()
+
+    def made(seq):       # a new controller, with the gain changes made before tick ``seq``
+        c = make()
+        for at, index, value in changes:
+            if at < seq:
+                set_gain(c, index, value)
+        return c
+
+    ctrl = first[1] if first else made(seqs[0] if seqs else 0)
     checked = 0
     gaps = []
+    pending = [c for c in changes if not seqs or c[0] >= seqs[0]]
     for k, seg in enumerate(segments):
         start, prev_state = (first[0], first[2]) if (first and not k) else (0, None)
         if k:
@@ -659,8 +683,9 @@ def _check(t, make, lost: str, first=None):
             gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
                    "unchecked": 0}
             gaps.append(gap)
+            pending = [c for c in pending if c[0] >= seg[0]["seq"]]
             if seg[0]["state"] == 2:          # ACTIVE across the gap: resume from the logged states
-                got = _resume(seg, make)
+                got = _resume(seg, lambda: made(seg[0]["seq"]))
                 if got is None:
                     return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
                             "error": f"after the gap after tick {gap['after_seq']} ({gap['missing']} "
@@ -670,11 +695,50 @@ def _check(t, make, lost: str, first=None):
                 start, ctrl = got
                 prev_state = 2
                 gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
+            elif any(c[0] < seg[0]["seq"] for c in changes):
+                ctrl = made(seg[0]["seq"])
+        # the gain changes in this stretch: checked up to each one's (DISARMED) tick, then made
+        last = seg[-1]["seq"]
+        while pending and pending[0][0] <= last:
+            at, index, value = pending.pop(0)
+            cut = start
+            while cut < len(seg) and seg[cut]["seq"] <= at:
+                cut += 1
+            n, diff = _first_difference(seg[start:cut], ctrl, prev_state)
+            if diff is not None:
+                return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
+            checked += n
+            set_gain(ctrl, index, value)
+            start, prev_state = cut, None
         n, diff = _first_difference(seg[start:], ctrl, prev_state)
         if diff is not None:
             return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
         checked += n
     return {"ok": True, "ticks": checked, "first_difference": None, "gaps": gaps}, ctrl
+
+
+def _gain_changes(events):
+    """The run's gain changes (a MAVLink PARAM_SET while DISARMED) as (tick, gain index, value),
+    in tick order: the log's ``gain`` events, which hold the tick each took effect on and the exact
+    value. A str says why they cannot be read."""
+    out = []
+    for e in events:
+        if isinstance(e, dict) and e.get("kind") == GAIN_EVENT:
+            try:
+                x = json.loads(e["detail"])
+                out.append((int(x["tick"]), int(x["index"]), float(x["value"])))
+            except (KeyError, TypeError, ValueError):
+                return f"a gain event that does not decode ({str(e.get('detail'))[:80]!r})"
+    return sorted(out, key=lambda c: c[0])
+
+
+def _untold_gain_changes(events) -> int:
+    """Gain changes the log names (accepted ``set_gain`` commands) without a ``gain`` event: a log
+    written before tdfh-rt logged their values."""
+    told = sum(1 for e in events if isinstance(e, dict) and e.get("kind") == GAIN_EVENT)
+    said = sum(1 for e in events if isinstance(e, dict) and e.get("kind") == "command"
+               and ": set_gain " in str(e.get("detail")) and str(e.get("detail")).endswith(": accepted"))
+    return max(0, said - told)
 
 
 #: ``replay --verify`` splits a log in two processes from this many ticks on (below, a fork and a
@@ -700,7 +764,9 @@ def _verify_halves(p, s, topics) -> dict | None:
     n = len(raw)
     if n < HALVES_MIN_TICKS:
         return None
-    log = _decode(p, s, topics, ticks=())            # the config and the metadata
+    log = _decode(p, s, topics, ticks=())            # the config, the events and the metadata
+    if any(isinstance(e, dict) and e.get("kind") == GAIN_EVENT for e in log.events):
+        return None          # gains changed during the run: the one-process check repeats them
     cfg, _ = _config_of(log)
     name = log.config["controller"]
     make = lambda: make_controller(name, cfg)          # noqa: E731

@@ -17,7 +17,7 @@ from time import perf_counter_ns
 from tdfh_rt.backends.base import BackendError, Command
 from tdfh_rt.control.actuation import ESC_ZERO_US, pulse_us
 from tdfh_rt.control.disturbance import phi_case
-from tdfh_rt.control.gains import set_gain
+from tdfh_rt.control.gains import BAD_VALUE, DESIGN_FAILED, NO_SUCH_GAIN, NOT_HURWITZ, set_gain
 from tdfh_rt.control.reference import Move, Reference, scenario_references
 from tdfh_rt.ipc.layout import (FLAG_ESTOP, FLAG_HELD, FLAG_INVALID, FLAG_NONFINITE, FLAG_OVERRUN,
                                 FLAG_SAT_PSI, FLAG_SAT_THETA, FLAG_WATCHDOG)
@@ -26,9 +26,14 @@ from tdfh_rt.rt.timing import LatencyHist
 from tdfh_rt.states import (ACTIVE, ARMING, BACKEND, DISARMED, FAILSAFE, FAILSAFE_CODE, MODE_HOLD,
                             MODE_NAMES, MODE_SCENARIO, MODE_SETPOINT, OPERATOR, REFUSED_ARMED,
                             REFUSED_BAD_GAIN, REFUSED_BAD_MODE, REFUSED_BAD_SELECTION,
-                            REFUSED_BAD_SETPOINT, REFUSED_FAILSAFE_LATCHED, REFUSED_MCU_RESET,
+                            REFUSED_BAD_SETPOINT, REFUSED_FAILSAFE_LATCHED, REFUSED_GAIN_DESIGN,
+                            REFUSED_GAIN_UNSTABLE, REFUSED_GAIN_VALUE, REFUSED_MCU_RESET,
                             REFUSED_NOT_DISARMED, REFUSED_NOT_READY, REFUSED_UNKNOWN_COMMAND, SIDECAR,
                             STATE_NAMES)
+
+#: ``set_gain``'s answer -> the refusal of the SET_GAIN command
+_GAIN_REFUSALS = {NO_SUCH_GAIN: REFUSED_BAD_GAIN, BAD_VALUE: REFUSED_GAIN_VALUE,
+                  NOT_HURWITZ: REFUSED_GAIN_UNSTABLE, DESIGN_FAILED: REFUSED_GAIN_DESIGN}
 
 
 @dataclass(frozen=True, slots=True)
@@ -578,6 +583,8 @@ class Loop:
             reason = self._select(int(mb.mode), float(mb.arg1))
         elif code == SET_GAIN:
             reason = self._set_gain(int(mb.mode), float(mb.arg1))
+            if not reason:
+                detail = k      # the tick the new gain took effect on: the log's gain event has it
         else:
             reason = REFUSED_UNKNOWN_COMMAND
         mb.ack(1 if reason else 0, reason, detail, x1, x2)
@@ -604,7 +611,8 @@ class Loop:
         before the first tick of a run with telemetry, the sender of SET_GAIN: daemon.run)."""
         if self.sup.state != DISARMED:
             return REFUSED_ARMED
-        return 0 if set_gain(self.ctrl, index, value) else REFUSED_BAD_GAIN
+        why = set_gain(self.ctrl, index, value)
+        return _GAIN_REFUSALS[why] if why else 0
 
     def send_zero(self) -> None:
         """Zero command on every channel, servo centred (every exit path). Lifecycle side."""

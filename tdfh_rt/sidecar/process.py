@@ -30,6 +30,9 @@ from tdfh_rt.fileio import write_atomic
 from tdfh_rt import ipc
 from tdfh_rt.sidecar.launch import Launch, SidecarError, launch  # noqa: F401  (this module's API too)
 
+#: the kind of the log's event (``/tdfh/events``) of each gain change the loop took (SET_GAIN):
+#: JSON {"tick", "index", "value"}, the tick it took effect on and the exact new value
+GAIN_EVENT = "gain"
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
 DEFAULT_SOCKET = SERVICE_DIR + "/ctl.sock"
@@ -676,11 +679,16 @@ class _SidecarCore:
         give_up = time.monotonic() + LOOP_START_WAIT_S
         while self.ring.written == 0 and time.monotonic() < give_up and not self.closing:
             time.sleep(0.01)
-        ok, reason = self.mailbox.send(code, mode, a1, a2, timeout=self.cfg["mailbox_timeout"])
+        ok, reason, detail_word = self.mailbox.post(code, mode, a1, a2, timeout=self.cfg["mailbox_timeout"])
         if not detail and code == ipc.MODE and mode < len(ipc.MODE_NAMES):
             detail = ipc.MODE_NAMES[mode] + (f" {a1:g} {a2:g}" if mode == ipc.MODE_SETPOINT else "")
         what = f"{source}: {cmd}" + (f" {detail}" if detail else "")
         self.note("command", f"{what}: accepted" if ok else f"{what}: refused: {reason}")
+        if ok and code == ipc.SET_GAIN:
+            # the tick it took effect on (the ack's detail) and the new value exactly (JSON floats
+            # round-trip): replay --verify repeats the change there
+            self.note(GAIN_EVENT, json.dumps({"tick": int(detail_word), "index": int(mode),
+                                              "value": float(a1)}))
         if ok:
             return {"ok": True, "cmd": cmd}
         return {"ok": False, "cmd": cmd, "error": reason}
