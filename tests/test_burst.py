@@ -18,7 +18,8 @@ from tdfh_rt.backends import open_backend
 from tdfh_rt.control.actuation import servo_from_config
 from tdfh_rt.control.disturbance import phi_case
 from tdfh_rt.controllers import loop_settings, make_controller
-from tdfh_rt.ipc import FIELD_NAMES, MODE, RecordRing, TickRecord
+from tdfh_rt.control.gains import gain_table
+from tdfh_rt.ipc import ARM, DISARM, FIELD_NAMES, MODE, SET_GAIN, RecordRing, TickRecord
 from tdfh_rt.rt.loop import Loop
 from tdfh_rt.rt.supervisor import supervisor_from_config
 from tdfh_rt.rt.timing import SimClock
@@ -145,6 +146,18 @@ def test_commands_in_the_middle_of_a_run_land_on_a_tick_the_loop_runs_itself():
     out, recs = _same(cfg, scen, case=2, duration=8.0, script=script)
     modes = [r[FIELD_NAMES.index("mode")] for r in recs]
     assert MODE_SETPOINT in modes and modes[-2] == MODE_HOLD
+
+
+@pytest.mark.parametrize("ctrl,index", [("ffc", 2), ("lqr", 0)])
+def test_a_gain_changed_while_disarmed_is_the_gain_of_the_compiled_ticks(ctrl, index):
+    """SET_GAIN (a MAVLink PARAM_SET) between two arms: the bursts after it run the new gain, as the
+    loop's own ticks do (the burst had copied the gains once, when it was built)."""
+    cfg, scen = config.load(None, "paper")
+    value = gain_table(make_controller(ctrl, cfg))[index][1] * 1.25
+    script = [(3000, DISARM, 0, 0.0, 0.0), (3100, SET_GAIN, index, value, 0.0),
+              (3200, ARM, 0, 0.0, 0.0)]
+    out, _ = _same(cfg, scen, ctrl=ctrl, case=3, duration=4.0, script=script)
+    assert out["completed"]
 
 
 @pytest.mark.parametrize("fault", ["stale", "nan", "invalid", "estop", "watchdog", "error", "jump",

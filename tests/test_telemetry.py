@@ -361,7 +361,7 @@ def test_signed_param_set_changes_the_gain_when_allowed(bench):
             chunks.setdefault(m.id or id(m), []).append((m.chunk_seq, m.text))
     texts = ["".join(t for _, t in sorted(c)) for c in chunks.values()]
     assert any(t.startswith("PARAM_SET FFC_P_K0 refused: ") and "not Hurwitz" in t for t in texts), texts
-    # the accepted change is in the log: its tick (DISARMED, flagged FLAG_GAIN) and its exact value
+    # the accepted change is in the log: the (DISARMED) tick it took effect on and its exact value
     from tdfh_rt.logs.reader import load
     run = load(log)
     assert any(e["kind"] == "command" and "FFC_P_K2 = 95: accepted" in e["detail"] for e in run.events)
@@ -388,13 +388,16 @@ def test_signed_param_set_changes_the_gain_when_allowed(bench):
     mid = active[len(active) // 2]
     res, _ = reader._check(run.ticks[:mid] + run.ticks[mid + 5:], make, "", changes=changes)
     assert res["ok"] and [g["missing"] for g in res["gaps"]] == [5], res
+    # a logged change that the replayed controller refuses is named, not skipped
+    res, _ = reader._check(run.ticks, make, "", changes=[(changes[0][0], 0, -1.0)])
+    assert not res["ok"] and "refused on replay (unstable)" in res["error"], res
     # a log of such a run without its gain events (as written before they existed) fails, and says why
     old = tmp / "old.mcap"
     _copy_log(log, old, drop=lambda channel, data: channel.topic == "/tdfh/events"
               and json.loads(data)["kind"] == GAIN_EVENT)
     v = tdfh("replay", str(old), "--verify")
     assert v.returncode == 1 and "FAILED at tick" in v.stdout, v.stdout + v.stderr
-    assert "changed 1 gain(s)" in v.stdout and "does not hold their values" in v.stdout, v.stdout
+    assert "changed 1 gain(s)" in v.stdout and "without their values in this log" in v.stdout, v.stdout
 
 
 def _copy_log(src, dst, drop):

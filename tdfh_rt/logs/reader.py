@@ -638,9 +638,9 @@ def verify(path, jobs: int | None = None) -> dict:
         out["gain_changes"] = len(changes)
     untold = _untold_gain_changes(log.events)
     if not out["ok"] and untold:
-        out["note"] = (f"the run changed {untold} gain(s) (set_gain, a MAVLink PARAM_SET) and this "
-                       "log does not hold their values (written before tdfh-rt logged them), so "
-                       "the check ran the gains of the logged config")
+        out["note"] = (f"the run changed {untold} gain(s) (set_gain, a MAVLink PARAM_SET) without "
+                       "their values in this log (written before tdfh-rt logged them, or a change "
+                       "the loop answered too late), so the check ran without those changes")
     if out["ok"]:
         out.update(controller=name, clean_end=clean_end(log.meta))
     return out
@@ -667,11 +667,34 @@ def _check(t, make, lost: str, first=None, changes=()):
 
     def made(seq):       # a new controller, with the gain changes made before tick ``seq``
         c = make()
-        for at, index, value in changes:
-            if at < seq:
-                set_gain(c, index, value)
+        for change in changes:
+            if change[0] < seq:
+                _repeat(c, change)
         return c
 
+    try:
+        return _check_stretches(segments, seqs, made, lost, first, changes)
+    except _NotRepeated as e:
+        return {"ok": False, "ticks": 0, "first_difference": None, "gaps": [], "error": str(e)}, None
+
+
+class _NotRepeated(Exception):
+    """A logged gain change that the replayed controller refuses."""
+
+
+def _repeat(ctrl, change) -> None:
+    """Make the logged gain change ``(tick, index, value)`` on the replayed controller, as the loop
+    made it; raises ``_NotRepeated`` when the controller refuses it."""
+    at, index, value = change
+    why = set_gain(ctrl, index, value)
+    if why:
+        raise _NotRepeated(f"the gain change on tick {at} (gain {index} = {value!r}) is refused on "
+                           f"replay ({why}): the logged config's controller is not the one that ran")
+
+
+def _check_stretches(segments, seqs, made, lost: str, first, changes):
+    """``_check`` of its stretches between lost records; ``made(seq)`` is a new controller with the
+    gain changes before tick ``seq``."""
     ctrl = first[1] if first else made(seqs[0] if seqs else 0)
     checked = 0
     gaps = []
@@ -708,7 +731,7 @@ def _check(t, make, lost: str, first=None, changes=()):
             if diff is not None:
                 return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
             checked += n
-            set_gain(ctrl, index, value)
+            _repeat(ctrl, (at, index, value))
             start, prev_state = cut, None
         n, diff = _first_difference(seg[start:], ctrl, prev_state)
         if diff is not None:
@@ -733,11 +756,16 @@ def _gain_changes(events):
 
 
 def _untold_gain_changes(events) -> int:
-    """Gain changes the log names (accepted ``set_gain`` commands) without a ``gain`` event: a log
-    written before tdfh-rt logged their values."""
+    """Gain changes the log names without a ``gain`` event: ``set_gain`` commands accepted (a log
+    written before tdfh-rt logged their values) or not answered in time (the loop may have made
+    the change after the sidecar gave up waiting)."""
     told = sum(1 for e in events if isinstance(e, dict) and e.get("kind") == GAIN_EVENT)
-    said = sum(1 for e in events if isinstance(e, dict) and e.get("kind") == "command"
-               and ": set_gain " in str(e.get("detail")) and str(e.get("detail")).endswith(": accepted"))
+    said = 0
+    for e in events:
+        detail = str(e.get("detail")) if isinstance(e, dict) and e.get("kind") == "command" else ""
+        if ": set_gain " in detail and (detail.endswith(": accepted")
+                                        or detail.endswith(": no answer from the loop")):
+            said += 1
     return max(0, said - told)
 
 

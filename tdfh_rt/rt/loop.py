@@ -612,7 +612,11 @@ class Loop:
         if self.sup.state != DISARMED:
             return REFUSED_ARMED
         why = set_gain(self.ctrl, index, value)
-        return _GAIN_REFUSALS[why] if why else 0
+        if why:
+            return _GAIN_REFUSALS[why]
+        if self.burst is not None:      # lockstep's compiled ticks hold a copy of the gains
+            self.burst.controller_changed()
+        return 0
 
     def send_zero(self) -> None:
         """Zero command on every channel, servo centred (every exit path). Lifecycle side."""

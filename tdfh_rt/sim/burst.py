@@ -66,6 +66,11 @@ class Burst:
         self._setup_constants()
 
     # ------------------------------------------------------------------ lifecycle side
+    def controller_changed(self) -> None:
+        """The loop's controller took new gains (SET_GAIN, only while DISARMED): copy them again,
+        so the next bursts run what the loop's own ticks run. Rare path."""
+        self._setup_constants()
+
     def _setup_constants(self) -> None:
         lp = self.loop
         bench = lp.backend.bench
