@@ -25,7 +25,9 @@ block, one or more of:
 
 Directives on one line are separated by ``;``. A job still running when the block ends gets Ctrl-C
 (SIGINT to its process group) and must then exit 0 (or its ``job-exit``). Ctrl-C of an ACTIVE run
-is an operator stop: it latches FAILSAFE, exit 3.
+is an operator stop: it latches FAILSAFE, exit 3. A slow block that fails because a real-time
+flight in it ended in the stale-sample failsafe (a starved machine delivered the MCU's samples
+late) runs once more, in a fresh copy; its second result is the answer.
 """
 
 from __future__ import annotations
@@ -310,7 +312,32 @@ def test_command_block_runs_as_documented(block, tmp_path):
     if not runnable:
         pytest.skip(f"{block.id}: every line is marked: "
                     + "; ".join(f"line {ln.n}: {ln.skip or ln.ci}" for ln in block.lines))
-    r = run_block(block, tmp_path)
+    r, problems, _ = outcome(block, runnable, tmp_path)
+    assert "Traceback" not in r["err"], r["err"][-4000:]
+    assert not problems, f"{block.id}:\n" + "\n".join(problems)
+
+
+#: what a real-time flight prints when a starved machine delivered its MCU samples late
+STALLED = "FAILSAFE (stale sample)"
+
+
+def outcome(block: Block, runnable, tmp: Path) -> tuple[dict, list[str], int]:
+    """``run_block`` and what differs from the documentation: (result, problems, runs). A slow block
+    whose real-time flight the machine starved (the MCU's samples came late and the daemon's
+    stale-sample failsafe tripped, as it must) measures real-time behaviour, so it gets one retry,
+    as .ci/run gives the long HIL flight."""
+    r = run_block(block, tmp)
+    problems = _problems(runnable, r)
+    if problems and block.slow and STALLED in r["err"]:
+        again = tmp / "again"
+        again.mkdir()
+        r = run_block(block, again)
+        return r, _problems(runnable, r), 2
+    return r, problems, 1
+
+
+def _problems(runnable, r) -> list[str]:
+    """What differs from the documented behaviour of each line in the result ``r`` of ``run_block``."""
     problems = []
     for line in runnable:
         rc = r["rc"].get(line.n)
@@ -328,8 +355,7 @@ def test_command_block_runs_as_documented(block, tmp_path):
                 problems.append(f"line {line.n}: its job exited {r['jobrc'].get(line.n)}, documented "
                                 f"{line.job_exit} "
                                 f"{'after Ctrl-C' if line.n in r['interrupted'] else ''}")
-    assert "Traceback" not in r["err"], r["err"][-4000:]
-    assert not problems, f"{block.id}:\n" + "\n".join(problems)
+    return problems
 
 
 # --------------------------------------------------------------------------------- the harness
@@ -372,3 +398,17 @@ def test_the_harness_catches_a_wrong_exit_code_a_missing_file_and_a_job_that_doe
         parse("x.md", "<!-- readme-test: line 1: skip: -->\n```sh\necho\n```\n")
     with pytest.raises(DirectiveError, match="unknown line directive"):
         parse("x.md", "<!-- readme-test: line 1: exits 2 -->\n```sh\necho\n```\n")
+
+
+def test_only_a_slow_block_starved_of_its_samples_runs_again(tmp_path):
+    flag = tmp_path / "starved-once"
+    line = (f"if [ -e {flag} ]; then true; else touch {flag}; "
+            f"echo 'final state {STALLED}, 12 active ticks' >&2; exit 3; fi")
+    for slow, says, runs, ok in ((True, True, 2, True), (False, True, 1, False), (True, False, 1, False)):
+        flag.unlink(missing_ok=True)
+        text = line if says else line.replace(STALLED, "FAILSAFE (e-stop)")
+        (block,) = parse("x.md", ("<!-- readme-test: slow -->\n" if slow else "") + f"```sh\n{text}\n```\n")
+        tmp = tmp_path / f"{slow}-{says}"
+        tmp.mkdir()
+        r, problems, n = outcome(block, block.lines, tmp)
+        assert (n, not problems) == (runs, ok), (slow, says, problems)
