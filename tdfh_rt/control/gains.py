@@ -47,20 +47,14 @@ def set_gain(ctrl, index: int, value: float) -> str:
     (``NO_SUCH_GAIN``, ``BAD_VALUE``, ``NOT_HURWITZ``, ``DESIGN_FAILED``), and nothing changes.
     Also how ``replay --verify`` repeats a logged gain change, so the replayed controller is the
     loop's to the bit."""
-    if isinstance(ctrl, FFC):
-        sizes = [len(d.k) for d in ctrl.designs]
-        if not 0 <= index < sum(sizes):
-            return NO_SUCH_GAIN
-    elif isinstance(ctrl, LQR):
-        if not 0 <= index < 12:
-            return NO_SUCH_GAIN
-    else:
+    if not 0 <= index < len(gain_table(ctrl)):
         return NO_SUCH_GAIN
     if not (isinstance(value, float) and math.isfinite(value) and abs(value) <= GAIN_LIMIT):
         return BAD_VALUE
     if isinstance(ctrl, FFC):
-        axis = 0 if index < sizes[0] else 1
-        j = index - (0 if axis == 0 else sizes[0])
+        n1 = len(ctrl.designs[0].k)
+        axis = 0 if index < n1 else 1
+        j = index - (0 if axis == 0 else n1)
         old = ctrl.designs[axis]
         k = list(old.k)
         k[j] = value

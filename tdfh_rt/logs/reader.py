@@ -6,6 +6,7 @@ command line). The commands are ``tdfh_rt.cli.logs``; docs/logging.md."""
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import gc
 import json
@@ -636,7 +637,7 @@ def verify(path, jobs: int | None = None) -> dict:
                     changes=changes)
     if changes:
         out["gain_changes"] = len(changes)
-    untold = _untold_gain_changes(log.events)
+    untold = _untold_gain_changes(log.events, len(changes))
     if not out["ok"] and untold:
         out["note"] = (f"the run changed {untold} gain(s) (set_gain, a MAVLink PARAM_SET) without "
                        "their values in this log (written before tdfh-rt logged them, or a change "
@@ -656,26 +657,53 @@ def _check(t, make, lost: str, first=None, changes=()):
     ``first`` is how the first stretch begins: None at the start of a log (a new controller), or
     (index of the first tick to check, the controller, the state before it) for a check that takes
     up in the middle of a log (``_verify_halves``). ``changes`` are the run's gain changes
-    (``_gain_changes``): each is made, as the loop made it, on its (DISARMED) tick."""
+    (``_gain_changes``): each is made, as the loop made it, after its (DISARMED) tick."""
     # A jump into a record flagged FLAG_OVERRUN is the loop skipping slots after a late wake: it
     # did not tick, so the controller did not step and the replay goes on. Any other jump is a lost
     # record.
     seqs = [d["seq"] for d in t]
     cuts = [i for i, (a, b) in enumerate(zip(seqs, seqs[1:]), 1)
             if b != a + 1 and not (b > a and (t[i].get("flags") or 0) & FLAG_OVERRUN)]
-    segments = [t[i:j] for i, j in zip([0] + cuts, cuts + [len(t)])]
-
-    def made(seq):       # a new controller, with the gain changes made before tick ``seq``
-        c = make()
-        for change in changes:
-            if change[0] < seq:
-                _repeat(c, change)
-        return c
-
+    # the stretches begin after each lost record and after each gain change's tick
+    starts = sorted({0, *cuts, *(bisect.bisect_right(seqs, c[0]) for c in changes)} - {len(t)})
+    gap_after = set(cuts)
+    ctrl = first[1] if first else make()
+    made = 0                  # changes made on ``ctrl``
+    checked = 0
+    gaps = []
     try:
-        return _check_stretches(segments, seqs, made, lost, first, changes)
+        for k, (i, j) in enumerate(zip(starts, starts[1:] + [len(t)])):
+            seg = t[i:j]
+            start, prev_state = (first[0], first[2]) if (first and not k) else (0, None)
+            if i in gap_after:
+                before = t[i - 1]
+                gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
+                       "unchecked": 0}
+                gaps.append(gap)
+                if seg[0]["state"] == 2:      # ACTIVE across the gap: resume from the logged states
+                    got = _resume(seg, lambda: _made(make(), changes, seg[0]["seq"]))
+                    if got is None:
+                        return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
+                                "error": f"after the gap after tick {gap['after_seq']} "
+                                         f"({gap['missing']} missing{lost}) the controller could not "
+                                         f"be taken up from the logged states; the {checked} ACTIVE "
+                                         "ticks before it reproduced bit for bit"}, ctrl
+                    start, ctrl = got
+                    prev_state = 2
+                    gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
+                    made = sum(1 for c in changes if c[0] < seg[0]["seq"])
+            # the changes before this stretch (also those whose tick a gap lost)
+            while made < len(changes) and changes[made][0] < seg[0]["seq"]:
+                _repeat(ctrl, changes[made])
+                made += 1
+            n, diff = _first_difference(seg[start:], ctrl, prev_state)
+            if diff is not None:
+                return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
+            checked += n
     except _NotRepeated as e:
-        return {"ok": False, "ticks": 0, "first_difference": None, "gaps": [], "error": str(e)}, None
+        return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
+                "error": str(e)}, ctrl
+    return {"ok": True, "ticks": checked, "first_difference": None, "gaps": gaps}, ctrl
 
 
 class _NotRepeated(Exception):
@@ -692,52 +720,12 @@ def _repeat(ctrl, change) -> None:
                            f"replay ({why}): the logged config's controller is not the one that ran")
 
 
-def _check_stretches(segments, seqs, made, lost: str, first, changes):
-    """``_check`` of its stretches between lost records; ``made(seq)`` is a new controller with the
-    gain changes before tick ``seq``."""
-    ctrl = first[1] if first else made(seqs[0] if seqs else 0)
-    checked = 0
-    gaps = []
-    pending = [c for c in changes if not seqs or c[0] >= seqs[0]]
-    for k, seg in enumerate(segments):
-        start, prev_state = (first[0], first[2]) if (first and not k) else (0, None)
-        if k:
-            before = segments[k - 1][-1]
-            gap = {"after_seq": before["seq"], "missing": seg[0]["seq"] - before["seq"] - 1,
-                   "unchecked": 0}
-            gaps.append(gap)
-            pending = [c for c in pending if c[0] >= seg[0]["seq"]]
-            if seg[0]["state"] == 2:          # ACTIVE across the gap: resume from the logged states
-                got = _resume(seg, lambda: made(seg[0]["seq"]))
-                if got is None:
-                    return {"ok": False, "ticks": checked, "first_difference": None, "gaps": gaps,
-                            "error": f"after the gap after tick {gap['after_seq']} ({gap['missing']} "
-                                     f"missing{lost}) the controller could not be taken up from the "
-                                     f"logged states; the {checked} ACTIVE ticks before it reproduced "
-                                     "bit for bit"}, ctrl
-                start, ctrl = got
-                prev_state = 2
-                gap["unchecked"] = sum(1 for d in seg[:start] if d["state"] == 2)
-            elif any(c[0] < seg[0]["seq"] for c in changes):
-                ctrl = made(seg[0]["seq"])
-        # the gain changes in this stretch: checked up to each one's (DISARMED) tick, then made
-        last = seg[-1]["seq"]
-        while pending and pending[0][0] <= last:
-            at, index, value = pending.pop(0)
-            cut = start
-            while cut < len(seg) and seg[cut]["seq"] <= at:
-                cut += 1
-            n, diff = _first_difference(seg[start:cut], ctrl, prev_state)
-            if diff is not None:
-                return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
-            checked += n
-            _repeat(ctrl, (at, index, value))
-            start, prev_state = cut, None
-        n, diff = _first_difference(seg[start:], ctrl, prev_state)
-        if diff is not None:
-            return {"ok": False, "ticks": checked + n, "first_difference": diff, "gaps": gaps}, ctrl
-        checked += n
-    return {"ok": True, "ticks": checked, "first_difference": None, "gaps": gaps}, ctrl
+def _made(ctrl, changes, seq):
+    """``ctrl`` with the gain changes made before tick ``seq``."""
+    for change in changes:
+        if change[0] < seq:
+            _repeat(ctrl, change)
+    return ctrl
 
 
 def _gain_changes(events):
@@ -755,11 +743,10 @@ def _gain_changes(events):
     return sorted(out, key=lambda c: c[0])
 
 
-def _untold_gain_changes(events) -> int:
-    """Gain changes the log names without a ``gain`` event: ``set_gain`` commands accepted (a log
-    written before tdfh-rt logged their values) or not answered in time (the loop may have made
-    the change after the sidecar gave up waiting)."""
-    told = sum(1 for e in events if isinstance(e, dict) and e.get("kind") == GAIN_EVENT)
+def _untold_gain_changes(events, told: int) -> int:
+    """Gain changes the log names without a ``gain`` event (``told`` of them have one):
+    ``set_gain`` commands accepted (a log written before tdfh-rt logged their values) or not
+    answered in time (the loop may have made the change after the sidecar gave up waiting)."""
     said = 0
     for e in events:
         detail = str(e.get("detail")) if isinstance(e, dict) and e.get("kind") == "command" else ""
