@@ -9,13 +9,16 @@ holds a ``[scenario]`` table and may override any other section of the config.
 Config is read on the lifecycle side only; nothing on the real-time path reads it.
 """
 
-from __future__ import annotations
+# (no ``from __future__ import annotations``: pydantic would evaluate each field's annotation from
+# its text when it builds the models, at every first start of a config; docs/daemon.md, "Start-up")
 
 import copy
 import difflib
 import math
 import os
+import sys
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -23,6 +26,34 @@ from typing import Annotated, Any, Literal
 # pydantic reads the entry points of every installed distribution for plugins when it builds the
 # first model, at each start of the daemon (docs/daemon.md, "Start-up"); these models use none
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
+
+
+def _skip_plugin_loader() -> None:
+    """With every plugin disabled, pydantic's plugin loader only returns ``()``, but importing it
+    imports ``importlib.metadata`` (and the ``email`` package with it): 25 ms of the first start
+    of a config. Its place in ``sys.modules`` is taken by a module whose ``get_plugins`` returns
+    that ``()``; any other name of it imports the real loader, which then replaces it. When the
+    plugins are not all disabled (``PYDANTIC_DISABLE_PLUGINS`` set to something else), nothing is
+    done. Lifecycle side (the config's import)."""
+    name = "pydantic.plugin._loader"
+    if os.environ.get("PYDANTIC_DISABLE_PLUGINS") not in ("__all__", "1", "true") or name in sys.modules:
+        return
+    stand_in = types.ModuleType(name, "tdfh_rt.config: pydantic's plugin loader with every plugin disabled")
+    stand_in.get_plugins = lambda: ()
+
+    def real(attr):
+        if attr.startswith("__"):        # what the import system asks of a module (__path__...)
+            raise AttributeError(attr)
+        if sys.modules.get(name) is stand_in:
+            del sys.modules[name]
+        import importlib  # lazy: only when a name other than get_plugins is asked for
+        return getattr(importlib.import_module(name), attr)
+
+    stand_in.__getattr__ = real
+    sys.modules[name] = stand_in
+
+
+_skip_plugin_loader()
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 from tdfh_rt.configbase import (PITCH_POLES, YAW_POLES, SCENARIO_DIR, AxisDesignMethods,  # noqa: F401
@@ -224,7 +255,7 @@ class SafetyConfig(_Model):
 class RealtimeConfig(_Model):
     sched_fifo: bool = Field(True, description="ask for SCHED_FIFO (false: stay SCHED_OTHER)")
     fifo_priority: int = Field(80, ge=1, le=99)
-    cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(default_factory=list,
+    cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field([],
                                                             description="CPU affinity, [] = leave")
     lock_memory: bool = True
     require_realtime: bool = False

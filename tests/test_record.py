@@ -250,6 +250,37 @@ def test_an_attaching_process_does_not_remove_the_block(ring_factory):
     again.close()
 
 
+def test_a_block_is_private_to_its_user_and_gone_once_its_creator_unlinks_it():
+    """``ShmBlock``: created exclusively with mode 0600, attached by name at its size, its name
+    removed by ``unlink`` while a mapping stays valid; a zero size, a second creation of the same
+    name and a missing name are refused."""
+    import os
+    import stat
+    from tdfh_rt.ipc.ring import ShmBlock, new_block_name
+    name = new_block_name("tdfh_ring")
+    a = ShmBlock(name, 4096, create=True)
+    try:
+        if os.path.isdir("/dev/shm"):
+            assert stat.S_IMODE(os.stat(f"/dev/shm/{name}").st_mode) == 0o600
+        with pytest.raises(FileExistsError):
+            ShmBlock(name, 4096, create=True)
+        b = ShmBlock(name)
+        assert b.size == 4096 and len(b.buf) == 4096
+        a.buf[:5] = b"hello"
+        assert bytes(b.buf[:5]) == b"hello"
+        a.unlink()
+        with pytest.raises(FileNotFoundError):
+            ShmBlock(name)
+        b.buf[5:8] = b"abc"                     # unlinked: the mappings still work
+        assert bytes(a.buf[:8]) == b"helloabc"
+        b.close()
+        b.close()
+    finally:
+        a.close()
+    with pytest.raises(ValueError, match="size"):
+        ShmBlock(new_block_name("tdfh_ring"), 0, create=True)
+
+
 def test_push_cost_note(ring_factory):
     """Not a threshold: prints what push costs here, and checks it published every record."""
     ring = ring_factory(1024)

@@ -661,10 +661,10 @@ def test_blocks_left_by_a_sigkill_of_the_whole_group_are_cleaned_at_the_next_sta
     assert len(names) == 2 and all((shm / n).exists() for n in names)
     # a live daemon's blocks are never touched
     assert not set(names) & set(ipc.clean_stale_blocks())
-    os.killpg(leaker.pid, signal.SIGKILL)      # the daemon and its resource tracker together
+    os.killpg(leaker.pid, signal.SIGKILL)      # nobody is left to unlink them
     leaker.wait(10)
     time.sleep(0.3)
-    assert all((shm / n).exists() for n in names), "the resource tracker cleaned them after all"
+    assert all((shm / n).exists() for n in names)
     # a block of another name pattern, or of a live pid, stays
     mine = ipc.RecordRing.create(capacity=64)
     try:
@@ -676,6 +676,28 @@ def test_blocks_left_by_a_sigkill_of_the_whole_group_are_cleaned_at_the_next_sta
     finally:
         mine.close()
         mine.unlink()
+
+
+def test_a_daemon_killed_alone_has_its_blocks_removed_by_its_sidecar(tmp_path):
+    """SIGKILL of the daemon's process only (not its group): the sidecar sees its parent gone,
+    finishes the log (a whole file), and unlinks the daemon's ring and mailbox, which nobody else would until the
+    next start. No resource tracker warns of leaked blocks (none is started)."""
+    shm = Path("/dev/shm")
+    if not shm.is_dir():
+        pytest.skip("no /dev/shm")
+    p, sock, st_ = _active_run(tmp_path)
+    blocks = [n for n in os.listdir(shm) if re.match(rf"tdfh_(ring|mbox)_{p.pid}_[0-9a-f]{{12}}$", n)]
+    assert len(blocks) == 2, os.listdir(shm)
+    side = st_["sidecar_pid"]
+    os.kill(p.pid, signal.SIGKILL)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    wait_for(lambda: not Path(f"/proc/{side}").exists() or None, timeout=30, what="the sidecar's exit")
+    assert not [n for n in blocks if (shm / n).exists()]
+    assert "resource_tracker" not in err and "leaked" not in err, err
+    log = tmp_path / "run.mcap"
+    r = tdfh("log", "info", str(log))
+    assert r.returncode == 0 and "check: OK" in r.stdout, r.stdout + r.stderr    # finished whole
 
 
 def test_the_readme_line_runs_as_written(shared_tmp, tmp_path):

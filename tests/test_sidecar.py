@@ -547,3 +547,33 @@ def test_ctl_without_a_daemon_exits_2_with_a_clear_message(tmp_path):
     stale.close()
     r = ctl("arm", "--socket", missing)
     assert r.returncode == 2 and "connection refused" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_pipe_carries_whole_objects_and_says_when_the_other_end_is_gone():
+    """``sidecar.pipe.Pipe`` over a socket pair: objects arrive whole and in order (one larger
+    than the socket's buffer too, sent from a thread), ``poll`` waits for one, a close is EOFError
+    (also in the middle of a message), and a length beyond the limit is refused unread."""
+    import socket
+    import struct
+    import threading
+    from tdfh_rt.sidecar.pipe import MAX_MESSAGE, Pipe
+    a, b = socket.socketpair()
+    pa, pb = Pipe(a), Pipe(b)
+    assert not pb.poll(0.01)
+    big = {"summary": list(range(300_000))}
+    t = threading.Thread(target=lambda: (pa.send(["hints"]), pa.send(big), pa.send("stop")))
+    t.start()
+    assert pb.poll(5) and pb.recv() == ["hints"]
+    assert pb.recv() == big and pb.recv() == "stop"
+    t.join()
+    a.sendall(struct.pack("!I", 100) + b"only part")   # the sender dies in the middle
+    pa.close()
+    with pytest.raises(EOFError):
+        pb.recv()
+    pb.close()
+    a, b = socket.socketpair()
+    a.sendall(struct.pack("!I", MAX_MESSAGE + 1))
+    with pytest.raises(OSError, match="allowed"):
+        Pipe(b).recv()
+    a.close()
+    b.close()

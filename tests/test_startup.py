@@ -402,9 +402,11 @@ def test_a_run_whose_config_was_validated_before_imports_no_pydantic(tmp_path):
     import os
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
     env.pop("TDFH_CONFIG_CACHE", None)
+    # nor multiprocessing (no resource tracker is started) and, when it validates, no
+    # importlib.metadata (pydantic's plugin loader, with every plugin disabled)
     probe = ("import sys\nfrom tdfh_rt.cli.main import main\nrc = main({args!r})\n"
-             "print('imported', [m for m in ('pydantic', 'numpy', 'tdfh_rt.config') if m in sys.modules])\n"
-             "sys.exit(rc)")
+             "print('imported', [m for m in ('pydantic', 'numpy', 'tdfh_rt.config', 'multiprocessing', "
+             "'importlib.metadata') if m in sys.modules])\nsys.exit(rc)")
     conf = tmp_path / "bench.toml"           # (a design given by its gains k would need numpy)
     conf.write_text('[plant]\nm = 1.1\n[ffc]\noutput_average = 20\n[ffc.yaw]\n'
                     'poles = [[-6.0, 0.0], [-0.6, 0.0], [-1.0, 1.5], [-1.0, -1.5]]\n')
@@ -433,3 +435,24 @@ def test_a_run_whose_config_was_validated_before_imports_no_pydantic(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tdfh_rt", *run, "--config", str(conf)],
                        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
     assert r.returncode == 2 and "plant.m" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("plugins", ["__all__", "some_plugin"])
+def test_the_stand_in_plugin_loader_is_only_used_with_every_plugin_disabled(plugins):
+    """With every pydantic plugin disabled, ``tdfh_rt.config`` validates without importing
+    pydantic's plugin loader (nor ``importlib.metadata``), and a name of the loader other than
+    ``get_plugins`` still reaches the real one; with only some disabled, the real loader runs."""
+    import os
+    probe = ("import sys\nimport tdfh_rt.config as C\nC.load(None, 'paper')\n"
+             "print('importlib.metadata' in sys.modules, getattr(sys.modules['pydantic.plugin._loader'], '__file__', None) is None)\n"
+             "from pydantic.plugin._loader import PYDANTIC_ENTRY_POINT_GROUP\n"
+             "print(PYDANTIC_ENTRY_POINT_GROUP, getattr(sys.modules['pydantic.plugin._loader'], '__file__', None) is None)\n")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYDANTIC_DISABLE_PLUGINS=plugins))
+    assert r.returncode == 0, r.stderr
+    first, second = r.stdout.split("\n")[:2]
+    if plugins == "__all__":
+        assert first == "False True", r.stdout      # validated with the stand-in, no metadata
+    else:
+        assert first == "True False", r.stdout      # the real loader looked for plugins
+    assert second == "pydantic False", r.stdout     # another name: the real loader

@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from multiprocessing import shared_memory
-
-from tdfh_rt.ipc.ring import RingError, SharedBlock, new_block_name
+from tdfh_rt.ipc.ring import RingError, SharedBlock, ShmBlock, new_block_name
 from tdfh_rt.states import REASON_NONE, REFUSAL_REASONS, REFUSED_EXPIRED, REFUSED_SHUTTING_DOWN, refusal_text
 
 
@@ -49,7 +47,7 @@ class Mailbox(SharedBlock):
 
     _kind = "mailbox"
 
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+    def __init__(self, shm: ShmBlock, owner: bool) -> None:
         buf = shm.buf
         if len(buf) < _MB_SIZE or bytes(buf[_MB_MAGIC_OFF:_MB_MAGIC_OFF + 8]) != _MB_MAGIC:
             raise RingError(f"shared memory '{shm.name}' is not a mailbox")
@@ -71,7 +69,7 @@ class Mailbox(SharedBlock):
     @classmethod
     def create(cls, name: str | None = None) -> "Mailbox":
         """Create a new mailbox (lifecycle side, in the loop's process)."""
-        shm = shared_memory.SharedMemory(name=name or new_block_name("tdfh_mbox"), create=True, size=_MB_SIZE)
+        shm = ShmBlock(name or new_block_name("tdfh_mbox"), _MB_SIZE, create=True)
         shm.buf[:_MB_SIZE] = bytes(_MB_SIZE)
         shm.buf[_MB_MAGIC_OFF:_MB_MAGIC_OFF + 8] = _MB_MAGIC
         return cls(shm, owner=True)

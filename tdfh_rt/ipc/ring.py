@@ -1,6 +1,6 @@
 """The single-producer single-consumer ring in POSIX shared memory that carries the per-tick records
-out of the loop, and the shared-memory plumbing it shares with the mailbox (``SharedBlock``, attaching
-without the resource tracker, removing a dead daemon's blocks). ``RecordRing.push`` is real-time side
+out of the loop, and the shared-memory plumbing it shares with the mailbox (``ShmBlock``, ``SharedBlock``,
+removing a dead daemon's blocks). ``RecordRing.push`` is real-time side
 (one copy into a slot; a full ring counts the record as dropped, the loop never waits); creating,
 attaching and closing are lifecycle side. The memory layout and the ordering argument:
 docs/ipc.md.
@@ -8,43 +8,66 @@ docs/ipc.md.
 
 from __future__ import annotations
 
+import mmap
 import operator
 import os
 import re
-import secrets
 import stat
 import struct
-import sys
-import threading
-from multiprocessing import resource_tracker, shared_memory
+
+import _posixshmem  # the shm_open/shm_unlink of the standard library's SharedMemory (POSIX CPython)
 
 from tdfh_rt.ipc.layout import FIELD_NAMES, LAYOUT_CRC, RECORD_SIZE, RECORD_STRUCT
 
 
-_track_lock = threading.Lock()
+class ShmBlock:
+    """A named POSIX shared-memory block mapped into this process: ``name``, ``size``, ``buf`` (a
+    writable memoryview of the mapping), ``close`` and ``unlink``. Lifecycle side.
 
-
-def attach_untracked(name: str) -> shared_memory.SharedMemory:
-    """Open an existing block without registering it with this process's resource tracker.
-
-    Python < 3.13 registers every SharedMemory it opens, and a process that merely attached would
-    then unlink the block when it exits (or double-unregister in a shared tracker). Only the
-    creator owns the block: it unlinks it, or its tracker does if it dies.
+    It is the standard library's ``multiprocessing.shared_memory.SharedMemory`` without its resource
+    tracker: that one started a second Python interpreter (the tracker) at every daemon start, on
+    the two cores the start-up needs, imported 12 ms of ``multiprocessing`` into both processes,
+    registered a block that a process merely attached to (Python < 3.13: it would unlink it at its
+    exit), and printed a "leaked shared_memory objects" warning after a ``kill -9``. Only the
+    creator owns a block here: it unlinks it at its close; the blocks of a daemon that died
+    without that are removed by ``clean_stale_blocks`` (at the next start, and by its sidecar when
+    it sees the daemon gone).
     """
-    if sys.version_info >= (3, 13):
-        return shared_memory.SharedMemory(name=name, track=False)
-    with _track_lock:
-        original = resource_tracker.register
 
-        def register(rname, rtype):
-            if rtype != "shared_memory":
-                original(rname, rtype)
-
-        resource_tracker.register = register
+    def __init__(self, name: str, size: int = 0, create: bool = False) -> None:
+        if create and size <= 0:
+            raise ValueError(f"size {size!r} must be > 0 for a new block")
+        flags = os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0)
+        fd = _posixshmem.shm_open("/" + name, flags, mode=0o600)
         try:
-            return shared_memory.SharedMemory(name=name)
-        finally:
-            resource_tracker.register = original
+            if create:
+                os.ftruncate(fd, size)
+            else:
+                size = os.fstat(fd).st_size
+            self._mmap = mmap.mmap(fd, size) if size else None
+        except BaseException:
+            os.close(fd)
+            if create:
+                _posixshmem.shm_unlink("/" + name)
+            raise
+        os.close(fd)
+        self.name = name
+        self.size = size
+        self.buf = memoryview(self._mmap) if self._mmap is not None else memoryview(b"")
+
+    def close(self) -> None:
+        """Unmap (the views made of ``buf`` must be released first). Safe to call twice."""
+        if self.buf is not None:
+            self.buf.release()
+            self.buf = None
+        if self._mmap is not None:
+            self._mmap.close()
+            self._mmap = None
+
+    def unlink(self) -> None:
+        """Remove the name from the system (the mappings stay valid until they are closed).
+        FileNotFoundError if it is gone already."""
+        _posixshmem.shm_unlink("/" + self.name)
 
 
 #: every block this project creates is named PREFIX_<creator pid>_<12 hex digits>
@@ -53,14 +76,14 @@ _SHM_DIR = "/dev/shm"
 
 
 def new_block_name(prefix: str) -> str:
-    return f"{prefix}_{os.getpid()}_{secrets.token_hex(6)}"
+    return f"{prefix}_{os.getpid()}_{os.urandom(6).hex()}"
 
 
 def clean_stale_blocks(shm_dir: str = _SHM_DIR) -> list[str]:
     """Remove the shared-memory blocks a killed daemon left behind (lifecycle side).
 
-    Python's resource tracker unlinks a block when its creator dies, unless the tracker is killed
-    too (SIGKILL of the whole process group). Only blocks that are ours are removed: named like
+    A daemon unlinks its blocks when it closes them; one killed (SIGKILL) or crashed leaves them,
+    and its sidecar, or the next start, calls this. Only blocks that are ours are removed: named like
     ours (``BLOCK_PREFIXES``), regular files owned by this user, whose creator pid no longer exists.
     A block whose pid is alive (its daemon, or a recycled pid) is left alone. Returns the names
     removed.
@@ -134,13 +157,13 @@ class SharedBlock:
 
     _kind = "block"
     _owner: bool
-    _shm: shared_memory.SharedMemory
+    _shm: ShmBlock
 
     @classmethod
     def attach(cls, name: str):
         """Attach to an existing block by name (lifecycle side)."""
         try:
-            shm = attach_untracked(name)
+            shm = ShmBlock(name)
         except FileNotFoundError:
             raise RingError(f"no {cls._kind} named '{name}'") from None
         try:
@@ -171,6 +194,14 @@ class SharedBlock:
         except FileNotFoundError:
             pass
 
+    def unlink_orphan(self) -> None:
+        """Remove the block although this process did not create it: for the sidecar once its
+        daemon is dead, which can no longer do it (lifecycle side)."""
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:
+            pass
+
     def __enter__(self):
         return self
 
@@ -192,7 +223,7 @@ class RecordRing(SharedBlock):
 
     _kind = "record ring"
 
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+    def __init__(self, shm: ShmBlock, owner: bool) -> None:
         self._shm = shm
         self._owner = owner
         buf = shm.buf
@@ -230,7 +261,7 @@ class RecordRing(SharedBlock):
         if not isinstance(capacity, int) or capacity < 2 or capacity & (capacity - 1):
             raise ValueError(f"capacity {capacity!r} is not a power of two >= 2")
         size = _HEADER_SIZE + capacity * RECORD_SIZE
-        shm = shared_memory.SharedMemory(name=name or new_block_name("tdfh_ring"), create=True, size=size)
+        shm = ShmBlock(name or new_block_name("tdfh_ring"), size, create=True)
         shm.buf[:_HEADER_SIZE] = bytes(_HEADER_SIZE)
         _INFO.pack_into(shm.buf, _OFF_INFO, _MAGIC, RECORD_SIZE, capacity, LAYOUT_CRC)
         return cls(shm, owner=True)

@@ -19,7 +19,7 @@ from tdfh_rt.errors import SetupError
 #: which waits on the pipe for its hints and its configuration
 _BOOT = ("import json, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
          "sys.path[:] = json.loads(sys.argv[2]); "
-         "from multiprocessing.connection import Connection; conn = Connection(int(sys.argv[1])); "
+         "from tdfh_rt.sidecar.pipe import Pipe; conn = Pipe.from_fd(int(sys.argv[1])); "
          "from tdfh_rt.sidecar.process import _launched_main; _launched_main(conn)")
 
 
@@ -67,10 +67,10 @@ class Launch:
 
     @property
     def conn(self):
-        """The ``multiprocessing.connection.Connection`` to the interpreter (made on first use)."""
+        """The ``tdfh_rt.sidecar.pipe.Pipe`` to the interpreter (made on first use)."""
         if self._conn is None:
-            from multiprocessing.connection import Connection  # lazy: kept off the first Popen
-            self._conn = Connection(self._sock.detach())
+            from tdfh_rt.sidecar.pipe import Pipe  # lazy: kept off the first Popen
+            self._conn = Pipe(self._sock)
         return self._conn
 
     def warm(self, modules) -> None:

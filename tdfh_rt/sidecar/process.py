@@ -33,6 +33,9 @@ from tdfh_rt.sidecar.launch import Launch, SidecarError, launch  # noqa: F401  (
 #: the kind of the log's event (``/tdfh/events``) of each gain change the loop took (SET_GAIN):
 #: JSON {"tick", "index", "value"}, the tick it took effect on and the exact new value
 GAIN_EVENT = "gain"
+#: the sidecar's exit reasons when its daemon is gone (its summary's ``exit``)
+PARENT_DIED = "parent died"
+PARENT_CLOSED = "parent closed the pipe"
 #: the service's folder (systemd ``RuntimeDirectory=tdfh-rt``) and its socket
 SERVICE_DIR = "/run/tdfh-rt"
 DEFAULT_SOCKET = SERVICE_DIR + "/ctl.sock"
@@ -553,9 +556,9 @@ class _SidecarCore:
                     if conn.recv() == "stop":
                         return "stop"
             except (EOFError, OSError):
-                return "parent closed the pipe"
+                return PARENT_CLOSED
             if os.getppid() != ppid:
-                return "parent died"
+                return PARENT_DIED
             t_term = term.get("at")
             if t_term is not None:
                 now = time.monotonic()
@@ -565,6 +568,8 @@ class _SidecarCore:
 
     def finish(self, reason: str) -> dict:
         self.closing = True
+        # a daemon killed (SIGKILL) or crashed cannot unlink its shared memory: its sidecar does
+        orphaned = reason in (PARENT_DIED, PARENT_CLOSED) and self._parent_gone()
         if self.server:
             self.server.close()
         for _ in range(64 + self.ring.capacity // DRAIN_BATCH):  # the producer has stopped: what is
@@ -585,10 +590,24 @@ class _SidecarCore:
         out = {"exit": reason, "received": self.received, "written": self.ring.written,
                "dropped": self.ring.dropped, "pending": self.ring.pending(), "batches": self.batches,
                "consumers": summaries}
+        if orphaned:
+            for block in (self.ring, self.mailbox):
+                if block is not None:
+                    block.unlink_orphan()
         if self.mailbox:
             self.mailbox.close()  # waits for a command in flight
         self.ring.close()
         return out
+
+    def _parent_gone(self, wait: float = 1.0) -> bool:
+        """Whether the loop's process is dead: this one was handed to another parent (its pipe
+        closes at the death a moment before that)."""
+        end = time.monotonic() + wait
+        while os.getppid() == self.cfg["parent_pid"]:
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.005)
+        return True
 
     # ---------------------------------------------------------------- control requests
 
