@@ -32,14 +32,21 @@ def _skip_plugin_loader() -> None:
     """With every plugin disabled, pydantic's plugin loader only returns ``()``, but importing it
     imports ``importlib.metadata`` (and the ``email`` package with it): 25 ms of the first start
     of a config. Its place in ``sys.modules`` is taken by a module whose ``get_plugins`` returns
-    that ``()``; any other name of it imports the real loader, which then replaces it. When the
-    plugins are not all disabled (``PYDANTIC_DISABLE_PLUGINS`` set to something else), nothing is
+    that ``()`` while they stay disabled; any other name of it, or a ``get_plugins`` once they are
+    no longer all disabled, imports the real loader, which then replaces it. When the plugins are
+    not all disabled at the import (``PYDANTIC_DISABLE_PLUGINS`` set to something else), nothing is
     done. Lifecycle side (the config's import)."""
-    name = "pydantic.plugin._loader"
-    if os.environ.get("PYDANTIC_DISABLE_PLUGINS") not in ("__all__", "1", "true") or name in sys.modules:
+    name, all_off = "pydantic.plugin._loader", ("__all__", "1", "true")
+    if os.environ.get("PYDANTIC_DISABLE_PLUGINS") not in all_off or name in sys.modules:
         return
+    import importlib.machinery  # lazy: only for the stand-in (part of the import system, loaded)
     stand_in = types.ModuleType(name, "tdfh_rt.config: pydantic's plugin loader with every plugin disabled")
-    stand_in.get_plugins = lambda: ()
+    stand_in.__spec__ = importlib.machinery.ModuleSpec(name, None)
+
+    def get_plugins():
+        if os.environ.get("PYDANTIC_DISABLE_PLUGINS") in all_off:   # read at each call, as pydantic does
+            return ()
+        return real("get_plugins")()
 
     def real(attr):
         if attr.startswith("__"):        # what the import system asks of a module (__path__...)
@@ -49,6 +56,7 @@ def _skip_plugin_loader() -> None:
         import importlib  # lazy: only when a name other than get_plugins is asked for
         return getattr(importlib.import_module(name), attr)
 
+    stand_in.get_plugins = get_plugins
     stand_in.__getattr__ = real
     sys.modules[name] = stand_in
 

@@ -261,11 +261,11 @@ def _shut_down(plan: RunPlan, parts: _Parts, refused: bool) -> tuple[dict, tuple
             remove_stale_socket(plan.socket_path)
     for obj in (parts.mailbox, ring):
         if obj is not None:
-            try:
-                obj.close()
-                obj.unlink()
-            except Exception:
-                pass
+            for step in (obj.close, obj.unlink):   # a failed close still unlinks the block
+                try:
+                    step()
+                except Exception:
+                    pass
     return side, counts
 
 

@@ -577,3 +577,23 @@ def test_the_pipe_carries_whole_objects_and_says_when_the_other_end_is_gone():
         Pipe(b).recv()
     a.close()
     b.close()
+
+
+def test_the_pipe_refuses_an_oversized_message_before_sending_it_and_a_closed_end(monkeypatch):
+    """A message over the limit is refused on the sending side with nothing written (the next one
+    still arrives whole); ``poll`` with a negative timeout does not wait, and on a closed end it is
+    OSError, which the sidecar's callers handle."""
+    import socket
+    from tdfh_rt.sidecar import pipe
+    a, b = socket.socketpair()
+    pa, pb = pipe.Pipe(a), pipe.Pipe(b)
+    monkeypatch.setattr(pipe, "MAX_MESSAGE", 100)
+    with pytest.raises(OSError, match="at most 100"):
+        pa.send("x" * 1000)
+    assert not pb.poll(-1)
+    pa.send("ok")
+    assert pb.poll(5) and pb.recv() == "ok"
+    pb.close()
+    with pytest.raises(OSError, match="closed"):
+        pb.poll(0)
+    pa.close()

@@ -39,6 +39,9 @@ class Pipe:
         """Send ``obj`` whole. pickle's errors (an object that cannot be sent) and OSError (the
         other end is gone) pass through."""
         data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        if len(data) > MAX_MESSAGE:       # refused before a byte is written: the pipe stays whole
+            raise OSError(f"a message of {len(data)} bytes for the sidecar's pipe (allowed: at most "
+                          f"{MAX_MESSAGE})")
         self._sock.sendall(_HEAD.pack(len(data)) + data)
 
     def recv(self):
@@ -59,9 +62,14 @@ class Pipe:
 
     def poll(self, timeout: float | None = 0.0) -> bool:
         """True when a message (or the other end's close) is waiting, within ``timeout`` seconds
-        (None: without limit)."""
-        r, _, _ = select.select([self._sock], [], [], timeout)
-        return bool(r)
+        (None: without limit; below 0: 0). OSError once this end is closed."""
+        fd = self._sock.fileno()
+        if fd < 0:
+            raise OSError("the sidecar's pipe is closed")
+        p = select.poll()
+        p.register(fd, select.POLLIN)
+        ms = None if timeout is None else max(0, int(timeout * 1000 + 0.999))
+        return bool(p.poll(ms))
 
     def close(self) -> None:
         self._sock.close()

@@ -568,8 +568,6 @@ class _SidecarCore:
 
     def finish(self, reason: str) -> dict:
         self.closing = True
-        # a daemon killed (SIGKILL) or crashed cannot unlink its shared memory: its sidecar does
-        orphaned = reason in (PARENT_DIED, PARENT_CLOSED) and self._parent_gone()
         if self.server:
             self.server.close()
         for _ in range(64 + self.ring.capacity // DRAIN_BATCH):  # the producer has stopped: what is
@@ -590,9 +588,12 @@ class _SidecarCore:
         out = {"exit": reason, "received": self.received, "written": self.ring.written,
                "dropped": self.ring.dropped, "pending": self.ring.pending(), "batches": self.batches,
                "consumers": summaries}
-        if orphaned:
+        # a daemon killed (SIGKILL) or crashed cannot unlink its shared memory: its sidecar does,
+        # for the blocks that dead daemon made (their names carry its pid), after the log is closed
+        if reason in (PARENT_DIED, PARENT_CLOSED) and self._parent_gone():
+            mine = f"_{self.cfg['parent_pid']}_"
             for block in (self.ring, self.mailbox):
-                if block is not None:
+                if block is not None and mine in block.name:
                     block.unlink_orphan()
         if self.mailbox:
             self.mailbox.close()  # waits for a command in flight
@@ -601,7 +602,7 @@ class _SidecarCore:
 
     def _parent_gone(self, wait: float = 1.0) -> bool:
         """Whether the loop's process is dead: this one was handed to another parent (its pipe
-        closes at the death a moment before that)."""
+        closes at the death a moment before that). Lifecycle side (the sidecar's exit)."""
         end = time.monotonic() + wait
         while os.getppid() == self.cfg["parent_pid"]:
             if time.monotonic() >= end:
@@ -786,8 +787,12 @@ def _launched_main(conn) -> None:
                 pass
         cfg = conn.recv()
     except (EOFError, OSError):
+        conn.close()
         return
-    _child_main(cfg, conn)
+    try:
+        _child_main(cfg, conn)
+    finally:
+        conn.close()
 
 
 def _wait(proc, timeout: float | None) -> bool:
