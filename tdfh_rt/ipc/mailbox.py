@@ -24,6 +24,8 @@ COMMAND_NAMES = {ARM: "arm", DISARM: "disarm", STOP: "stop", MODE: "mode", SELEC
 
 ACK_OK = 0
 ACK_REFUSED = 1
+#: ``send``'s reason when no ack came within the timeout
+NO_ANSWER = "no answer from the loop"
 
 _ACK_GRACE_NS = 50_000_000
 # word offsets are in the module docstring; the code indexes uint64/float64 words (offset // 8)
@@ -179,5 +181,5 @@ class Mailbox(SharedBlock):
                         return True, "", detail
                     return False, refusal_text(reason, detail, f[20], f[21]), detail
                 if time.monotonic_ns() >= deadline:
-                    return False, "no answer from the loop", 0
+                    return False, NO_ANSWER, 0
                 time.sleep(0.001)

@@ -75,15 +75,26 @@ BLOCK_PREFIXES = ("tdfh_ring", "tdfh_mbox")
 _SHM_DIR = "/dev/shm"
 
 
+_BLOCK_NAME = re.compile(rf"^(?:{'|'.join(BLOCK_PREFIXES)})_([0-9]{{1,10}})_[0-9a-f]{{12}}$")
+
+
 def new_block_name(prefix: str) -> str:
     return f"{prefix}_{os.getpid()}_{os.urandom(6).hex()}"
+
+
+def block_creator(name: str) -> int | None:
+    """The pid of the process that created the block ``name``, from the name (``new_block_name``);
+    None for a name that is not ours."""
+    m = _BLOCK_NAME.match(name)
+    return int(m.group(1)) if m else None
 
 
 def clean_stale_blocks(shm_dir: str = _SHM_DIR) -> list[str]:
     """Remove the shared-memory blocks a killed daemon left behind (lifecycle side).
 
-    A daemon unlinks its blocks when it closes them; one killed (SIGKILL) or crashed leaves them,
-    and its sidecar, or the next start, calls this. Only blocks that are ours are removed: named like
+    A daemon unlinks its blocks when it closes them; one killed (SIGKILL) or crashed leaves them
+    (its sidecar unlinks them, ``SharedBlock.unlink_orphan``, unless it died too), and the next
+    start calls this. Only blocks that are ours are removed: named like
     ours (``BLOCK_PREFIXES``), regular files owned by this user, whose creator pid no longer exists.
     A block whose pid is alive (its daemon, or a recycled pid) is left alone. Returns the names
     removed.
@@ -94,12 +105,10 @@ def clean_stale_blocks(shm_dir: str = _SHM_DIR) -> list[str]:
     except OSError:
         return removed
     uid = os.geteuid()
-    pattern = re.compile(rf"^(?:{'|'.join(BLOCK_PREFIXES)})_([0-9]{{1,10}})_[0-9a-f]{{12}}$")
     for name in names:
-        m = pattern.match(name)
-        if m is None:
+        pid = block_creator(name)
+        if pid is None:
             continue
-        pid_text = m.group(1)
         path = os.path.join(shm_dir, name)
         try:
             st = os.lstat(path)
@@ -108,7 +117,7 @@ def clean_stale_blocks(shm_dir: str = _SHM_DIR) -> list[str]:
         if not stat.S_ISREG(st.st_mode) or st.st_uid != uid:
             continue
         try:
-            os.kill(int(pid_text), 0)
+            os.kill(pid, 0)
             continue                    # the creator (or whoever has its pid) is alive
         except ProcessLookupError:
             pass
@@ -189,14 +198,16 @@ class SharedBlock:
         """Remove the block from the system (creator only, lifecycle side)."""
         if not self._owner:
             raise RingError(f"{self._kind} '{self.name}': only the process that created it unlinks it")
-        try:
-            self._shm.unlink()
-        except FileNotFoundError:
-            pass
+        self._unlink_name()
 
-    def unlink_orphan(self) -> None:
-        """Remove the block although this process did not create it: for the sidecar once its
-        daemon is dead, which can no longer do it (lifecycle side)."""
+    def unlink_orphan(self, creator: int) -> None:
+        """Remove the block although this process did not create it, when the dead process
+        ``creator`` did: for the sidecar once its daemon is dead, which can no longer do it
+        (lifecycle side). A block another process created is left alone."""
+        if block_creator(self.name) == creator:
+            self._unlink_name()
+
+    def _unlink_name(self) -> None:
         try:
             self._shm.unlink()
         except FileNotFoundError:

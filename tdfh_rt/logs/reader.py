@@ -25,6 +25,7 @@ from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
 from tdfh_rt.control.gains import set_gain
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
+from tdfh_rt.ipc.mailbox import NO_ANSWER
 from tdfh_rt.logs import scan as mcapscan
 from tdfh_rt.logs import ticks as tickcodec
 from tdfh_rt.logs.scan import MAGIC, footer_of
@@ -751,7 +752,7 @@ def _untold_gain_changes(events, told: int) -> int:
     for e in events:
         detail = str(e.get("detail")) if isinstance(e, dict) and e.get("kind") == "command" else ""
         if ": set_gain " in detail and (detail.endswith(": accepted")
-                                        or detail.endswith(": no answer from the loop")):
+                                        or detail.endswith(f": {NO_ANSWER}")):
             said += 1
     return max(0, said - told)
 

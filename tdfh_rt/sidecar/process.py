@@ -589,12 +589,11 @@ class _SidecarCore:
                "dropped": self.ring.dropped, "pending": self.ring.pending(), "batches": self.batches,
                "consumers": summaries}
         # a daemon killed (SIGKILL) or crashed cannot unlink its shared memory: its sidecar does,
-        # for the blocks that dead daemon made (their names carry its pid), after the log is closed
+        # for the blocks that dead daemon made, after the log is closed
         if reason in (PARENT_DIED, PARENT_CLOSED) and self._parent_gone():
-            mine = f"_{self.cfg['parent_pid']}_"
             for block in (self.ring, self.mailbox):
-                if block is not None and mine in block.name:
-                    block.unlink_orphan()
+                if block is not None:
+                    block.unlink_orphan(self.cfg["parent_pid"])
         if self.mailbox:
             self.mailbox.close()  # waits for a command in flight
         self.ring.close()
@@ -777,19 +776,18 @@ def _launched_main(conn) -> None:
     wait for its configuration and run. A closed pipe before that (the start was refused) ends it
     quietly."""
     try:
-        warm = conn.recv()
-        for name in warm:
-            try:
-                warm_up = getattr(importlib.import_module(name), "warm_up", None)
-                if callable(warm_up):
-                    warm_up()
-            except Exception:     # a hint only: the consumer that needs it reports the error
-                pass
-        cfg = conn.recv()
-    except (EOFError, OSError):
-        conn.close()
-        return
-    try:
+        try:
+            warm = conn.recv()
+            for name in warm:
+                try:
+                    warm_up = getattr(importlib.import_module(name), "warm_up", None)
+                    if callable(warm_up):
+                        warm_up()
+                except Exception:     # a hint only: the consumer that needs it reports the error
+                    pass
+            cfg = conn.recv()
+        except (EOFError, OSError):
+            return
         _child_main(cfg, conn)
     finally:
         conn.close()
