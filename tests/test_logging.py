@@ -680,3 +680,22 @@ def test_a_daemon_log_reads_the_same_with_the_mcap_ros1_decoder(tmp_path):
             else:
                 assert v == d[name] and type(v) is type(d[name]), (d["seq"], name)
     assert nans > 400
+
+
+def test_replay_counts_the_gain_changes_a_log_names_without_their_value():
+    # replay --verify's note on a failed check: set_gain commands accepted, taken but unanswered
+    # (the loop may have acted) or unanswered in an older log, less those with a gain event
+    from tdfh_rt.ipc.mailbox import NO_ACK, NO_ANSWER
+    from tdfh_rt.logs.reader import _untold_gain_changes
+
+    def cmd(detail):
+        return {"kind": "command", "detail": detail}
+    events = [cmd("ctl: set_gain ffc.theta.k0 2: accepted"),
+              cmd(f"mavlink: set_gain ffc.psi.k1 3: refused: {NO_ACK}"),
+              cmd(f"ctl: set_gain ffc.psi.k1 3: refused: {NO_ANSWER}"),
+              cmd("ctl: set_gain ffc.psi.k1 3: refused: the loop is armed"),
+              cmd("ctl: arm: accepted"),
+              {"kind": "state", "detail": "set_gain x: accepted"}]
+    assert _untold_gain_changes(events, 0) == 3
+    assert _untold_gain_changes(events, 1) == 2
+    assert _untold_gain_changes(events, 5) == 0

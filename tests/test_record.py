@@ -352,6 +352,31 @@ def test_mailbox_command_and_ack_between_processes(mailbox):
     assert p.exitcode == 0
 
 
+def test_a_command_taken_but_never_acked_is_reported_as_maybe_acted_on(mailbox):
+    # the loop took the command (it may have acted on it) and its tick never ended: after the
+    # timeout and TAKEN_WAIT_S more, the sender says so, not "no answer" (which means never acted)
+    from tdfh_rt.ipc.mailbox import NO_ACK, TAKEN_WAIT_S
+    loop_side = Mailbox.attach(mailbox.name)
+    answers = []
+    try:
+        th = threading.Thread(target=lambda: answers.append(mailbox.send(ipc.SET_GAIN, 3, 1.5,
+                                                                         timeout=0.05)))
+        t0 = time.monotonic()
+        th.start()
+        code = 0
+        while not code and time.monotonic() - t0 < 0.05:
+            code = loop_side.poll()
+        assert code == ipc.SET_GAIN
+        th.join(TAKEN_WAIT_S + 5)
+        assert answers == [(False, NO_ACK)]
+        assert time.monotonic() - t0 >= 0.05 + TAKEN_WAIT_S
+        # a late ack of it is not taken for the next command's
+        loop_side.ack(ipc.ACK_OK)
+        assert mailbox.send(ipc.DISARM, timeout=0.05) == (False, "no answer from the loop")
+    finally:
+        loop_side.close()
+
+
 def test_mailbox_timeout_and_a_late_ack_is_not_taken_for_the_next_command(mailbox):
     loop_side = Mailbox.attach(mailbox.name)
     try:

@@ -471,6 +471,40 @@ def test_no_loop_behind_the_mailbox_is_an_answer_not_a_hang(shm, sock_path):
         sc.stop()
 
 
+class StallingLoop(FakeLoop):
+    """A FakeLoop whose tick stalls for ``stall`` s after it took a command, before it acts and acks
+    (a tick descheduled or paused past the command's timeout)."""
+
+    def __init__(self, ring, mb, stall):
+        super().__init__(ring, mb)
+        self.stall = stall
+
+    def handle(self, code):
+        time.sleep(self.stall)
+        super().handle(code)
+
+
+def test_a_command_the_loop_took_is_answered_even_when_its_tick_stalls_past_the_timeout(shm, sock_path):
+    # the loop takes the arm within the sidecar's 0.1 s timeout, then stalls 0.4 s (well past the
+    # timeout and its 50 ms grace) before it arms and acks: the operator is told the truth, that it
+    # was accepted, and not "no answer" for a command the loop acted on
+    ring, mb = shm
+    sc = Sidecar(ring, mb, socket_path=sock_path, mailbox_timeout=0.1).start()
+    loop = StallingLoop(ring, mb, stall=0.4)
+    loop.start()
+    try:
+        assert wait_for(lambda: ring.written > 0)
+        t0 = time.monotonic()
+        r = ctl("arm", "--socket", sock_path)
+        assert r.returncode == 0, r.stderr
+        assert time.monotonic() - t0 >= 0.4
+        assert [c[0] for c in loop.commands] == [ipc.ARM] and loop.rec.state == ipc.STATE_ACTIVE
+        assert status(sock_path)["state"] == "ACTIVE"
+    finally:
+        loop.close()
+        sc.stop()
+
+
 def test_a_stale_socket_is_replaced_and_a_live_one_refused(shm, sock_path):
     ring, mb = shm
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)

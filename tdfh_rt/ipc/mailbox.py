@@ -24,10 +24,16 @@ COMMAND_NAMES = {ARM: "arm", DISARM: "disarm", STOP: "stop", MODE: "mode", SELEC
 
 ACK_OK = 0
 ACK_REFUSED = 1
-#: ``send``'s reason when no ack came within the timeout
+#: ``send``'s reason when the loop did not take the command before it expired (it never acts on it)
 NO_ANSWER = "no answer from the loop"
+#: ``send``'s reason when the loop took the command but sent no ack within ``TAKEN_WAIT_S`` more: the
+#: loop stalled (or died) in the tick that took it, so it may have acted on it
+NO_ACK = "the loop took the command but did not answer: it may have acted on it"
 
 _ACK_GRACE_NS = 50_000_000
+#: how long ``send`` waits past the expiry for the ack of a command the loop has taken (a loop
+#: stalled that long in one tick is a failed loop: the supervisor's watchdog acts on it first)
+TAKEN_WAIT_S = 2.0
 # word offsets are in the module docstring; the code indexes uint64/float64 words (offset // 8)
 _MB_MAGIC_OFF = 192
 _MB_MAGIC = b"TDFHMBX1"
@@ -99,8 +105,8 @@ class Mailbox(SharedBlock):
         expired and never reaches the loop, so a late loop cannot act on a command the operator
         was told had failed.
         """
-        u = self._u            # uint64 words: [0] seq, [8] writing seq, [9] code, [10] mode, [13] expires
-        s = u[0]
+        u = self._u            # uint64 words: [0] seq, [8] writing seq, [9] code, [10] mode,
+        s = u[0]               # [13] expires, [14] taken seq
         if s == self._seen:
             return 0
         code = u[9]
@@ -115,6 +121,7 @@ class Mailbox(SharedBlock):
         if time.monotonic_ns() > expires:
             self.ack(ACK_REFUSED, REFUSED_EXPIRED)
             return 0
+        u[14] = s      # taken: the sender waits for this command's ack past its expiry
         self.code = code
         return code
 
@@ -140,10 +147,12 @@ class Mailbox(SharedBlock):
              timeout: float = 1.0) -> tuple[bool, str]:
         """Post a command and wait for the loop's ack (not real-time; thread-safe in the sender).
 
-        Returns (True, "") when accepted, (False, reason) when refused, and
-        (False, "no answer from the loop") when no ack with this command's sequence number came
-        within ``timeout`` seconds (plus 50 ms for an ack already on its way). The command expires
-        after ``timeout``: a loop that polls later refuses it without acting. Waits in 1 ms sleeps.
+        Returns (True, "") when accepted, (False, reason) when refused, and (False, ``NO_ANSWER``)
+        when the loop did not take the command within ``timeout`` seconds (plus 50 ms for an ack
+        already on its way): the command expires then, and a loop that polls later refuses it
+        without acting. A command the loop took in time is always answered with its own ack, which
+        ``send`` waits up to ``TAKEN_WAIT_S`` more for (a tick that stalled after taking it); past
+        that it returns (False, ``NO_ACK``). Waits in 1 ms sleeps.
         """
         ok, reason, _ = self.post(code, mode, arg1, arg2, timeout)
         return ok, reason
@@ -170,8 +179,11 @@ class Mailbox(SharedBlock):
             u[0] = s           # publish after the payload
             self._sent = s
             # a loop that took the command before it expired acks it in the same tick: wait a bit
-            # past the expiry so that such an ack is never reported as "no answer"
+            # past the expiry for an ack on its way, and for as long as TAKEN_WAIT_S once the loop
+            # has marked it taken (a tick that stalled after taking it), so that a command the loop
+            # acted on is never reported as "no answer"
             deadline = expires + _ACK_GRACE_NS
+            taken_deadline = expires + int(TAKEN_WAIT_S * 1e9)
             while True:
                 if u[16] == s:
                     result = u[17]
@@ -180,6 +192,10 @@ class Mailbox(SharedBlock):
                     if result == ACK_OK:
                         return True, "", detail
                     return False, refusal_text(reason, detail, f[20], f[21]), detail
-                if time.monotonic_ns() >= deadline:
-                    return False, NO_ANSWER, 0
+                now = time.monotonic_ns()
+                if now >= deadline:
+                    if u[14] != s:
+                        return False, NO_ANSWER, 0
+                    if now >= taken_deadline:
+                        return False, NO_ACK, 0
                 time.sleep(0.001)
