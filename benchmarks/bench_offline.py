@@ -140,24 +140,47 @@ def help_(repeat: int) -> dict:
             "python_bare_s": statistics.median(bare)}
 
 
+#: a process that only validates the default config with pydantic (the models of tdfh_rt.config)
+#: and prints the time it is done: the least any start that validates a config can take
+_FLOOR = ("from tdfh_rt import config; config.load(None, 'paper'); import time; print(time.time())")
+_BARE = "import time; print(time.time())"
+
+
 def run_startup(repeat: int, keep: str) -> dict:
     """Process start to the loop's first tick of ``run --lockstep`` (default log, and no log): a
     config run before (read back from the cache of validated configs, which one run first fills),
-    and a config validated by pydantic as on a first run (``TDFH_CONFIG_CACHE=0``: ``_validated``)."""
-    out = {}
+    and a config validated by pydantic as on a first run (``TDFH_CONFIG_CACHE=0``: ``_validated``).
+    Beside them, in the same rounds: ``interpreter``, a bare ``python -c`` to its first line, and
+    ``pydantic_floor``, a process that does nothing but validate the default config with pydantic
+    (``tdfh_rt.config.load``): no start that validates a config can be faster than that. Every round
+    takes each kind once, one after the other."""
+    kinds = {}
     for name, extra in (("default_log", []), ("no_log", ["--no-log"])):
         for label, env in ((name, ENV), (f"{name}_validated", {**ENV, "TDFH_CONFIG_CACHE": "0"})):
-            starts = []
-            for i in range(repeat + 1):
-                d = tempfile.mkdtemp(dir=keep)
-                t0 = time.time()
-                r, _ = _cli(["run", "--lockstep", "--case", "3", "--duration", "0.05", "--json",
-                             "--ctl-socket", os.path.join(d, "c.sock"), *extra], cwd=d, env=env)
-                s = json.loads(r.stdout)
-                if i:                                # the first one fills the caches
-                    starts.append(s["loop_started_unix"] - t0 if "loop_started_unix" in s else None)
-            out[label] = {"median_s": statistics.median(starts) if None not in starts else None,
-                          "all_s": starts}
+            kinds[label] = (extra, env)
+    starts = {label: [] for label in (*kinds, "interpreter", "pydantic_floor")}
+    for i in range(repeat + 1):
+        for label, (extra, env) in kinds.items():
+            d = tempfile.mkdtemp(dir=keep)
+            t0 = time.time()
+            r, _ = _cli(["run", "--lockstep", "--case", "3", "--duration", "0.05", "--json",
+                         "--ctl-socket", os.path.join(d, "c.sock"), *extra], cwd=d, env=env)
+            s = json.loads(r.stdout)
+            if i:                                # the first round fills the caches
+                starts[label].append(s["loop_started_unix"] - t0 if "loop_started_unix" in s else None)
+        for label, code in (("interpreter", _BARE), ("pydantic_floor", _FLOOR)):
+            t0 = time.time()
+            r = subprocess.run([PY, "-c", code], capture_output=True, text=True, env=ENV, check=True)
+            if i:
+                starts[label].append(float(r.stdout) - t0)
+    out = {label: {"median_s": statistics.median(xs) if None not in xs else None, "all_s": xs}
+           for label, xs in starts.items()}
+    floor = out["pydantic_floor"]["median_s"]
+    for name in ("default_log", "no_log"):
+        v = out[f"{name}_validated"]
+        if v["median_s"] is not None:
+            v["above_pydantic_floor_s"] = v["median_s"] - floor
+            v["pydantic_floor_units"] = v["median_s"] / floor
     return out
 
 
