@@ -15,10 +15,16 @@ from tdfh_rt.errors import UsageError
 
 
 def cache_dir() -> Path:
-    """The per-user cache folder (``$XDG_CACHE_HOME/tdfh-rt/``, else ``~/.cache/tdfh-rt/``) of the
-    built simulation kernels, the FFC designs and the validated configs of past runs; only a
-    speed-up, never needed."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    """The per-user cache folder of the built simulation kernels, the FFC designs and the validated
+    configs of past runs; only a speed-up, never needed. ``$XDG_CACHE_HOME/tdfh-rt/`` when that is
+    set, else the folder systemd made for the service (``$CACHE_DIRECTORY``, the unit's
+    ``CacheDirectory=``: the first of its list), else ``~/.cache/tdfh-rt/``."""
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        own = os.environ.get("CACHE_DIRECTORY", "").split(":")[0]
+        if os.path.isabs(own):
+            return Path(own)
+        base = os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "tdfh-rt"
 
 

@@ -595,7 +595,7 @@ def loaded_pydantic(ct: Container, pid: int) -> bool:
 
 
 def test_the_service_keeps_its_caches_and_a_restart_does_not_validate_again(ct):
-    """``CacheDirectory=tdfh-rt`` with ``XDG_CACHE_HOME=/var/cache``: a start keeps its validated
+    """``CacheDirectory=tdfh-rt`` (``$CACHE_DIRECTORY``): a start keeps its validated
     config and its FFC designs in /var/cache/tdfh-rt (tdfh's, 0750), and the next start reads them
     back, so its loop process never imports pydantic, where a start with an empty cache does. Under
     ``ProtectSystem=strict`` and ``ProtectHome=yes`` the daemon had no cache it could write."""
@@ -604,6 +604,10 @@ def test_the_service_keeps_its_caches_and_a_restart_does_not_validate_again(ct):
           timeout=30)
     first = running(ct)
     assert loaded_pydantic(ct, int(first["MainPID"])), "a start with an empty cache validated nothing"
+    # the folder comes from systemd as $CACHE_DIRECTORY; no XDG_CACHE_HOME for the service's programs
+    environ = ct.sh(f"tr '\\0' '\\n' < /proc/{first['MainPID']}/environ").stdout.splitlines()
+    assert "CACHE_DIRECTORY=/var/cache/tdfh-rt" in environ, environ
+    assert not any(e.startswith("XDG_CACHE_HOME=") for e in environ), environ
     assert ct.sh("stat -c '%U %G %a' /var/cache/tdfh-rt").stdout.split() == ["tdfh", "tdfh", "750"]
     entries = ct.sh("ls /var/cache/tdfh-rt/configs").stdout.split()
     assert entries and all(e.endswith(".json") for e in entries), entries

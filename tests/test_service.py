@@ -420,12 +420,21 @@ def test_unit_keys(monkeypatch):
     assert "/var/log/tdfh-rt" in one["ReadWritePaths"].split()
     assert one["LogsDirectory"] == "tdfh-rt" and one["WorkingDirectory"] == "/var/log/tdfh-rt"
     assert one["RuntimeDirectory"] == "tdfh-rt" and one["RuntimeDirectoryMode"] == "0750"
-    # the caches of past starts: $XDG_CACHE_HOME/tdfh-rt is the unit's CacheDirectory=
+    # the caches of past starts: the unit's CacheDirectory=, which systemd passes as
+    # $CACHE_DIRECTORY; no XDG_CACHE_HOME that every program of the service would inherit
     assert one["CacheDirectory"] == "tdfh-rt" and one["CacheDirectoryMode"] == "0750"
     env = dict(kv.split("=", 1) for kv in " ".join(keys["Environment"]).split())
-    assert env["XDG_CACHE_HOME"] == "/var/cache"
-    monkeypatch.setenv("XDG_CACHE_HOME", env["XDG_CACHE_HOME"])
+    assert "XDG_CACHE_HOME" not in env and "CACHE_DIRECTORY" not in env
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("CACHE_DIRECTORY", "/var/cache/" + one["CacheDirectory"])
     assert fileio.cache_dir() == Path("/var/cache") / one["CacheDirectory"]
+    # an XDG_CACHE_HOME of the user's own comes first; a relative or empty CACHE_DIRECTORY is not taken
+    monkeypatch.setenv("XDG_CACHE_HOME", "/srv/c")
+    assert fileio.cache_dir() == Path("/srv/c/tdfh-rt")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    for odd in ("", "cache", ":/var/cache/x"):
+        monkeypatch.setenv("CACHE_DIRECTORY", odd)
+        assert fileio.cache_dir() == Path.home() / ".cache" / "tdfh-rt"
     assert set(one["RestrictAddressFamilies"].split()) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_CAN",
                                                            "AF_NETLINK"}
     assert one["EnvironmentFile"] == "-/etc/tdfh-rt/tdfh-rt.env"

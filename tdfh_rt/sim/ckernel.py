@@ -2,10 +2,9 @@
 ``ctypes``: ``run`` is equal bit for bit to ``tdfh_rt.sim.kernel`` on the ideal bench (FFC and LQR,
 with a trace), ``batch_run`` to one run of ``tdfh_rt.sim.batch``'s numpy tick.
 
-Build: ``$CC`` (else ``cc``, else ``gcc``) with ``FLAGS`` into a per-user cache
-(``$XDG_CACHE_HOME/tdfh-rt/``, else ``~/.cache/tdfh-rt/``), named by a hash of the source, the
-compiler and the flags; compiled into a temporary file of that folder and renamed into place, so two
-processes building at once never load a half-written file; its SHA-256 is written beside it and a
+Build: ``$CC`` (else ``cc``, else ``gcc``) with ``FLAGS`` into the per-user cache
+(``fileio.cache_dir()``), named by a hash of the source, the compiler and the flags; compiled
+into a temporary file of that folder and renamed into place, so two processes building at once never load a half-written file; its SHA-256 is written beside it and a
 file that does not match (truncated or damaged: mapping one can crash the process), does not load
 or has another layout is rebuilt. The cache keeps the ``KEEP_BUILDS`` kernels used last (older ones
 are removed after a build). No compiler or a failed build: the Python kernel runs
