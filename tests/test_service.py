@@ -313,10 +313,14 @@ def test_render_command_line(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert out.read_text() == service.render_unit(installed_script())
-    p = subprocess.run([sys.executable, "-m", "tdfh_rt.service", "render", "--exec", "/nonexistent/tdfh-rt"],
-                       capture_output=True, text=True)
-    assert p.returncode == 0 and "ExecStart=/nonexistent/tdfh-rt run" in p.stdout
-    assert "is not an executable file" in p.stderr
+    # a program that is not there (a typo) is refused, exit 2, and nothing is written
+    for missing in ("/nonexistent/tdfh-rt", str(tmp_path)):
+        p = subprocess.run([sys.executable, "-m", "tdfh_rt.service", "render", "--exec", missing,
+                            "-o", str(out)], capture_output=True, text=True)
+        assert p.returncode == 2 and p.stdout == "", p.stderr
+        assert f"--exec: '{missing}' is not an executable file" in p.stderr and "Traceback" not in p.stderr
+        assert out.read_text() == service.render_unit(installed_script())
+        assert not list(tmp_path.glob("*.bak*"))
     p = subprocess.run([sys.executable, "-m", "tdfh_rt.service", "render", "--exec", "relative"],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "absolute" in p.stderr
@@ -585,13 +589,17 @@ def test_no_path_of_this_checkout_in_the_shipped_files():
         assert root not in f.read_text(), f
 
 
-def test_service_render_as_a_subcommand(capsys):
+def test_service_render_as_a_subcommand(capsys, tmp_path):
     """register() adds `service render` to an argparse command line such as tdfh-rt's."""
     import argparse
     from tdfh_rt.cli import service as service_command
+    program = tmp_path / "bin" / "tdfh-rt"
+    program.parent.mkdir()
+    program.write_text("#!/bin/sh\n")
+    program.chmod(0o755)
     p = argparse.ArgumentParser(prog="tdfh-rt")
     service_command.register(p.add_subparsers(dest="command"))
-    args = p.parse_args(["service", "render", "--exec", "/opt/tdfh-rt/bin/tdfh-rt"])
+    args = p.parse_args(["service", "render", "--exec", str(program)])
     assert args.func(args) == 0
     out = capsys.readouterr()
-    assert "ExecStart=/opt/tdfh-rt/bin/tdfh-rt" + EXEC_TAIL in out.out.splitlines()
+    assert f"ExecStart={program}" + EXEC_TAIL in out.out.splitlines()

@@ -26,9 +26,11 @@ def cmd_render(args) -> int:
         raise SetupError(f"cannot read the template '{tpl}': {e.strerror} (pass --template FILE)",
                          where="--template") from None
     text = render_unit(exec_path, template)
+    # a unit whose ExecStart= program is missing is refused by systemd at its start: refused here,
+    # before anything is written
     if not (os.path.isfile(exec_path) and os.access(exec_path, os.X_OK)):
-        print(f"warning: '{exec_path}' is not an executable file; systemd will refuse the unit",
-              file=sys.stderr)
+        raise SetupError(f"'{exec_path}' is not an executable file, and systemd would refuse the unit "
+                         "(install tdfh-rt there first, or pass the installed script)", where="--exec")
     if args.output and args.output != "-":
         try:
             bak = write_output(args.output, text)
