@@ -17,12 +17,13 @@ from tdfh_rt.errors import UsageError
 def cache_dir() -> Path:
     """The per-user cache folder of the built simulation kernels, the FFC designs and the validated
     configs of past runs; only a speed-up, never needed. ``$XDG_CACHE_HOME/tdfh-rt/`` when that is
-    set, else the folder systemd made for the service (``$CACHE_DIRECTORY``, the unit's
-    ``CacheDirectory=``: the first of its list), else ``~/.cache/tdfh-rt/``."""
+    set, else the folder systemd made for our unit (``$CACHE_DIRECTORY``, its
+    ``CacheDirectory=tdfh-rt``: an absolute path named ``tdfh-rt``, the first of its list; another
+    service's, inherited by a tdfh-rt it started, is not ours), else ``~/.cache/tdfh-rt/``."""
     base = os.environ.get("XDG_CACHE_HOME")
     if not base:
         own = os.environ.get("CACHE_DIRECTORY", "").split(":")[0]
-        if os.path.isabs(own):
+        if os.path.isabs(own) and os.path.basename(own.rstrip("/")) == "tdfh-rt":
             return Path(own)
         base = os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "tdfh-rt"

@@ -683,8 +683,9 @@ def test_a_daemon_log_reads_the_same_with_the_mcap_ros1_decoder(tmp_path):
 
 
 def test_replay_counts_the_gain_changes_a_log_names_without_their_value():
-    # replay --verify's note on a failed check: set_gain commands accepted, taken but unanswered
-    # (the loop may have acted) or unanswered in an older log, less those with a gain event
+    # replay --verify's note on a failed check: set_gain commands accepted or taken but unanswered
+    # (the loop may have acted), less those with a gain event; one never taken (no answer) is not
+    # a change
     from tdfh_rt.ipc.mailbox import NO_ACK, NO_ANSWER
     from tdfh_rt.logs.reader import _untold_gain_changes
 
@@ -696,6 +697,6 @@ def test_replay_counts_the_gain_changes_a_log_names_without_their_value():
               cmd("ctl: set_gain ffc.psi.k1 3: refused: the loop is armed"),
               cmd("ctl: arm: accepted"),
               {"kind": "state", "detail": "set_gain x: accepted"}]
-    assert _untold_gain_changes(events, 0) == 3
-    assert _untold_gain_changes(events, 1) == 2
+    assert _untold_gain_changes(events, 0) == 2
+    assert _untold_gain_changes(events, 1) == 1
     assert _untold_gain_changes(events, 5) == 0

@@ -360,16 +360,22 @@ def test_a_command_taken_but_never_acked_is_reported_as_maybe_acted_on(mailbox):
     answers = []
     try:
         th = threading.Thread(target=lambda: answers.append(mailbox.send(ipc.SET_GAIN, 3, 1.5,
-                                                                         timeout=0.05)))
+                                                                         timeout=0.5)))
         t0 = time.monotonic()
         th.start()
         code = 0
-        while not code and time.monotonic() - t0 < 0.05:
+        while not code and time.monotonic() - t0 < 0.5:
             code = loop_side.poll()
         assert code == ipc.SET_GAIN
+        # a loop-side mailbox attached meanwhile (before the expiry) does not take it a second time
+        again = Mailbox.attach(mailbox.name)
+        try:
+            assert again.poll() == 0 and time.monotonic() - t0 < 0.5
+        finally:
+            again.close()
         th.join(TAKEN_WAIT_S + 5)
         assert answers == [(False, NO_ACK)]
-        assert time.monotonic() - t0 >= 0.05 + TAKEN_WAIT_S
+        assert time.monotonic() - t0 >= 0.5 + TAKEN_WAIT_S
         # a late ack of it is not taken for the next command's
         loop_side.ack(ipc.ACK_OK)
         assert mailbox.send(ipc.DISARM, timeout=0.05) == (False, "no answer from the loop")

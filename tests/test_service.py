@@ -432,11 +432,12 @@ def test_unit_keys(monkeypatch):
     monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
     monkeypatch.setenv("CACHE_DIRECTORY", "/var/cache/" + one["CacheDirectory"])
     assert fileio.cache_dir() == Path("/var/cache") / one["CacheDirectory"]
-    # an XDG_CACHE_HOME of the user's own comes first; a relative or empty CACHE_DIRECTORY is not taken
+    # an XDG_CACHE_HOME of the user's own comes first; a relative or empty CACHE_DIRECTORY, or the
+    # cache folder of another service that started this process, is not taken
     monkeypatch.setenv("XDG_CACHE_HOME", "/srv/c")
     assert fileio.cache_dir() == Path("/srv/c/tdfh-rt")
     monkeypatch.delenv("XDG_CACHE_HOME")
-    for odd in ("", "cache", ":/var/cache/x"):
+    for odd in ("", "cache", ":/var/cache/tdfh-rt", "/var/cache/ci-runner", "tdfh-rt"):
         monkeypatch.setenv("CACHE_DIRECTORY", odd)
         assert fileio.cache_dir() == Path.home() / ".cache" / "tdfh-rt"
     assert set(one["RestrictAddressFamilies"].split()) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_CAN",

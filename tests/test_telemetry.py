@@ -483,3 +483,16 @@ def test_mavproxy_as_a_ground_station_peer(bench):
     assert tel["rejected_unsigned"] >= 1 and tel["commands_accepted"] == 2, text[-2000:]
     assert (tel["scenario"], tel["case"]) == ("paper-yaw-move", 3)
     assert "COMPONENT_ARM_DISARM: ACCEPTED" in text and "tdfh-rt: ACTIVE" in text
+
+
+def test_a_command_the_loop_did_not_answer_is_failed_not_rejected():
+    # COMMAND_ACK: no ack from the loop (never taken, or taken and not answered) is FAILED, which a
+    # ground station does not read as the state refusing it; refusals keep their results
+    from pymavlink.dialects.v20 import common as m
+    from tdfh_rt.sidecar.telemetry import command_result
+    assert command_result(m, ipc.NO_ANSWER) == m.MAV_RESULT_FAILED
+    assert command_result(m, ipc.NO_ACK) == m.MAV_RESULT_FAILED
+    assert command_result(m, ipc.REFUSAL_REASONS[ipc.REFUSED_MCU_RESET]) == m.MAV_RESULT_DENIED
+    assert command_result(m, ipc.REFUSAL_REASONS[ipc.REFUSED_BAD_SELECTION]) == m.MAV_RESULT_DENIED
+    assert command_result(m, ipc.REFUSAL_REASONS[ipc.REFUSED_FAILSAFE_LATCHED]) == \
+        m.MAV_RESULT_TEMPORARILY_REJECTED

@@ -10,8 +10,8 @@ from tdfh_rt.ipc.layout import (FIELD_INDEX, FIELD_NAMES, FLAG_ESTOP, FLAG_HELD,
                                 FLAG_STALE, FLAG_WATCHDOG, LAYOUT_CRC, RECORD_FIELDS, RECORD_FORMAT,
                                 RECORD_SIZE, RECORD_STRUCT, STATE_ACTIVE, STATE_ARMING, STATE_DISARMED,
                                 STATE_FAILSAFE, TickRecord, as_dict, decode, flag_names)
-from tdfh_rt.ipc.mailbox import (ACK_OK, ACK_REFUSED, ARM, COMMAND_NAMES, DISARM, MODE, SELECT,  # noqa: F401
-                                 SET_GAIN, STOP, Mailbox)
+from tdfh_rt.ipc.mailbox import (ACK_OK, ACK_REFUSED, ARM, COMMAND_NAMES, DISARM, MODE, NO_ACK,  # noqa: F401
+                                 NO_ANSWER, SELECT, SET_GAIN, STOP, Mailbox)
 from tdfh_rt.ipc.ring import (BLOCK_PREFIXES, DEFAULT_CAPACITY, RecordBatch, RecordRing,  # noqa: F401
                               RingError, SharedBlock, clean_stale_blocks)
 from tdfh_rt.states import (MODE_HOLD, MODE_NAMES, MODE_SCENARIO, MODE_SETPOINT, REASON_NONE,  # noqa: F401

@@ -63,7 +63,8 @@ class Mailbox(SharedBlock):
         self._owner = owner
         self._u = buf[:_MB_SIZE].cast("Q")   # uint64 view, index = offset // 8
         self._f = buf[:_MB_SIZE].cast("d")   # float64 view of the same bytes
-        self._seen = self._u[16]             # loop: last command seq taken (= last acked)
+        # loop: the last command seq taken (acked, or taken and not acked: never taken twice)
+        self._seen = max(self._u[16], self._u[14])
         self._sent = self._seen              # sidecar: last command seq sent
         self.code = 0
         self.mode = 0
@@ -118,10 +119,12 @@ class Mailbox(SharedBlock):
         if u[8] != s:  # the writer started another command meanwhile: take it next tick
             return 0
         self._seen = s
+        # taken, before the clock is read: a sender that finds it not taken at its deadline (past
+        # the expiry) knows that this store, and so the reading below, comes later and refuses it
+        u[14] = s
         if time.monotonic_ns() > expires:
             self.ack(ACK_REFUSED, REFUSED_EXPIRED)
             return 0
-        u[14] = s      # taken: the sender waits for this command's ack past its expiry
         self.code = code
         return code
 

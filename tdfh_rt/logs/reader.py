@@ -25,7 +25,7 @@ from tdfh_rt.controllers import make_controller
 from tdfh_rt.errors import SetupError
 from tdfh_rt.control.gains import set_gain
 from tdfh_rt.ipc.layout import FLAG_HELD, FLAG_OVERRUN
-from tdfh_rt.ipc.mailbox import NO_ACK, NO_ANSWER
+from tdfh_rt.ipc.mailbox import NO_ACK
 from tdfh_rt.logs import scan as mcapscan
 from tdfh_rt.logs import ticks as tickcodec
 from tdfh_rt.logs.scan import MAGIC, footer_of
@@ -746,14 +746,13 @@ def _gain_changes(events):
 
 def _untold_gain_changes(events, told: int) -> int:
     """Gain changes the log names without a ``gain`` event (``told`` of them have one):
-    ``set_gain`` commands accepted (a log written before tdfh-rt logged their values), taken by the
-    loop but not answered (``NO_ACK``: the loop may have made the change), or not answered in time
-    (``NO_ANSWER``, in a log written before tdfh-rt waited for the ack of a command the loop took)."""
+    ``set_gain`` commands accepted (a log written before tdfh-rt logged their values), or taken by
+    the loop but not answered (``NO_ACK``: the loop may have made the change). One not answered in
+    time (``NO_ANSWER``) was never taken: the loop did not make it."""
     said = 0
     for e in events:
         detail = str(e.get("detail")) if isinstance(e, dict) and e.get("kind") == "command" else ""
-        if ": set_gain " in detail and (detail.endswith(": accepted")
-                                        or detail.endswith((f": {NO_ANSWER}", f": {NO_ACK}"))):
+        if ": set_gain " in detail and (detail.endswith(": accepted") or detail.endswith(f": {NO_ACK}")):
             said += 1
     return max(0, said - told)
 

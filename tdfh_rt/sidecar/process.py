@@ -291,8 +291,9 @@ class ControlServer:
     At most ``MAX_CLIENTS`` connections are served. When a new one arrives and all are taken, the
     connection idle the longest (no request in progress) is closed to make room, so idle or slow
     clients can never lock the operator's ``stop`` out; only ``MAX_CLIENTS`` requests in progress at
-    once (each answered within the mailbox timeout) can refuse one. A connection idle for
-    ``CLIENT_IDLE_S`` is closed as well.
+    once (each answered within the mailbox timeout, or ``TAKEN_WAIT_S`` more for a command the loop
+    took in a stalled tick) can refuse one. A connection idle for ``CLIENT_IDLE_S`` is closed as
+    well.
     """
 
     def __init__(self, path: str, handle_line) -> None:
@@ -431,7 +432,8 @@ class ConsumerLink:
     """What a consumer with ``attach(link)`` may use of the sidecar, from any of its threads.
 
     - ``forward(cmd, code, mode, a1, a2, detail=, source=)`` posts a mailbox command and waits for the
-      loop's ack (up to the mailbox timeout): ``{"ok": True, "cmd"}`` or ``{"ok": False, "error"}``.
+      loop's ack (up to the mailbox timeout, ``TAKEN_WAIT_S`` more once the loop took it):
+      ``{"ok": True, "cmd"}`` or ``{"ok": False, "error"}``.
     - ``status()`` is the ``ctl status`` object (latest record, counters).
     - ``note(kind, detail)`` reaches every consumer's ``on_note`` on the draining thread.
     """

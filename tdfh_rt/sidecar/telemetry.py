@@ -117,6 +117,18 @@ def _codec_class(mavlink2):
     return Codec
 
 
+def command_result(m, err: str) -> int:
+    """The COMMAND_ACK result of a command the sidecar's ``forward`` refused with ``err``: FAILED
+    when the loop sent no ack (it never took it, or took it and did not answer: not a refusal),
+    DENIED for a selection out of range or an arm after an MCU reset, else TEMPORARILY_REJECTED (the
+    state forbids it). ``m`` is the pymavlink dialect."""
+    if err in (ipc.NO_ANSWER, ipc.NO_ACK):
+        return m.MAV_RESULT_FAILED
+    if err in (ipc.REFUSAL_REASONS[ipc.REFUSED_BAD_SELECTION], ipc.REFUSAL_REASONS[ipc.REFUSED_MCU_RESET]):
+        return m.MAV_RESULT_DENIED
+    return m.MAV_RESULT_TEMPORARILY_REJECTED
+
+
 class MavlinkTelemetry:
     """The MAVLink telemetry consumer (sidecar side: ``consume``, ``close`` and its receive thread)."""
 
@@ -574,10 +586,7 @@ class MavlinkTelemetry:
             self._ack(msg, m.MAV_RESULT_ACCEPTED)
             return True
         err = r.get("error") or "refused"
-        result = m.MAV_RESULT_FAILED if "no answer" in err else (
-            m.MAV_RESULT_DENIED if err in (ipc.REFUSAL_REASONS[ipc.REFUSED_BAD_SELECTION], ipc.REFUSAL_REASONS[ipc.REFUSED_MCU_RESET])
-            else m.MAV_RESULT_TEMPORARILY_REJECTED)
-        self._refuse(msg, result, f"{what} refused: {err}")
+        self._refuse(msg, command_result(m, err), f"{what} refused: {err}")
         return False
 
     # ---- the signing timestamp
