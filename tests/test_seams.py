@@ -686,7 +686,7 @@ def test_a_daemon_killed_alone_has_its_blocks_removed_by_its_sidecar(tmp_path):
     if not shm.is_dir():
         pytest.skip("no /dev/shm")
     p, sock, st_ = _active_run(tmp_path)
-    blocks = [n for n in os.listdir(shm) if re.match(rf"tdfh_(ring|mbox)_{p.pid}_[0-9a-f]{{12}}$", n)]
+    blocks = [n for n in os.listdir(shm) if ipc.ring.block_creator(n) == p.pid]
     assert len(blocks) == 2, os.listdir(shm)
     side = st_["sidecar_pid"]
     os.kill(p.pid, signal.SIGKILL)

@@ -32,9 +32,10 @@ NO_ACK = "the loop took the command but did not answer: it may have acted on it"
 
 _ACK_GRACE_NS = 50_000_000
 #: how long ``send`` waits past the expiry for the ack of a command the loop has taken (a loop
-#: stalled that long in one tick is a failed loop: the supervisor's watchdog acts on it first)
+#: stalled that long in one tick has failed: the bench MCU's watchdog, and under systemd the
+#: service's, act on it first)
 TAKEN_WAIT_S = 2.0
-# word offsets are in the module docstring; the code indexes uint64/float64 words (offset // 8)
+# word offsets are in docs/ipc.md; the code indexes uint64/float64 words (offset // 8)
 _MB_MAGIC_OFF = 192
 _MB_MAGIC = b"TDFHMBX1"
 _MB_SIZE = 256
@@ -106,8 +107,9 @@ class Mailbox(SharedBlock):
         expired and never reaches the loop, so a late loop cannot act on a command the operator
         was told had failed.
         """
-        u = self._u            # uint64 words: [0] seq, [8] writing seq, [9] code, [10] mode,
-        s = u[0]               # [13] expires, [14] taken seq
+        # uint64 words: [0] seq, [8] writing seq, [9] code, [10] mode, [13] expires, [14] taken seq
+        u = self._u
+        s = u[0]
         if s == self._seen:
             return 0
         code = u[9]
